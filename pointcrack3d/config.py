@@ -1,0 +1,256 @@
+"""One frozen dataclass per stage; one YAML file can set any of them (DESIGN.md, "Configuration").
+
+The YAML file has one mapping per stage, keyed by the names in :class:`Config`; unknown keys
+are an error naming the key. The CLI overrides single values with ``--set stage.key=value``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field, fields, is_dataclass, replace
+from pathlib import Path
+from typing import Any, get_args, get_origin, get_type_hints
+
+import yaml
+
+from pointcrack3d.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class TileConfig:
+    """Voxel tiling and down-sampling (paper §III-A, Algorithm 1).
+
+    Attributes:
+        size: Cube side d in metres.
+        n_points: Points per tile n.
+        stride: Step s between cube origins in metres (s = d: no overlap).
+        sampling: "voxel" (Algorithm 1) or "random" (the ablation).
+        min_points: Cubes with fewer occupied points are skipped when training (detection
+            pads every non-empty cube instead).
+    """
+
+    size: float = 0.5
+    n_points: int = 2048
+    stride: float = 0.5
+    sampling: str = "voxel"
+    min_points: int = 2048
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """PointConv segmentation network (paper §III-B, Fig. 2).
+
+    Attributes:
+        features: Input features beside xyz: any of "intensity", "rgb" (Table III).
+        width: Channel multiplier; 1.0 is the paper's network, smaller trains faster on a CPU.
+        n_centroids: Points kept at each encoder level (the first equals the tile size).
+        k_encoder: Neighbours per PointConv in the encoder.
+        k_decoder: Neighbours per PointConv in the decoder (PointDeconv).
+        radii: Density-estimation radius per level, in normalised tile units.
+        dropout: Dropout before the last layer.
+    """
+
+    features: tuple[str, ...] = ("rgb", "intensity")
+    width: float = 1.0
+    n_centroids: tuple[int, ...] = (2048, 512, 128, 32)
+    k_encoder: int = 32
+    k_decoder: int = 16
+    radii: tuple[float, ...] = (0.1, 0.2, 0.4, 0.8)
+    dropout: float = 0.5
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training (paper §IV).
+
+    Attributes:
+        epochs: Passes over the training tiles.
+        batch_size: Tiles per step.
+        lr: Initial Adam learning rate.
+        lr_step: Epochs between learning-rate halvings.
+        lr_gamma: Factor applied every ``lr_step`` epochs.
+        gamma: Focal-loss focusing parameter.
+        alpha: Focal-loss weight of the positive class.
+        loss: "focal" or "bce".
+        augment_copies: Translated copies of each training cloud (U[0, 0.5] m shifts).
+        jitter_sigma: Per-point jitter standard deviation in metres.
+        jitter_clip: Per-point jitter clip in metres.
+        edge_distance: Surface kept within this distance of a crack (crack-centred set).
+        val_fraction: Share of cracks held out for validation.
+        seed: Seed of every random choice in training.
+        device: "cpu", "cuda" or "auto".
+        threads: Torch threads (0 = leave torch's default).
+    """
+
+    epochs: int = 101
+    batch_size: int = 5
+    lr: float = 0.01
+    lr_step: int = 10
+    lr_gamma: float = 0.5
+    gamma: float = 4.0
+    alpha: float = 0.75
+    loss: str = "focal"
+    augment_copies: int = 10
+    jitter_sigma: float = 0.001
+    jitter_clip: float = 0.005
+    edge_distance: float = 0.15
+    val_fraction: float = 1 / 3
+    seed: int = 0
+    device: str = "auto"
+    threads: int = 0
+
+
+@dataclass(frozen=True)
+class DetectConfig:
+    """Detection: merge, threshold and cluster (paper §III-C, Table V defaults).
+
+    Attributes:
+        threshold: Probability Δ_H at or above which a point is a crack point.
+        radius: Points closer than Δ_r metres belong to one crack.
+        min_points: Clusters with fewer than Δ_n points are dropped.
+        stride: Tile stride at detection in metres (None = the model's tile size).
+        batch_size: Tiles per network call.
+        device: "cpu", "cuda" or "auto".
+    """
+
+    threshold: float = 0.59
+    radius: float = 0.04
+    min_points: int = 20
+    stride: float | None = None
+    batch_size: int = 8
+    device: str = "auto"
+
+
+@dataclass(frozen=True)
+class SynthConfig:
+    """Simulated scans (see :mod:`pointcrack3d.synthetic`).
+
+    Attributes:
+        preset: "tiny", "train" or "benchmark".
+        seed: Seed of every random choice.
+    """
+
+    preset: str = "tiny"
+    seed: int = 0
+
+
+@dataclass(frozen=True)
+class Config:
+    """Every stage's configuration, as one YAML file holds it."""
+
+    tile: TileConfig = field(default_factory=TileConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    detect: DetectConfig = field(default_factory=DetectConfig)
+    synth: SynthConfig = field(default_factory=SynthConfig)
+
+
+def _coerce(value: Any, hint: Any, where: str) -> Any:
+    """Turn a YAML or CLI value into the annotated type, or raise ConfigError naming ``where``."""
+    origin = get_origin(hint)
+    if origin is tuple:
+        (item,) = {a for a in get_args(hint) if a is not Ellipsis}
+        if isinstance(value, str):
+            value = [v for v in value.split(",") if v]
+        if not isinstance(value, list | tuple):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        return tuple(_coerce(v, item, where) for v in value)
+    args = [a for a in get_args(hint) if a is not type(None)]
+    if args and len(get_args(hint)) > len(args):  # Optional[...]
+        if value is None or (isinstance(value, str) and value.lower() in ("none", "null")):
+            return None
+        return _coerce(value, args[0], where)
+    try:
+        if hint is bool:
+            if isinstance(value, str):
+                if value.lower() in ("true", "yes", "1"):
+                    return True
+                if value.lower() in ("false", "no", "0"):
+                    return False
+                raise ValueError(value)
+            return bool(value)
+        if hint is int:
+            if isinstance(value, float) and not value.is_integer():
+                raise ValueError(value)
+            return int(value)
+        if hint is float:
+            return float(value)
+        if hint is str:
+            return str(value)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{where}: cannot read {value!r} as {hint.__name__}") from None
+    return value
+
+
+def _build(cls: type, data: dict[str, Any], where: str) -> Any:
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: expected a mapping, got {data!r}")
+    hints = get_type_hints(cls)
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
+    values = {}
+    for name, value in data.items():
+        hint = hints[name]
+        if is_dataclass(hint):
+            values[name] = _build(hint, value, f"{where}.{name}")
+        else:
+            values[name] = _coerce(value, hint, f"{where}.{name}")
+    return cls(**values)
+
+
+def config_from_dict(data: dict[str, Any], where: str = "config") -> Config:
+    """Build a :class:`Config` from nested mappings; missing keys keep their defaults."""
+    return _build(Config, data or {}, where)
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Read a YAML configuration file (None gives the defaults)."""
+    if path is None:
+        return Config()
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    return config_from_dict(data, str(path))
+
+
+def apply_overrides(config: Config, overrides: list[str]) -> Config:
+    """Apply ``stage.key=value`` strings, as given to the CLI's ``--set``."""
+    for item in overrides:
+        key, sep, value = item.partition("=")
+        stage, dot, name = key.strip().partition(".")
+        if not sep or not dot:
+            raise ConfigError(f"--set {item!r}: expected stage.key=value, e.g. detect.radius=0.05")
+        if not hasattr(config, stage):
+            raise ConfigError(f"--set {item!r}: unknown stage '{stage}'")
+        section = getattr(config, stage)
+        parsed = yaml.safe_load(value) if value.strip() else value
+        merged = {**config_to_dict(section), name: parsed}
+        config = replace(config, **{stage: _build(type(section), merged, f"--set {stage}")})
+    return config
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+    """Plain nested dict of a config dataclass (tuples as lists), ready for YAML or JSON."""
+
+    def plain(v: Any) -> Any:
+        if isinstance(v, tuple | list):
+            return [plain(x) for x in v]
+        if isinstance(v, dict):
+            return {k: plain(x) for k, x in v.items()}
+        return v
+
+    return {k: plain(v) for k, v in dataclasses.asdict(config).items()}
+
+
+def save_config(config: Any, path: str | Path) -> None:
+    """Write a resolved configuration as YAML (atomically)."""
+    from pointcrack3d.io.atomic import atomic_path
+
+    with atomic_path(path, overwrite=True) as tmp:
+        Path(tmp).write_text(yaml.safe_dump(config_to_dict(config), sort_keys=False))
