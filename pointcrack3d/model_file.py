@@ -1,0 +1,122 @@
+"""The self-describing model file (DESIGN.md, "Model file").
+
+One safetensors file: the network weights as tensors, and in the safetensors header metadata a
+JSON document under the key ``pointcrack3d`` holding the format version, the architecture
+hyper-parameters, the feature list, the feature normalisation statistics, the tiling parameters
+and the training metadata. Loading reads tensors and JSON only: nothing in the file is executed.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from pointcrack3d.config import TileConfig, config_to_dict
+from pointcrack3d.errors import ModelFileError
+
+FORMAT = "pointcrack3d-model"
+FORMAT_VERSION = 1
+_KEY = "pointcrack3d"
+
+
+@dataclass
+class ModelBundle:
+    """A network with everything needed to run it on a new scan.
+
+    Attributes:
+        model: The network, in eval mode.
+        features: Input features beside xyz, in channel order (e.g. ("rgb", "intensity")).
+        normalizer: JSON-able statistics of :class:`~pointcrack3d.tiling.FeatureNormalizer`.
+        tile: The tiling the network was trained with.
+        meta: Training metadata (data, epochs, metrics, command, versions).
+    """
+
+    model: torch.nn.Module
+    features: tuple[str, ...]
+    normalizer: dict[str, Any]
+    tile: TileConfig
+    meta: dict[str, Any] = field(default_factory=dict)
+
+
+def save_model(bundle: ModelBundle, path: str | Path, *, overwrite: bool = False) -> Path:
+    """Write ``bundle`` as one safetensors file (atomically)."""
+    from safetensors.torch import save_file
+
+    from pointcrack3d.io.atomic import atomic_path
+
+    header = {
+        "format": FORMAT,
+        "version": FORMAT_VERSION,
+        "hparams": bundle.model.hparams,
+        "features": list(bundle.features),
+        "normalizer": bundle.normalizer,
+        "tile": config_to_dict(bundle.tile),
+        "meta": bundle.meta,
+    }
+    tensors = {k: v.detach().cpu().contiguous() for k, v in bundle.model.state_dict().items()}
+    path = Path(path)
+    with atomic_path(path, overwrite=overwrite) as tmp:
+        save_file(tensors, str(tmp), metadata={_KEY: json.dumps(header)})
+    return path
+
+
+def read_header(path: str | Path) -> dict[str, Any]:
+    """The JSON header of a model file, checked for format and version."""
+    from safetensors import safe_open
+
+    path = Path(path)
+    if not path.is_file():
+        raise ModelFileError(path, "no such model file")
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            metadata = f.metadata() or {}
+    except Exception as exc:  # safetensors raises several types for corrupt files
+        raise ModelFileError(path, f"not a safetensors model file ({exc})") from None
+    if _KEY not in metadata:
+        raise ModelFileError(path, "a safetensors file, but not a PointCrack3D model")
+    try:
+        header = json.loads(metadata[_KEY])
+    except json.JSONDecodeError as exc:
+        raise ModelFileError(path, f"corrupt model header: {exc}") from None
+    if header.get("format") != FORMAT:
+        raise ModelFileError(path, f"unknown model format {header.get('format')!r}")
+    if header.get("version") != FORMAT_VERSION:
+        raise ModelFileError(
+            path,
+            f"model format version {header.get('version')}, this release reads "
+            f"{FORMAT_VERSION}: retrain or upgrade pointcrack3d",
+        )
+    return header
+
+
+def load_model(path: str | Path, device: str | torch.device = "cpu") -> ModelBundle:
+    """Read a model file written by :func:`save_model`; the network is in eval mode."""
+    from safetensors.torch import load_file
+
+    from pointcrack3d.model import PointConvSegNet
+
+    header = read_header(path)
+    try:
+        model = PointConvSegNet.from_hparams(header["hparams"])
+        state = load_file(str(path), device="cpu")
+        model.load_state_dict(state, strict=True)
+        tile = TileConfig(**header["tile"])
+    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+        raise ModelFileError(path, f"model file does not match this release: {exc}") from None
+    model.to(device).eval()
+    return ModelBundle(
+        model=model,
+        features=tuple(header["features"]),
+        normalizer=header["normalizer"],
+        tile=tile,
+        meta=header.get("meta", {}),
+    )
+
+
+def default_model_path() -> Path:
+    """The model shipped inside the package, used when no ``--model`` is given."""
+    return Path(__file__).parent / "data" / "default_model.safetensors"

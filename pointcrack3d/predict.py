@@ -1,0 +1,144 @@
+"""Detection: per-point crack probabilities, crack instances and their measurements.
+
+``predict_cloud`` runs the network over the tiles of a cloud and merges the tile outputs back
+onto every input point (paper §III-C step 1); ``detect_cloud`` then thresholds, clusters and
+measures (steps 2–4) and times each stage.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from pointcrack3d.cloud import PointCloud
+from pointcrack3d.config import DetectConfig
+from pointcrack3d.errors import BadInputError, PointCrackError
+from pointcrack3d.model_file import ModelBundle
+
+
+def resolve_device(name: str) -> torch.device:
+    """``"auto"`` is CUDA when present, else the CPU; ``"cuda"`` without a GPU is an error."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise PointCrackError("--device cuda: no CUDA device is available (use --device cpu)")
+    if name != "cpu" and not name.startswith("cuda"):
+        raise PointCrackError(f"--device {name!r}: expected cpu, cuda or auto")
+    return torch.device(name)
+
+
+def _batches(iterable: Iterator, size: int) -> Iterator[list]:
+    batch: list = []
+    for item in iterable:
+        batch.append(item)
+        if len(batch) == size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+def predict_cloud(
+    cloud: PointCloud,
+    bundle: ModelBundle,
+    *,
+    stride: float | None = None,
+    batch_size: int = 8,
+    device: str | torch.device = "cpu",
+    progress: bool = False,
+) -> np.ndarray:
+    """Crack probability of every point of ``cloud``.
+
+    Tiles the cloud with the model's tile size and ``stride`` (default: the tile size), runs
+    the network on batches of tiles, and gives each input point the mean probability of the
+    samples that stand for it over every tile that holds it.
+
+    Returns:
+        (N,) float32 in [0, 1].
+    """
+    from tqdm import tqdm
+
+    from pointcrack3d.merge import ProbabilityMerger
+    from pointcrack3d.tiling import FeatureNormalizer, cloud_features, iter_tiles, tile_coordinates
+
+    device = torch.device(device)
+    tile_cfg = bundle.tile
+    feats_all = cloud_features(cloud, bundle.features) if bundle.features else None
+    normalizer = FeatureNormalizer.from_dict(bundle.normalizer) if bundle.features else None
+    merger = ProbabilityMerger(len(cloud))
+    tiles = iter_tiles(cloud.xyz, tile_cfg, rng=0, for_training=False, stride=stride)
+    bar = tqdm(desc="tiles", unit="tile", disable=not progress, leave=False)
+    model = bundle.model.to(device).eval()
+    with torch.inference_mode():
+        for batch in _batches(tiles, max(1, batch_size)):
+            coords = np.stack([tile_coordinates(cloud.xyz, t, tile_cfg.size) for t in batch])
+            xyz_t = torch.from_numpy(coords).to(device)
+            feat_t = None
+            if feats_all is not None:
+                f = np.stack([normalizer.transform(feats_all[t.sample]) for t in batch])
+                feat_t = torch.from_numpy(f.astype(np.float32)).to(device)
+            probs = torch.sigmoid(model(xyz_t, feat_t)).float().cpu().numpy()
+            for t, p in zip(batch, probs, strict=True):
+                merger.add(t, p)
+            bar.update(len(batch))
+    bar.close()
+    return merger.result()
+
+
+@dataclass
+class Detection:
+    """What detection found in one cloud.
+
+    Attributes:
+        probs: (N,) float32 crack probability per input point.
+        crack_ids: (N,) int32, 0 = no crack, 1..K = crack instance.
+        cracks: One measurement per crack, in id order.
+        timings: Seconds per stage ("network+merge", "cluster", "measure").
+    """
+
+    probs: np.ndarray
+    crack_ids: np.ndarray
+    cracks: list
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def detect_cloud(
+    cloud: PointCloud,
+    bundle: ModelBundle,
+    config: DetectConfig = DetectConfig(),
+    *,
+    progress: bool = False,
+) -> Detection:
+    """Probabilities, crack instances (threshold Δ_H, radius Δ_r, size Δ_n) and measurements."""
+    from pointcrack3d.cluster import cluster_cracks
+    from pointcrack3d.measure import measure_cracks
+
+    if len(cloud) == 0:
+        raise BadInputError(cloud.meta.get("path"), "the cloud has no points")
+    timings: dict[str, float] = {}
+    t0 = time.perf_counter()
+    probs = predict_cloud(
+        cloud,
+        bundle,
+        stride=config.stride,
+        batch_size=config.batch_size,
+        device=resolve_device(config.device),
+        progress=progress,
+    )
+    t1 = time.perf_counter()
+    crack_ids = cluster_cracks(
+        cloud.xyz,
+        probs,
+        threshold=config.threshold,
+        radius=config.radius,
+        min_points=config.min_points,
+    )
+    t2 = time.perf_counter()
+    cracks = measure_cracks(cloud.xyz, crack_ids, probs)
+    t3 = time.perf_counter()
+    timings.update({"network+merge": t1 - t0, "cluster": t2 - t1, "measure": t3 - t2})
+    return Detection(probs=probs, crack_ids=crack_ids, cracks=cracks, timings=timings)
