@@ -76,6 +76,7 @@ class TrainConfig:
         jitter_sigma: Per-point jitter standard deviation in metres.
         jitter_clip: Per-point jitter clip in metres.
         edge_distance: Surface kept within this distance of a crack (crack-centred set).
+        negatives: Share of the remaining surface added as hard negatives (0 = paper).
         val_fraction: Share of cracks held out for validation.
         seed: Seed of every random choice in training.
         device: "cpu", "cuda" or "auto".
@@ -94,6 +95,7 @@ class TrainConfig:
     jitter_sigma: float = 0.001
     jitter_clip: float = 0.005
     edge_distance: float = 0.15
+    negatives: float = 0.0
     val_fraction: float = 1 / 3
     seed: int = 0
     device: str = "auto"

@@ -1,0 +1,375 @@
+"""Training on labelled scans (paper §IV): crack-centred tiles, focal loss, Adam, step decay.
+
+The run folder holds ``model.safetensors`` (best validation F1), ``last.safetensors``,
+``last.ckpt`` (everything ``--resume`` needs), ``log.csv``, TensorBoard events under ``tb/``
+and the resolved ``config.yaml``. Every random choice of epoch ``e`` is drawn from generators
+seeded with ``(seed, e)``, so a resumed run continues exactly as an uninterrupted one would.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from pointcrack3d.cloud import PointCloud
+from pointcrack3d.config import Config, save_config
+from pointcrack3d.errors import BadInputError, PointCrackError
+from pointcrack3d.model_file import ModelBundle, save_model
+
+LOG_COLUMNS = (
+    "epoch",
+    "lr",
+    "train_loss",
+    "val_loss",
+    "val_precision",
+    "val_recall",
+    "val_f1",
+    "seconds",
+)
+
+
+@dataclass
+class TileSet:
+    """Network inputs of many tiles, stacked.
+
+    Attributes:
+        coords: (T, n, 3) float32 tile coordinates in [0, 1].
+        feats: (T, n, C) float32 normalised features (C may be 0).
+        labels: (T, n) float32, 1 = crack.
+    """
+
+    coords: np.ndarray
+    feats: np.ndarray
+    labels: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.coords.shape[0])
+
+
+def crack_instances(cloud: PointCloud, radius: float = 0.05) -> np.ndarray:
+    """Per-point crack instance ids: the cloud's own, else clusters of its crack labels."""
+    if cloud.labels is None:
+        raise BadInputError(cloud.meta.get("path"), "training needs per-point crack labels")
+    if cloud.instance is not None:
+        return np.where(cloud.labels > 0, cloud.instance, 0).astype(np.int32)
+    from pointcrack3d.cluster import euclidean_clusters
+
+    out = np.zeros(len(cloud), dtype=np.int32)
+    crack = np.flatnonzero(cloud.labels > 0)
+    if crack.size:
+        out[crack] = euclidean_clusters(cloud.xyz[crack], radius) + 1
+    return out
+
+
+def split_training_points(
+    cloud: PointCloud, config: Config, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of the training and validation points of one labelled scan (paper §IV-A).
+
+    Cracks are split by instance (``val_fraction`` to validation); each part keeps its cracks'
+    points and the surface within ``edge_distance`` of them. ``negatives`` adds that share of
+    the remaining surface as hard negatives (0 = the paper's crack-centred set only).
+    """
+    from pointcrack3d.synthetic import crack_centred
+
+    tc = config.train
+    inst = crack_instances(cloud)
+    ids = np.unique(inst[inst > 0])
+    if ids.size == 0:
+        raise BadInputError(cloud.meta.get("path"), "the scan has no crack points to train on")
+    ids = rng.permutation(ids)
+    n_val = int(round(ids.size * tc.val_fraction)) if ids.size > 1 else 0
+    val_ids, train_ids = ids[:n_val], ids[n_val:]
+    labelled = cloud.subset(slice(None))
+    labelled.instance = inst
+    train_idx = crack_centred(labelled, train_ids, tc.edge_distance)
+    val_idx = crack_centred(labelled, val_ids, tc.edge_distance) if n_val else np.zeros(0, np.int64)
+    val_idx = np.setdiff1d(val_idx, train_idx)
+    if tc.negatives > 0:
+        rest = np.setdiff1d(np.arange(len(cloud)), np.union1d(train_idx, val_idx))
+        pick = rng.random(rest.size) < tc.negatives
+        train_idx = np.union1d(train_idx, rest[pick])
+    return np.sort(train_idx), np.sort(val_idx)
+
+
+def build_tiles(
+    clouds: Sequence[PointCloud],
+    config: Config,
+    normalizer,
+    *,
+    copies: int,
+    seed: int,
+) -> TileSet:
+    """Tiles of every cloud, each cloud shifted by ``copies`` random offsets (paper §IV-A)."""
+    from pointcrack3d.tiling import augment_offsets, cloud_features, iter_tiles, tile_coordinates
+
+    features = config.model.features
+    coords, feats, labels = [], [], []
+    for ci, cloud in enumerate(clouds):
+        rng = np.random.default_rng([seed, ci])
+        offsets = augment_offsets(rng, copies) if copies > 0 else np.zeros((1, 3))
+        raw = cloud_features(cloud, features) if features else None
+        for k, offset in enumerate(offsets):
+            xyz = cloud.xyz + offset
+            for tile in iter_tiles(
+                xyz, config.tile, rng=np.random.default_rng([seed, ci, k]), for_training=True
+            ):
+                coords.append(tile_coordinates(xyz, tile, config.tile.size))
+                lab = cloud.labels[tile.sample] > 0
+                labels.append(lab.astype(np.float32))
+                if raw is not None:
+                    feats.append(normalizer.transform(raw[tile.sample]).astype(np.float32))
+    n = config.tile.n_points
+    c = sum(3 if f == "rgb" else 1 for f in features)
+    return TileSet(
+        coords=np.stack(coords) if coords else np.zeros((0, n, 3), np.float32),
+        feats=np.stack(feats) if feats else np.zeros((len(coords), n, c), np.float32),
+        labels=np.stack(labels) if labels else np.zeros((0, n), np.float32),
+    )
+
+
+def _loss(logits: torch.Tensor, target: torch.Tensor, config: Config) -> torch.Tensor:
+    from pointcrack3d.losses import binary_cross_entropy, focal_loss
+
+    tc = config.train
+    if tc.loss == "focal":
+        return focal_loss(logits, target, gamma=tc.gamma, alpha=tc.alpha)
+    if tc.loss == "bce":
+        return binary_cross_entropy(logits, target)
+    raise PointCrackError(f"train.loss {tc.loss!r}: expected 'focal' or 'bce'")
+
+
+def _evaluate(model, tiles: TileSet, config: Config, device) -> dict[str, float]:
+    from pointcrack3d.metrics import point_metrics
+
+    if len(tiles) == 0:
+        return {"val_loss": math.nan, "precision": math.nan, "recall": math.nan, "f1": math.nan}
+    model.eval()
+    losses, preds = [], []
+    bs = max(1, config.train.batch_size)
+    with torch.inference_mode():
+        for i in range(0, len(tiles), bs):
+            x = torch.from_numpy(tiles.coords[i : i + bs]).to(device)
+            f = (
+                torch.from_numpy(tiles.feats[i : i + bs]).to(device)
+                if tiles.feats.shape[2]
+                else None
+            )
+            y = torch.from_numpy(tiles.labels[i : i + bs]).to(device)
+            logits = model(x, f)
+            losses.append(float(_loss(logits, y, config)) * x.shape[0])
+            preds.append((torch.sigmoid(logits) >= 0.5).cpu().numpy())
+    m = point_metrics(tiles.labels.reshape(-1) > 0, np.concatenate(preds).reshape(-1))
+    return {
+        "val_loss": sum(losses) / len(tiles),
+        "precision": m["precision"],
+        "recall": m["recall"],
+        "f1": m["f1"],
+    }
+
+
+def train_model(
+    clouds: Sequence[PointCloud],
+    config: Config,
+    out_dir: str | Path,
+    *,
+    resume: bool = False,
+    progress: bool = False,
+    stop_after: int | None = None,
+    on_epoch: Callable[[dict], None] | None = None,
+) -> Path:
+    """Train a network on labelled clouds; return the path of the best model file.
+
+    Args:
+        clouds: Labelled scans (``labels``; ``instance`` if known).
+        config: The resolved configuration (tile, model and train sections are used).
+        out_dir: Run folder; must be new or empty unless ``resume``.
+        resume: Continue from ``out_dir/last.ckpt``.
+        progress: Show progress bars.
+        stop_after: Stop after this many epochs in this call (for tests of ``resume``).
+        on_epoch: Called with each epoch's log row.
+    """
+    from tqdm import tqdm
+
+    from pointcrack3d.model import PointConvSegNet, feature_channels
+    from pointcrack3d.predict import resolve_device
+    from pointcrack3d.tiling import FeatureNormalizer, cloud_features, jitter
+
+    out = Path(out_dir)
+    ckpt_path = out / "last.ckpt"
+    if resume and not ckpt_path.is_file():
+        raise BadInputError(ckpt_path, "nothing to resume: no checkpoint in the run folder")
+    if not resume and out.exists() and any(out.iterdir()):
+        raise BadInputError(out, "run folder is not empty; use --resume or a new folder")
+    out.mkdir(parents=True, exist_ok=True)
+    tc = config.train
+    if tc.threads > 0:
+        torch.set_num_threads(tc.threads)
+    device = resolve_device(tc.device)
+
+    # Data: the split and the tiles are a pure function of the seed, so resume rebuilds them.
+    split_rng = np.random.default_rng([tc.seed, 7])
+    train_parts, val_parts = [], []
+    for cloud in clouds:
+        tr, va = split_training_points(cloud, config, split_rng)
+        train_parts.append(cloud.subset(tr))
+        if va.size:
+            val_parts.append(cloud.subset(va))
+    features = config.model.features
+    if features:
+        normalizer = FeatureNormalizer.fit(
+            np.concatenate([cloud_features(c, features) for c in train_parts])
+        )
+    else:
+        normalizer = None
+    train_tiles = build_tiles(
+        train_parts, config, normalizer, copies=tc.augment_copies, seed=tc.seed
+    )
+    val_tiles = build_tiles(val_parts, config, normalizer, copies=0, seed=tc.seed + 1)
+    if len(train_tiles) == 0:
+        raise BadInputError(
+            None,
+            f"no training tile has {config.tile.min_points} points: lower tile.min_points "
+            "or use denser scans",
+        )
+    pos = float(train_tiles.labels.mean())
+
+    torch.manual_seed(tc.seed)
+    model = PointConvSegNet(feature_channels(features), config.model, pos_fraction=pos).to(device)
+    optim = torch.optim.Adam(model.parameters(), lr=tc.lr, betas=(0.9, 0.999), eps=1e-7)
+    sched = torch.optim.lr_scheduler.StepLR(optim, step_size=tc.lr_step, gamma=tc.lr_gamma)
+    start, best_f1 = 0, -1.0
+    if resume:
+        state = torch.load(ckpt_path, map_location=device, weights_only=True)
+        model.load_state_dict(state["model"])
+        optim.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        start, best_f1 = int(state["epoch"]), float(state["best_f1"])
+    else:
+        save_config(config, out / "config.yaml")
+
+    meta = {
+        "trained_on": [str(c.meta.get("path", "<memory>")) for c in clouds],
+        "train_tiles": len(train_tiles),
+        "val_tiles": len(val_tiles),
+        "pos_fraction": pos,
+        "config": json.loads(json.dumps(_plain(config))),
+    }
+    norm_dict = normalizer.to_dict() if normalizer is not None else {}
+
+    def bundle(extra: dict) -> ModelBundle:
+        return ModelBundle(
+            model=model,
+            features=tuple(features),
+            normalizer=norm_dict,
+            tile=config.tile,
+            meta={**meta, **extra},
+        )
+
+    writer = _tensorboard(out / "tb")
+    log_path = out / "log.csv"
+    if not resume:
+        with open(log_path, "w", newline="") as fh:
+            csv.writer(fh).writerow(LOG_COLUMNS)
+    bs = max(1, tc.batch_size)
+    clip = tc.jitter_clip / config.tile.size
+    sigma = tc.jitter_sigma / config.tile.size
+    end = tc.epochs if stop_after is None else min(tc.epochs, start + stop_after)
+    best_path = out / "model.safetensors"
+    for epoch in range(start, end):
+        t0 = time.perf_counter()
+        rng = np.random.default_rng([tc.seed, 1000 + epoch])
+        torch.manual_seed(tc.seed * 100_003 + epoch)
+        model.train()
+        order = rng.permutation(len(train_tiles))
+        total, seen = 0.0, 0
+        bar = tqdm(
+            range(0, len(order), bs),
+            desc=f"epoch {epoch + 1}/{tc.epochs}",
+            disable=not progress,
+            leave=False,
+        )
+        for i in bar:
+            idx = np.sort(order[i : i + bs])
+            if idx.size < 2 and len(order) > 1:  # batch norm needs two tiles
+                continue
+            coords = jitter(train_tiles.coords[idx], rng, sigma=sigma, clip=clip)
+            x = torch.from_numpy(coords.astype(np.float32)).to(device)
+            f = torch.from_numpy(train_tiles.feats[idx]).to(device) if features else None
+            y = torch.from_numpy(train_tiles.labels[idx]).to(device)
+            loss = _loss(model(x, f), y, config)
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            optim.step()
+            total += float(loss) * idx.size
+            seen += idx.size
+            bar.set_postfix(loss=f"{total / max(seen, 1):.4f}")
+        lr = optim.param_groups[0]["lr"]
+        sched.step()
+        val = _evaluate(model, val_tiles, config, device)
+        row = {
+            "epoch": epoch + 1,
+            "lr": lr,
+            "train_loss": total / max(seen, 1),
+            "val_loss": val["val_loss"],
+            "val_precision": val["precision"],
+            "val_recall": val["recall"],
+            "val_f1": val["f1"],
+            "seconds": time.perf_counter() - t0,
+        }
+        with open(log_path, "a", newline="") as fh:
+            csv.writer(fh).writerow([row[c] for c in LOG_COLUMNS])
+        if writer is not None:
+            for key in LOG_COLUMNS[1:]:
+                writer.add_scalar(key, row[key], epoch + 1)
+            writer.flush()
+        f1 = val["f1"] if not math.isnan(val["f1"]) else -row["train_loss"]
+        if f1 > best_f1 or not best_path.exists():
+            best_f1 = f1
+            save_model(bundle({"epoch": epoch + 1, "val": val}), best_path, overwrite=True)
+        save_model(
+            bundle({"epoch": epoch + 1, "val": val}), out / "last.safetensors", overwrite=True
+        )
+        _save_checkpoint(ckpt_path, model, optim, sched, epoch + 1, best_f1)
+        if on_epoch is not None:
+            on_epoch(row)
+    if writer is not None:
+        writer.close()
+    return best_path
+
+
+def _save_checkpoint(path: Path, model, optim, sched, epoch: int, best_f1: float) -> None:
+    from pointcrack3d.io.atomic import atomic_path
+
+    state = {
+        "model": model.state_dict(),
+        "optimizer": optim.state_dict(),
+        "scheduler": sched.state_dict(),
+        "epoch": epoch,
+        "best_f1": best_f1,
+    }
+    with atomic_path(path, overwrite=True) as tmp:
+        torch.save(state, tmp)
+
+
+def _tensorboard(folder: Path):
+    """A TensorBoard writer, or None when the tensorboard extra is not installed."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(log_dir=str(folder))
+
+
+def _plain(config: Config) -> dict:
+    from pointcrack3d.config import config_to_dict
+
+    return config_to_dict(config)
