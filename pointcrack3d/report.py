@@ -1,0 +1,117 @@
+"""Pictures of clouds and detections (matplotlib, no screen needed).
+
+Detections are drawn as in the paper's Fig. 4: the coloured cloud, with true-positive crack
+points blue, false negatives red and false positives cyan.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+TP_COLOUR = (0.0, 0.25, 1.0)
+FN_COLOUR = (1.0, 0.0, 0.0)
+FP_COLOUR = (0.0, 0.9, 0.9)
+
+
+def view_axes(xyz: np.ndarray, max_points: int = 200_000) -> np.ndarray:
+    """(3, 3) rows: two in-plane axes and the normal of the best-fit plane of ``xyz``.
+
+    The picture looks along the normal, as a scanner facing the surface would.
+    """
+    sample = xyz[:: max(1, len(xyz) // max_points)]
+    centred = sample - sample.mean(axis=0)
+    _, _, vt = np.linalg.svd(centred, full_matrices=False)
+    u, v, w = vt
+    if abs(v[2]) < abs(u[2]):  # keep "up" (z) on the picture's vertical axis where possible
+        u, v = v, u
+    if v[2] < 0:
+        v = -v
+    u = np.cross(v, w)
+    return np.stack([u, v, w])
+
+
+def render_cloud(
+    path: str | Path,
+    xyz: np.ndarray,
+    rgb: np.ndarray | None = None,
+    *,
+    truth: np.ndarray | None = None,
+    pred: np.ndarray | None = None,
+    title: str = "",
+    max_points: int = 400_000,
+    seed: int = 0,
+) -> Path:
+    """Write a PNG of the cloud seen along its surface normal.
+
+    Args:
+        path: Output PNG.
+        xyz: (N, 3) coordinates.
+        rgb: (N, 3) uint8 colours, or None for grey.
+        truth: (N,) bool true crack points, or None.
+        pred: (N,) bool predicted crack points, or None. With ``truth`` the points are
+            coloured TP / FN / FP; alone, predicted points are blue.
+        title: Figure title.
+        max_points: Random subsample drawn at most (crack points always drawn).
+        seed: Seed of that subsample.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(xyz)
+    keep = np.ones(n, dtype=bool)
+    if n > max_points:
+        keep = np.random.default_rng(seed).random(n) < max_points / n
+        for mask in (truth, pred):
+            if mask is not None:
+                keep |= mask
+    idx = np.flatnonzero(keep)
+    axes = view_axes(xyz)
+    p = (xyz[idx] - xyz[idx].mean(axis=0)) @ axes.T
+    colour = (rgb[idx] / 255.0) if rgb is not None else np.full((idx.size, 3), 0.6)
+    colour = colour.copy()
+    layers = []
+    if truth is not None and pred is not None:
+        t, q = truth[idx], pred[idx]
+        layers = [
+            (t & ~q, FN_COLOUR, "false negative"),
+            (t & q, TP_COLOUR, "true positive"),
+            (~t & q, FP_COLOUR, "false positive"),
+        ]
+    elif pred is not None:
+        layers = [(pred[idx], TP_COLOUR, "detected crack")]
+    elif truth is not None:
+        layers = [(truth[idx], FN_COLOUR, "labelled crack")]
+    order = np.argsort(p[:, 2])  # draw far points first
+    span = np.ptp(p[:, :2], axis=0).max() if idx.size else 1.0
+    size = float(np.clip(3e4 / max(idx.size, 1), 0.05, 4.0))
+    extent = np.ptp(p[:, :2], axis=0) if idx.size else np.ones(2)
+    aspect = float(np.clip(extent[1] / max(extent[0], 1e-9), 0.3, 3.0))
+    fig, ax = plt.subplots(figsize=(10, 10 * aspect), dpi=110)
+    ax.scatter(p[order, 0], p[order, 1], c=colour[order], s=size, marker=".", linewidths=0)
+    for mask, c, label in layers:
+        if mask.any():
+            ax.scatter(
+                p[mask, 0],
+                p[mask, 1],
+                color=c,
+                s=max(size, 0.5),
+                marker=".",
+                linewidths=0,
+                label=f"{label} ({int(mask.sum())})",
+            )
+    if layers:
+        ax.legend(loc="upper right", markerscale=15, fontsize=9)
+    ax.set_aspect("equal")
+    ax.set_xlabel("m")
+    ax.set_ylabel("m")
+    ax.set_title(title or f"{n} points, {span:.1f} m across")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path)
+    plt.close(fig)
+    return path
