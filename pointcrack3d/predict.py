@@ -50,12 +50,17 @@ def predict_cloud(
     batch_size: int = 8,
     device: str | torch.device = "cpu",
     progress: bool = False,
+    timings: dict[str, float] | None = None,
 ) -> np.ndarray:
     """Crack probability of every point of ``cloud``.
 
     Tiles the cloud with the model's tile size and ``stride`` (default: the tile size), runs
     the network on batches of tiles, and gives each input point the mean probability of the
     samples that stand for it over every tile that holds it.
+
+    Args:
+        timings: If given, seconds spent tiling, in the network and merging are added to it
+            under "tile", "network" and "merge".
 
     Returns:
         (N,) float32 in [0, 1].
@@ -73,20 +78,38 @@ def predict_cloud(
     tiles = iter_tiles(cloud.xyz, tile_cfg, rng=0, for_training=False, stride=stride)
     bar = tqdm(desc="tiles", unit="tile", disable=not progress, leave=False)
     model = bundle.model.to(device).eval()
+    spent = {"tile": 0.0, "network": 0.0, "merge": 0.0}
+    clock = time.perf_counter()
     with torch.inference_mode():
         for batch in _batches(tiles, max(1, batch_size)):
             coords = np.stack([tile_coordinates(cloud.xyz, t, tile_cfg.size) for t in batch])
-            xyz_t = torch.from_numpy(coords).to(device)
-            feat_t = None
+            feats = None
             if feats_all is not None:
-                f = np.stack([normalizer.transform(feats_all[t.sample]) for t in batch])
-                feat_t = torch.from_numpy(f.astype(np.float32)).to(device)
+                feats = np.stack([normalizer.transform(feats_all[t.sample]) for t in batch])
+            now = time.perf_counter()
+            spent["tile"] += now - clock
+            clock = now
+            xyz_t = torch.from_numpy(coords).to(device)
+            feat_t = None if feats is None else torch.from_numpy(feats.astype(np.float32))
+            if feat_t is not None:
+                feat_t = feat_t.to(device)
             probs = torch.sigmoid(model(xyz_t, feat_t)).float().cpu().numpy()
+            now = time.perf_counter()
+            spent["network"] += now - clock
+            clock = now
             for t, p in zip(batch, probs, strict=True):
                 merger.add(t, p)
             bar.update(len(batch))
+            now = time.perf_counter()
+            spent["merge"] += now - clock
+            clock = now
     bar.close()
-    return merger.result()
+    result = merger.result()
+    spent["merge"] += time.perf_counter() - clock
+    if timings is not None:
+        for key, value in spent.items():
+            timings[key] = timings.get(key, 0.0) + value
+    return result
 
 
 @dataclass
@@ -97,7 +120,7 @@ class Detection:
         probs: (N,) float32 crack probability per input point.
         crack_ids: (N,) int32, 0 = no crack, 1..K = crack instance.
         cracks: One measurement per crack, in id order.
-        timings: Seconds per stage ("network+merge", "cluster", "measure").
+        timings: Seconds per stage ("tile", "network", "merge", "cluster", "measure").
     """
 
     probs: np.ndarray
@@ -120,7 +143,6 @@ def detect_cloud(
     if len(cloud) == 0:
         raise BadInputError(cloud.meta.get("path"), "the cloud has no points")
     timings: dict[str, float] = {}
-    t0 = time.perf_counter()
     probs = predict_cloud(
         cloud,
         bundle,
@@ -128,6 +150,7 @@ def detect_cloud(
         batch_size=config.batch_size,
         device=resolve_device(config.device),
         progress=progress,
+        timings=timings,
     )
     t1 = time.perf_counter()
     crack_ids = cluster_cracks(
@@ -140,5 +163,5 @@ def detect_cloud(
     t2 = time.perf_counter()
     cracks = measure_cracks(cloud.xyz, crack_ids, probs)
     t3 = time.perf_counter()
-    timings.update({"network+merge": t1 - t0, "cluster": t2 - t1, "measure": t3 - t2})
+    timings.update({"cluster": t2 - t1, "measure": t3 - t2})
     return Detection(probs=probs, crack_ids=crack_ids, cracks=cracks, timings=timings)
