@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -165,3 +166,34 @@ def detect_cloud(
     t3 = time.perf_counter()
     timings.update({"cluster": t2 - t1, "measure": t3 - t2})
     return Detection(probs=probs, crack_ids=crack_ids, cracks=cracks, timings=timings)
+
+
+def detection_outputs(out_dir: str | Path, stem: str, suffix: str) -> dict[str, Path]:
+    """The files ``detect`` writes for one scan: labelled cloud, crack table CSV and JSON."""
+    out = Path(out_dir)
+    return {
+        "cloud": out / f"{stem}.cracks{suffix}",
+        "csv": out / f"{stem}.cracks.csv",
+        "json": out / f"{stem}.cracks.json",
+    }
+
+
+def write_detection(
+    cloud: PointCloud,
+    detection: Detection,
+    outputs: dict[str, Path],
+    *,
+    overwrite: bool = False,
+) -> PointCloud:
+    """Write the labelled cloud (every input point and attribute + crack_prob, crack_id) and
+    the crack table; return the labelled cloud."""
+    from pointcrack3d.io import write_cloud
+    from pointcrack3d.measure import write_crack_table
+
+    labelled = cloud.with_fields(
+        crack_prob=detection.probs.astype(np.float32),
+        crack_id=detection.crack_ids.astype(np.int32),
+    )
+    write_cloud(labelled, outputs["cloud"], overwrite=overwrite)
+    write_crack_table(detection.cracks, outputs["csv"], outputs["json"], overwrite=overwrite)
+    return labelled
