@@ -39,3 +39,10 @@ def test_optional_accepts_none():
 def test_to_dict_is_plain():
     d = config_to_dict(Config())
     assert isinstance(d["model"]["radii"], list)
+
+
+def test_shipped_default_config_is_the_defaults():
+    from pathlib import Path
+
+    path = Path(__file__).parent.parent / "configs" / "default.yaml"
+    assert load_config(path) == Config()

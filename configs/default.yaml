@@ -1,0 +1,55 @@
+# PointCrack3D configuration: one mapping per stage; every key is optional and defaults to
+# the value shown (the paper's settings). Use with --config FILE; override single values with
+# --set stage.key=value. Keys mirror the dataclasses in pointcrack3d/config.py.
+tile:
+  size: 0.5
+  n_points: 2048
+  stride: 0.5
+  sampling: voxel
+  min_points: 2048
+model:
+  features:
+  - rgb
+  - intensity
+  width: 1.0
+  n_centroids:
+  - 2048
+  - 512
+  - 128
+  - 32
+  k_encoder: 32
+  k_decoder: 16
+  radii:
+  - 0.1
+  - 0.2
+  - 0.4
+  - 0.8
+  dropout: 0.5
+train:
+  epochs: 101
+  batch_size: 5
+  lr: 0.01
+  lr_step: 10
+  lr_gamma: 0.5
+  gamma: 4.0
+  alpha: 0.75
+  loss: focal
+  augment_copies: 10
+  jitter_sigma: 0.001
+  jitter_clip: 0.005
+  edge_distance: 0.15
+  negatives: 0.0
+  val_fraction: 0.3333333333333333
+  seed: 0
+  device: auto
+  threads: 0
+detect:
+  threshold: 0.59
+  radius: 0.04
+  min_points: 20
+  stride: null
+  batch_size: 8
+  device: auto
+synth:
+  preset: tiny
+  seed: 0
