@@ -1,0 +1,352 @@
+"""Per-crack measurements: size, position, length along the trace, opening width, orientation.
+
+The crack points are taken to be the points inside the crack's opening. For each crack:
+
+1. **Plane.** The local surface plane is fitted by PCA: its normal is the least principal axis
+   of ``surface_xyz`` within 0.15 m of the crack when given (needed for cracks deeper than they
+   are wide), else of the crack's own points. The crack points are projected onto the plane,
+   with in-plane axes along the crack's first and second principal directions.
+2. **Opening mask.** The projected points are rasterised on a grid of pixels of side h (half the
+   point spacing δ, the median nearest-neighbour distance, coarser for very large cracks); a
+   pixel is open when its centre lies within δ of a point. Gaps wider than 2δ are bridged.
+3. **Trace.** The two ends are the ends of the mask's geodesic diameter (two Dijkstra sweeps).
+   The trace is the cheapest path between them where a step costs its length / D², D being the
+   distance to the mask edge, so it follows the crack's mid-line; it is then smoothed with a
+   moving average about one half-width long. ``length_m`` is the polyline length of the
+   smoothed trace, tip to tip, less δ (the mask reaches δ/2 past the outermost points at
+   each end). On a rectangle of width w the trace runs into the corners, so the length is
+   about L + 0.4 w.
+4. **Width.** At every trace pixel the opening width is ``2 D - δ`` (the diameter of the
+   largest disc inside the opening there, less the mask's dilation), i.e. the width across
+   the trace. Trace pixels closer to an end than D (the end caps) are left out.
+   ``width_mean_m`` and ``width_max_m`` are the mean and max over the rest.
+5. **Orientation** of the trace's first principal axis, taken pointing downwards (z is up):
+   ``plunge_deg`` = angle below the horizontal, 0–90; ``trend_deg`` = azimuth of its horizontal
+   part, clockwise from north (+y), 0–360 (0–180 for a horizontal trace, 0 for a vertical one).
+
+``mean_prob`` is the mean crack probability of the crack's points (NaN without ``probs``).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.spatial import cKDTree
+
+from pointcrack3d.errors import BadInputError, OutputExistsError
+from pointcrack3d.io.atomic import atomic_path
+
+__all__ = ["CrackMeasure", "measure_cracks", "write_crack_table"]
+
+#: Radius in metres of the surface neighbourhood used for the plane when ``surface_xyz`` is given.
+SURFACE_RADIUS = 0.15
+#: Pixels per crack above which the raster is made coarser (bounds time and memory).
+MAX_PIXELS = 400_000
+
+
+@dataclass(frozen=True)
+class CrackMeasure:
+    """One row of the crack table (DESIGN.md, "Crack table"); lengths in metres.
+
+    Attributes:
+        id: Crack id (1..K).
+        n_points: Points in the crack.
+        centroid_x: Mean x of the crack's points (likewise y, z).
+        length_m: Length along the trace, tip to tip.
+        width_mean_m: Mean opening width across the trace.
+        width_max_m: Largest opening width across the trace.
+        trend_deg: Azimuth of the trace, clockwise from north (+y), 0–360.
+        plunge_deg: Angle of the trace below the horizontal, 0–90.
+        mean_prob: Mean crack probability of its points (NaN when unknown).
+    """
+
+    id: int
+    n_points: int
+    centroid_x: float
+    centroid_y: float
+    centroid_z: float
+    length_m: float
+    width_mean_m: float
+    width_max_m: float
+    trend_deg: float
+    plunge_deg: float
+    mean_prob: float
+
+
+def _pca_axes(pts: np.ndarray) -> np.ndarray:
+    """Principal axes of (n, 3) points as columns, largest variance first."""
+    centred = pts - pts.mean(axis=0)
+    _, vecs = np.linalg.eigh(centred.T @ centred)
+    return vecs[:, ::-1]
+
+
+def _trend_plunge(direction: np.ndarray) -> tuple[float, float]:
+    d = direction / np.linalg.norm(direction)
+    horizontal = math.hypot(d[0], d[1])
+    if d[2] > 0 or (abs(d[2]) < 1e-12 and (d[0] < 0 or (d[0] == 0 and d[1] < 0))):
+        d = -d
+    plunge = math.degrees(math.atan2(-d[2], horizontal))
+    if horizontal < 1e-12:
+        return 0.0, 90.0
+    trend = math.degrees(math.atan2(d[0], d[1])) % 360.0
+    return trend, max(0.0, plunge)
+
+
+def _smooth(path: np.ndarray, half: int) -> np.ndarray:
+    """Moving average over +-half samples, shrinking symmetrically at the ends, (n, 2)."""
+    n = path.shape[0]
+    if n < 3 or half < 1:
+        return path
+    i = np.arange(n)
+    k = np.minimum(np.minimum(i, n - 1 - i), half)
+    s = np.vstack([np.zeros((1, 2)), np.cumsum(path, axis=0)])
+    return (s[i + k + 1] - s[i - k]) / (2 * k + 1)[:, None]
+
+
+def _trace_2d(q: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Trace length, widths along the trace (end caps removed) and the trace polyline (m, 2)."""
+    n = q.shape[0]
+    if n < 2:
+        return 0.0, np.zeros(1), q.copy()
+    nn = cKDTree(q).query(q, k=2)[0][:, 1]
+    nn = nn[nn > 0]
+    if nn.size == 0:  # all points coincide
+        return 0.0, np.zeros(1), q[:1].copy()
+    delta = float(np.median(nn))
+    h = min(delta, 0.5 * delta * math.sqrt(max(1.0, 4.0 * n / MAX_PIXELS)))
+    rho = delta
+
+    # Candidate pixels around each point, kept when their centre is within rho of a point.
+    k = int(math.ceil(rho / h)) + 1
+    ij = np.floor(q / h).astype(np.int64)
+    lo = ij.min(axis=0) - k - 2
+    ij -= lo
+    width = int(ij[:, 1].max()) + k + 3
+    di, dj = np.meshgrid(np.arange(-k, k + 1), np.arange(-k, k + 1), indexing="ij")
+    base = ij[:, 0] * width + ij[:, 1]
+    cand = np.unique((base[:, None] + (di * width + dj).ravel()[None, :]).ravel())
+    centres = np.column_stack(((cand // width + 0.5) * h, (cand % width + 0.5) * h))
+    shift = lo * h
+    near = cKDTree(q - shift).query(centres, distance_upper_bound=rho * (1 + 1e-9))[0]
+    keep = np.isfinite(near)
+    keys = cand[keep]  # sorted
+    xy = centres[keep]
+    m = keys.size
+
+    def lookup(target: np.ndarray) -> np.ndarray:
+        pos = np.minimum(np.searchsorted(keys, target), m - 1)
+        return np.where(keys[pos] == target, pos, -1)
+
+    # Distance to the mask edge: to the nearest closed pixel next to an open one.
+    four = np.array([1, -1, width, -width])
+    ring = (keys[:, None] + four[None, :]).ravel()
+    ring = np.unique(ring[lookup(ring) < 0])
+    ring_xy = np.column_stack(((ring // width + 0.5) * h, (ring % width + 0.5) * h))
+    dist = cKDTree(ring_xy).query(xy)[0] - 0.5 * h
+
+    # 8-neighbour grid graph, plus bridges from every other component to the largest one.
+    rows, cols, lens = [], [], []
+    for off, length in ((1, h), (width, h), (width + 1, h * math.sqrt(2)), (width - 1, h * 2**0.5)):
+        nb = lookup(keys + off)
+        ok = nb >= 0
+        rows.append(np.flatnonzero(ok))
+        cols.append(nb[ok])
+        lens.append(np.full(int(ok.sum()), length))
+    r, c, ln = np.concatenate(rows), np.concatenate(cols), np.concatenate(lens)
+    n_comp, comp = connected_components(coo_matrix((ln, (r, c)), shape=(m, m)), directed=False)
+    if n_comp > 1:
+        main = np.argmax(np.bincount(comp))
+        in_main = np.flatnonzero(comp == main)
+        others = np.flatnonzero(comp != main)
+        d_o, j_o = cKDTree(xy[in_main]).query(xy[others])
+        best = {}
+        for idx, cc in enumerate(comp[others]):
+            if cc not in best or d_o[idx] < d_o[best[cc]]:
+                best[cc] = idx
+        sel = np.array(list(best.values()))
+        r = np.concatenate([r, others[sel]])
+        c = np.concatenate([c, in_main[j_o[sel]]])
+        ln = np.concatenate([ln, d_o[sel]])
+    graph = coo_matrix((ln, (r, c)), shape=(m, m)).tocsr()
+    d0 = dijkstra(graph, directed=False, indices=0)
+    a = int(np.argmax(d0))
+    da = dijkstra(graph, directed=False, indices=a)
+    b = int(np.argmax(da))
+    mean_d = 0.5 * (dist[r] + dist[c])
+    cost = coo_matrix((ln / mean_d**2, (r, c)), shape=(m, m)).tocsr()
+    _, pred = dijkstra(cost, directed=False, indices=a, return_predecessors=True)
+    path = [b]
+    while path[-1] != a:
+        path.append(int(pred[path[-1]]))
+    path_idx = np.array(path[::-1])
+
+    d_path = dist[path_idx]
+    half = max(1, int(round(max(2 * h, float(np.median(d_path))) / h)))
+    trace = _smooth(xy[path_idx], half)
+    seg = np.linalg.norm(np.diff(trace, axis=0), axis=1)
+    length = max(0.0, float(seg.sum()) - delta)
+
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy[path_idx], axis=0), axis=1))])
+    inner = (s >= d_path) & (s[-1] - s >= d_path)
+    if not inner.any():
+        inner[:] = True
+    widths = _slab_widths(q - shift, trace, d_path, inner, delta, max(1, int(delta / h)))
+    return length, widths, trace + shift
+
+
+def _slab_widths(
+    q: np.ndarray, trace: np.ndarray, d_path: np.ndarray, inner: np.ndarray, delta: float, step: int
+) -> np.ndarray:
+    """Opening width at trace stations: extent of the points across the trace, plus delta.
+
+    A station's points are those within delta / 2 along the trace tangent and within twice the
+    local half-width D (plus 2 delta) across it, so other parts of the crack are not counted.
+    """
+    stations = np.flatnonzero(inner)[::step]
+    n = trace.shape[0]
+    tangent = trace[np.minimum(stations + 1, n - 1)] - trace[np.maximum(stations - 1, 0)]
+    norm = np.linalg.norm(tangent, axis=1)
+    tangent = tangent / np.where(norm > 0, norm, 1.0)[:, None]
+    across = np.column_stack([-tangent[:, 1], tangent[:, 0]])
+    reach = 2.0 * d_path[stations] + 2.0 * delta
+    tree = cKDTree(q)
+    balls = tree.query_ball_point(trace[stations], reach)
+    widths = np.zeros(stations.size)
+    for k, ball in enumerate(balls):
+        rel = q[ball] - trace[stations[k]]
+        along = rel @ tangent[k]
+        off = (rel @ across[k])[np.abs(along) <= 0.5 * delta]
+        widths[k] = (off.max() - off.min() + delta) if off.size else delta
+    return widths
+
+
+def measure_cracks(
+    xyz: np.ndarray,
+    crack_ids: np.ndarray,
+    probs: np.ndarray | None = None,
+    surface_xyz: np.ndarray | None = None,
+) -> list[CrackMeasure]:
+    """Measure every crack: point count, centroid, length, widths, orientation, mean prob.
+
+    See the module docstring for the method and conventions.
+
+    Args:
+        xyz: Coordinates, (N, 3), float64.
+        crack_ids: Crack id per point, (N,); 0 = no crack.
+        probs: Crack probability per point, (N,), or None.
+        surface_xyz: Surface points, (S, 3), used for the local plane, or None.
+
+    Returns:
+        One :class:`CrackMeasure` per crack id, in increasing id order.
+    """
+    xyz = np.asarray(xyz, dtype=np.float64)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise BadInputError(None, f"xyz must have shape (N, 3), got {xyz.shape}")
+    crack_ids = np.asarray(crack_ids)
+    if crack_ids.shape != (xyz.shape[0],):
+        raise BadInputError(
+            None, f"crack_ids must have shape ({xyz.shape[0]},), got {crack_ids.shape}"
+        )
+    if probs is not None:
+        probs = np.asarray(probs, dtype=np.float64)
+        if probs.shape != (xyz.shape[0],):
+            raise BadInputError(None, f"probs must have shape ({xyz.shape[0]},), got {probs.shape}")
+    tree = None
+    if surface_xyz is not None:
+        surface_xyz = np.asarray(surface_xyz, dtype=np.float64)
+        if surface_xyz.ndim != 2 or surface_xyz.shape[1] != 3:
+            raise BadInputError(
+                None, f"surface_xyz must have shape (S, 3), got {surface_xyz.shape}"
+            )
+        if surface_xyz.shape[0] >= 3:
+            origin = surface_xyz.mean(axis=0)
+            tree = cKDTree(surface_xyz - origin)
+
+    order = np.argsort(crack_ids, kind="stable")
+    sorted_ids = crack_ids[order]
+    ids, starts = np.unique(sorted_ids, return_index=True)
+    ends = np.append(starts[1:], sorted_ids.size)
+    rows: list[CrackMeasure] = []
+    for cid, s0, s1 in zip(ids, starts, ends, strict=True):
+        if cid == 0:
+            continue
+        idx = order[s0:s1]
+        pts = xyz[idx]
+        centroid = pts[0] + (pts - pts[0]).mean(axis=0)
+        local = pts - centroid
+        axes = _pca_axes(local) if len(local) >= 3 else np.eye(3)
+        normal = axes[:, 2]
+        if tree is not None:
+            probe = local[:: max(1, len(local) // 256)] + (centroid - origin)
+            near = np.unique(np.concatenate(tree.query_ball_point(probe, SURFACE_RADIUS)))
+            if near.size >= 3:
+                normal = _pca_axes(tree.data[near.astype(np.int64)])[:, 2]
+        # In-plane axes: the crack's principal directions after projection onto the plane.
+        flat = local - np.outer(local @ normal, normal)
+        in_plane = _pca_axes(flat)[:, :2] if len(flat) >= 3 else axes[:, :2]
+        q = flat @ in_plane
+        length, widths, trace = _trace_2d(q)
+        trace3 = trace @ in_plane.T
+        direction = _pca_axes(trace3)[:, 0] if len(trace3) >= 2 else in_plane[:, 0]
+        trend, plunge = _trend_plunge(direction)
+        rows.append(
+            CrackMeasure(
+                id=int(cid),
+                n_points=int(idx.size),
+                centroid_x=float(centroid[0]),
+                centroid_y=float(centroid[1]),
+                centroid_z=float(centroid[2]),
+                length_m=float(length),
+                width_mean_m=float(widths.mean()),
+                width_max_m=float(widths.max()),
+                trend_deg=float(trend),
+                plunge_deg=float(plunge),
+                mean_prob=float(probs[idx].mean()) if probs is not None else math.nan,
+            )
+        )
+    return rows
+
+
+def write_crack_table(
+    rows: Sequence[CrackMeasure],
+    csv_path: str | Path,
+    json_path: str | Path,
+    *,
+    overwrite: bool = False,
+) -> None:
+    """Write the crack table as CSV and JSON, atomically (DESIGN.md, "Crack table").
+
+    CSV columns follow :class:`CrackMeasure`'s fields; NaN is written as ``nan`` in CSV and
+    ``null`` in JSON. An empty list gives a header-only CSV and ``[]``. Both targets are
+    checked before either is written.
+
+    Raises:
+        OutputExistsError: A target exists and ``overwrite`` is False.
+    """
+    names = [f.name for f in dataclasses.fields(CrackMeasure)]
+    if not overwrite:
+        for p in (csv_path, json_path):
+            if Path(p).exists():
+                raise OutputExistsError(p)
+    with atomic_path(csv_path, overwrite=overwrite) as tmp:
+        with open(tmp, "w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(names)
+            for row in rows:
+                writer.writerow([repr(getattr(row, k)) for k in names])
+    records = []
+    for row in rows:
+        rec = dataclasses.asdict(row)
+        finite = {k: v for k, v in rec.items() if not isinstance(v, float) or math.isfinite(v)}
+        records.append({k: finite.get(k) for k in rec})
+    with atomic_path(json_path, overwrite=overwrite) as tmp:
+        Path(tmp).write_text(json.dumps(records, indent=2) + "\n")
