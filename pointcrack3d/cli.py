@@ -13,6 +13,107 @@ from pointcrack3d import __version__
 from pointcrack3d.errors import PointCrackError
 
 
+def add_input_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the field-mapping flags that every command reading a scan accepts."""
+    g = parser.add_argument_group("input field mapping")
+    g.add_argument("--intensity-field", metavar="NAME",
+                   help="file field to use as intensity (default: intensity, "
+                   "scalar_Scalar_field, reflectance, ...; 'none' for none)")  # fmt: skip
+    g.add_argument("--label-field", metavar="NAME",
+                   help="file field to use as labels (default: label, class, "
+                   "classification, scalar_Classification, ...; 'none' for none)")  # fmt: skip
+    g.add_argument(
+        "--instance-field",
+        metavar="NAME",
+        help="file field to use as crack instance ids (default: instance, ...)",
+    )
+    g.add_argument(
+        "--labels-file",
+        metavar="NPY",
+        help=".npy bool/int array with one label per point, in file order",
+    )
+    g.add_argument(
+        "--columns",
+        metavar="A,B,...",
+        help="column names of an XYZ/TXT/CSV file, e.g. x,y,z,r,g,b,intensity",
+    )
+
+
+def read_input(path: str, args: argparse.Namespace):
+    """Read ``path`` with the field mapping given by :func:`add_input_arguments` flags."""
+    from pointcrack3d.io import read_cloud
+
+    columns = getattr(args, "columns", None)
+    return read_cloud(
+        path,
+        intensity_field=getattr(args, "intensity_field", None),
+        label_field=getattr(args, "label_field", None),
+        instance_field=getattr(args, "instance_field", None),
+        labels_file=getattr(args, "labels_file", None),
+        columns=None if columns is None else [c.strip() for c in columns.split(",")],
+    )
+
+
+def _median_spacing(xyz, sample: int = 100_000) -> float:
+    """Median nearest-neighbour distance over a seeded sample of at most ``sample`` points."""
+    import numpy as np
+    from pykdtree.kdtree import KDTree
+
+    if len(xyz) < 2:
+        return float("nan")
+    local = xyz - xyz.min(axis=0)
+    tree = KDTree(local)
+    rng = np.random.default_rng(0)
+    pick = rng.choice(len(xyz), size=min(sample, len(xyz)), replace=False)
+    dist, _ = tree.query(local[pick], k=2)
+    return float(np.median(dist[:, 1]))
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    status = 0
+    for path in args.files:
+        try:
+            cloud = read_input(path, args)
+        except PointCrackError as exc:
+            print(f"pointcrack3d info: error: {exc}", file=sys.stderr)
+            status = 1
+            continue
+        lo, hi = cloud.xyz.min(axis=0), cloud.xyz.max(axis=0)
+        fields = ", ".join(f"{k} ({v.dtype})" for k, v in cloud.fields.items()) or "-"
+        print(f"{path}")
+        print(f"  format     {cloud.meta['format']}")
+        print(f"  points     {len(cloud)}")
+        for key in ("dropped_nonfinite", "dropped_invalid"):
+            if cloud.meta.get(key):
+                print(f"  {key} {cloud.meta[key]}")
+        print("  bounds min " + " ".join(f"{v:.4f}" for v in lo))
+        print("  bounds max " + " ".join(f"{v:.4f}" for v in hi))
+        print(f"  spacing    {_median_spacing(cloud.xyz):.6g} (median nearest-neighbour)")
+        print(f"  rgb        {'yes' if cloud.rgb is not None else 'no'}")
+        print(f"  intensity  {'yes' if cloud.intensity is not None else 'no'}")
+        if cloud.labels is not None:
+            values, counts = np.unique(cloud.labels, return_counts=True)
+            shown = ", ".join(f"{v}: {c}" for v, c in zip(values[:10], counts[:10], strict=True))
+            print(f"  labels     yes ({shown})")
+        else:
+            print("  labels     no")
+        if cloud.instance is not None:
+            print(f"  instance   yes ({len(np.unique(cloud.instance[cloud.instance > 0]))} ids)")
+        print(f"  fields     {fields}")
+    return status
+
+
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from pointcrack3d.io import write_cloud
+
+    cloud = read_input(args.input, args)
+    out = write_cloud(cloud, args.output, overwrite=args.overwrite, format=args.format)
+    print(f"wrote {len(cloud)} points to {out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -23,6 +124,22 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     # --- subcommands: each adds its parser here and sets func=... ---
+    info = sub.add_parser("info", help="summarise point-cloud files",
+                          description="Points, bounds, fields, median point spacing and which of "
+                          "colour, intensity and labels each file has.")  # fmt: skip
+    info.add_argument("files", nargs="+", metavar="FILE", help="point-cloud files")
+    add_input_arguments(info)
+    info.set_defaults(func=_cmd_info)
+    convert = sub.add_parser("convert", help="convert a point cloud to another format",
+                             description="Read IN and write OUT (format from its suffix), "
+                             "keeping every point and field.")  # fmt: skip
+    convert.add_argument("input", metavar="IN", help="input point-cloud file")
+    convert.add_argument("output", metavar="OUT", help="output file (.ply .las .laz .pcd "
+                         ".xyz .txt .csv .npz)")  # fmt: skip
+    convert.add_argument("--format", help="output format, overriding the suffix")
+    convert.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
+    add_input_arguments(convert)
+    convert.set_defaults(func=_cmd_convert)
     return parser
 
 
