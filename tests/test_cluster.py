@@ -1,0 +1,129 @@
+"""Tests of crack clustering: exact partition, inclusive radius, ids by size, invariance."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.cluster.hierarchy import fcluster, linkage
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial.distance import pdist, squareform
+
+from pointcrack3d.cluster import cluster_cracks, euclidean_clusters
+from pointcrack3d.errors import BadInputError
+
+
+def brute_force(xyz: np.ndarray, radius: float) -> np.ndarray:
+    """Components of the full pairwise graph "distance <= radius" (slow and obvious)."""
+    adj = squareform(pdist(xyz)) <= radius
+    return connected_components(csr_matrix(adj), directed=False)[1]
+
+
+def same_partition(a: np.ndarray, b: np.ndarray) -> bool:
+    """True when label arrays a and b group the points identically."""
+    pairs = np.unique(np.stack([a, b], axis=1), axis=0)
+    return len(pairs) == len(np.unique(a)) == len(np.unique(b))
+
+
+def test_boundary_is_inclusive():
+    xyz = np.array([[0.0, 0, 0], [0.25, 0, 0], [0.5, 0, 0], [0.75, 0, 0]])
+    np.testing.assert_array_equal(euclidean_clusters(xyz, 0.25), [0, 0, 0, 0])
+    xyz[3, 0] = np.nextafter(0.75, 1.0)  # one ulp beyond the radius
+    np.testing.assert_array_equal(euclidean_clusters(xyz, 0.25), [0, 0, 0, 1])
+    diag = np.array([[0.0, 0, 0], [0.5, 0.5, 0.5]])  # distance sqrt(0.75)
+    assert euclidean_clusters(diag, np.sqrt(0.75) + 1e-12).tolist() == [0, 0]
+    assert euclidean_clusters(diag, np.sqrt(0.75) - 1e-12).tolist() == [0, 1]
+
+
+def test_chain_across_many_cells_and_labels_by_first_point():
+    # A chain of points 0.1 apart links end to end; a far point is its own cluster.
+    xyz = np.zeros((12, 3))
+    xyz[1:11, 0] = np.arange(1, 11) * 0.1
+    xyz[0] = [5.0, 5.0, 5.0]
+    xyz[11] = [0.0, 0.0, 0.0]
+    labels = euclidean_clusters(xyz, 0.1000001)
+    assert labels.tolist() == [0] + [1] * 11
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_matches_single_linkage_and_brute_force(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 400))
+    xyz = rng.uniform(0, 1, (n, 3)) * rng.uniform(0.2, 3, 3)
+    radius = float(rng.uniform(0.02, 0.3))
+    labels = euclidean_clusters(xyz, radius)
+    assert labels.dtype == np.int64 and labels.shape == (n,)
+    assert same_partition(labels, brute_force(xyz, radius))
+    ref = fcluster(linkage(xyz, "single"), radius, "distance")
+    assert same_partition(labels, ref)
+    assert set(labels.tolist()) == set(range(labels.max() + 1))
+
+
+def test_permutation_invariant_and_survey_coordinates():
+    rng = np.random.default_rng(7)
+    xyz = rng.uniform(0, 2, (2000, 3)) * [1, 1, 0.05] + [5e5, 7e6, 100.0]
+    labels = euclidean_clusters(xyz, 0.04)
+    perm = rng.permutation(len(xyz))
+    labels_p = euclidean_clusters(xyz[perm], 0.04)
+    assert same_partition(labels[perm], labels_p)
+    assert same_partition(labels, brute_force(xyz - xyz.mean(axis=0), 0.04))
+
+
+def test_duplicates_empty_and_single():
+    assert euclidean_clusters(np.zeros((0, 3)), 0.1).shape == (0,)
+    assert euclidean_clusters(np.ones((1, 3)), 0.1).tolist() == [0]
+    assert euclidean_clusters(np.ones((5, 3)), 0.1).tolist() == [0] * 5
+
+
+@pytest.mark.parametrize(
+    "xyz, radius",
+    [
+        (np.zeros((3, 2)), 0.1),
+        (np.array([[0.0, 0, np.nan]]), 0.1),
+        (np.zeros((3, 3)), 0.0),
+        (np.zeros((3, 3)), np.inf),
+        (np.array([[0.0, 0, 0], [1e9, 1e9, 1e9]]), 1e-9),
+    ],
+)
+def test_bad_input(xyz, radius):
+    with pytest.raises(BadInputError):
+        euclidean_clusters(xyz, radius)
+
+
+def test_cluster_cracks_threshold_min_points_and_size_order():
+    # Three groups along x: sizes 3, 5, 3 (all probs 0.9); one point at prob 0.5 would bridge.
+    xs = [0.0, 0.01, 0.02, 1.0, 1.01, 1.02, 1.03, 1.04, 2.0, 2.01, 2.02, 0.5]
+    xyz = np.column_stack([xs, np.zeros(12), np.zeros(12)])
+    probs = np.array([0.9] * 11 + [0.5])
+    ids = cluster_cracks(xyz, probs, threshold=0.59, radius=0.015, min_points=3)
+    assert ids.dtype == np.int32
+    # Largest first; the tie between the two size-3 groups goes to the smaller x.
+    assert ids.tolist() == [2, 2, 2, 1, 1, 1, 1, 1, 3, 3, 3, 0]
+    ids = cluster_cracks(xyz, probs, threshold=0.59, radius=0.015, min_points=4)
+    assert ids.tolist() == [0, 0, 0, 1, 1, 1, 1, 1, 0, 0, 0, 0]
+    # Threshold is inclusive: prob exactly 0.59 is a crack point.
+    one = cluster_cracks(np.zeros((1, 3)), np.array([0.59]), 0.59, 0.04, 1)
+    assert one.tolist() == [1]
+    assert cluster_cracks(xyz, np.zeros(12), 0.59, 0.04, 1).tolist() == [0] * 12
+
+
+def test_cluster_cracks_ids_do_not_depend_on_point_order():
+    rng = np.random.default_rng(3)
+    blobs = [
+        rng.normal(c, 0.01, (n, 3)) for c, n in (((0, 0, 0), 30), ((1, 0, 0), 30), ((2, 0, 0), 50))
+    ]
+    xyz = np.vstack(blobs)
+    probs = rng.uniform(0.6, 1.0, len(xyz))
+    ids = cluster_cracks(xyz, probs, radius=0.05, min_points=20)
+    perm = rng.permutation(len(xyz))
+    np.testing.assert_array_equal(cluster_cracks(xyz[perm], probs[perm], radius=0.05), ids[perm])
+    assert np.bincount(ids)[1:].tolist() == [50, 30, 30]
+
+
+def test_cluster_cracks_bad_input():
+    with pytest.raises(BadInputError, match="probs"):
+        cluster_cracks(np.zeros((3, 3)), np.zeros(2))
+    with pytest.raises(BadInputError, match="NaN"):
+        cluster_cracks(np.zeros((2, 3)), np.array([0.9, np.nan]))
+    with pytest.raises(BadInputError, match="min_points"):
+        cluster_cracks(np.zeros((2, 3)), np.ones(2), min_points=0)
