@@ -163,7 +163,8 @@ def test_text_header_columns_and_defaults(tmp_path):
     (tmp_path / "cc.txt").write_text("//X Y Z R G B Scalar_field\n1 2 3 10 20 30 0.5\n")
     cloud = read_cloud(tmp_path / "cc.txt")
     assert cloud.rgb.tolist() == [[10, 20, 30]]
-    assert cloud.fields == {"Scalar_field": np.array([0.5])}
+    assert cloud.intensity.tolist() == [0.5]  # CloudCompare's default scalar field name
+    assert cloud.fields == {}
     (tmp_path / "plain.xyz").write_text("1 2 3 7\n4 5 6 8\n")
     assert read_cloud(tmp_path / "plain.xyz").intensity.tolist() == [7, 8]
     cloud = read_cloud(tmp_path / "plain.xyz", columns=["z", "y", "x", "label"])

@@ -7,7 +7,7 @@ native format).
 
 Attribute names (case-insensitive, first match wins; pass a field name to choose, or "none"):
 
-- intensity <- intensity, scalar_intensity, i, reflectance, scalar_scalar_field
+- intensity <- intensity, scalar_intensity, i, reflectance, scalar_scalar_field, scalar_field
 - labels    <- label, labels, scalar_label, scalar_labels, class, classification,
   scalar_classification (LAS classification is the labels; 0 surface, 1 crack)
 - instance  <- instance, scalar_instance, instance_id, crack_id_true
@@ -17,7 +17,8 @@ Attribute names (case-insensitive, first match wins; pass a field name to choose
 
 Every other column is kept in ``cloud.fields`` under the file's own name (a ``scalar_`` prefix
 is kept, so a round trip gives back the same names). The name a standard attribute had in the
-file is remembered in ``meta["source_names"]`` and reused when writing.
+file is remembered in ``meta["source_names"]`` and reused when writing if it is one of the
+default names above (so it reads back as the same attribute).
 
 Points with NaN or infinite coordinates are dropped, counted in ``meta["dropped_nonfinite"]``
 and reported with a RuntimeWarning; a cloud with no points left is a :class:`BadInputError`.

@@ -18,7 +18,14 @@ import numpy as np
 from pointcrack3d.cloud import STANDARD_ATTRIBUTES, PointCloud
 from pointcrack3d.errors import BadInputError
 
-INTENSITY_NAMES = ("intensity", "scalar_intensity", "i", "reflectance", "scalar_scalar_field")
+INTENSITY_NAMES = (
+    "intensity",
+    "scalar_intensity",
+    "i",
+    "reflectance",
+    "scalar_scalar_field",
+    "scalar_field",
+)
 LABEL_NAMES = (
     "label",
     "labels",
@@ -246,10 +253,14 @@ def output_columns(cloud: PointCloud, *, source_names: bool = True) -> dict[str,
     """Every per-point attribute except xyz/rgb as 1-D columns named for the file.
 
     Standard attributes are named ``intensity``, ``label``, ``instance`` unless the cloud came
-    from a file that used other names (``meta["source_names"]``), which are then reused.
+    from a file that used another default name (``meta["source_names"]``, e.g.
+    ``scalar_Classification``), which is then reused.
     2-D extra fields (N, k) become ``name_0 .. name_{k-1}``.
     """
     names = dict(cloud.meta.get("source_names", {})) if source_names else {}
+    defaults = {"intensity": INTENSITY_NAMES, "labels": LABEL_NAMES, "instance": INSTANCE_NAMES}
+    # a source name is reused only when reading it back finds the same attribute
+    names = {k: v for k, v in names.items() if k in defaults and v.lower() in defaults[k]}
     out: dict[str, np.ndarray] = {}
     for attr, default in (
         ("intensity", "intensity"),

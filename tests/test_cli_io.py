@@ -1,0 +1,89 @@
+"""The ``info`` and ``convert`` commands, through ``main([...])`` and the files they write."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pointcrack3d.cli import main
+from pointcrack3d.cloud import PointCloud
+from pointcrack3d.io import read_cloud, write_cloud
+
+
+@pytest.fixture
+def grid_ply(tmp_path):
+    g = np.stack(np.meshgrid(np.arange(10), np.arange(10), [0.0]), -1).reshape(-1, 3) * 0.01
+    n = len(g)
+    cloud = PointCloud(xyz=g + [5e5, 7e6, 0], rgb=np.full((n, 3), 7, np.uint8),
+                       labels=(np.arange(n) % 4 == 0).astype(np.int32),
+                       fields={"scalar_Foo": np.arange(n, dtype=np.float32)})  # fmt: skip
+    return write_cloud(cloud, tmp_path / "grid.ply")
+
+
+def test_info_reports_counts_spacing_and_fields(grid_ply, capsys):
+    assert main(["info", str(grid_ply)]) == 0
+    out = capsys.readouterr().out
+    assert "points     100" in out
+    assert "spacing    0.01 " in out  # 1 cm grid
+    assert "rgb        yes" in out and "intensity  no" in out
+    assert "labels     yes (0: 75, 1: 25)" in out
+    assert "scalar_Foo (float32)" in out
+    assert "bounds min 500000.0000 7000000.0000 0.0000" in out
+
+
+def test_info_bad_file_exit_1_and_others_still_reported(grid_ply, tmp_path, capsys):
+    assert main(["info", str(tmp_path / "nope.ply"), str(grid_ply)]) == 1
+    captured = capsys.readouterr()
+    assert "nope.ply: no such file" in captured.err
+    assert "points     100" in captured.out
+
+
+@pytest.mark.parametrize("suffix", ["las", "laz", "pcd", "csv", "npz", "ply"])
+def test_convert_keeps_all_fields(grid_ply, tmp_path, suffix):
+    out = tmp_path / f"out.{suffix}"
+    assert main(["convert", str(grid_ply), str(out)]) == 0
+    a, b = read_cloud(grid_ply), read_cloud(out)
+    assert np.abs(a.xyz - b.xyz).max() < 1e-6
+    assert np.array_equal(a.rgb, b.rgb) and np.array_equal(a.labels, b.labels)
+    assert np.array_equal(a.fields["scalar_Foo"], b.fields["scalar_Foo"])
+
+
+def test_convert_refuses_overwrite_then_overwrites(grid_ply, tmp_path, capsys):
+    out = tmp_path / "out.las"
+    out.write_bytes(b"old")
+    assert main(["convert", str(grid_ply), str(out)]) == 1
+    assert "exists; pass --overwrite" in capsys.readouterr().err
+    assert out.read_bytes() == b"old"
+    assert main(["convert", str(grid_ply), str(out), "--overwrite"]) == 0
+    assert len(read_cloud(out)) == 100
+
+
+def test_convert_with_field_mapping_flags(tmp_path):
+    src = tmp_path / "scan.txt"
+    src.write_text("1 2 3 9 0\n4 5 6 8 1\n")
+    mask = tmp_path / "mask.npy"
+    np.save(mask, np.array([True, False]))
+    out = tmp_path / "scan.ply"
+    args = ["convert", str(src), str(out), "--columns", "x,y,z,refl,crack",
+            "--intensity-field", "refl", "--labels-file", str(mask)]  # fmt: skip
+    assert main(args) == 0
+    cloud = read_cloud(out)
+    assert cloud.intensity.tolist() == [9, 8]
+    assert cloud.labels.tolist() == [1, 0]
+    assert cloud.fields["crack"].tolist() == [0, 1]
+
+
+def test_help_and_usage_exit_codes(capsys):
+    for argv in (["--help"], ["info", "--help"], ["convert", "--help"]):
+        assert main(argv) == 0
+    assert "--label-field" in capsys.readouterr().out
+    assert main(["convert", "only-one.ply"]) == 2
+    assert main(["info"]) == 2
+    assert main(["info", "x.ply", "--bogus"]) == 2
+
+
+def test_convert_bad_input_exit_1(tmp_path, capsys):
+    (tmp_path / "a.csv").write_text("1,2,3\n4,5\n")
+    assert main(["convert", str(tmp_path / "a.csv"), str(tmp_path / "b.ply")]) == 1
+    assert "line 2: expected 3 values, found 2" in capsys.readouterr().err
+    assert not (tmp_path / "b.ply").exists()
