@@ -3,8 +3,9 @@
 The crack points are taken to be the points inside the crack's opening. For each crack:
 
 1. **Plane.** The local surface plane is fitted by PCA: its normal is the least principal axis
-   of ``surface_xyz`` within 0.15 m of the crack when given (needed for cracks deeper than they
-   are wide), else of the crack's own points. The crack points are projected onto the plane,
+   of the ``surface_xyz`` points within 0.15 m of the crack when given (non-crack points, e.g.
+   ``xyz[crack_ids == 0]``; needed for cracks deeper than they are wide), else of the crack's
+   own points. The crack points are projected onto the plane,
    with in-plane axes along the crack's first and second principal directions.
 2. **Opening mask.** The projected points are rasterised on a grid of pixels of side h (half the
    point spacing δ, the median nearest-neighbour distance, coarser for very large cracks); a
@@ -51,6 +52,8 @@ __all__ = ["CrackMeasure", "measure_cracks", "write_crack_table"]
 SURFACE_RADIUS = 0.15
 #: Pixels per crack above which the raster is made coarser (bounds time and memory).
 MAX_PIXELS = 400_000
+#: Projected points closer than this (metres) are merged before measuring.
+DEDUPE = 1e-4
 
 
 @dataclass(frozen=True)
@@ -114,13 +117,12 @@ def _smooth(path: np.ndarray, half: int) -> np.ndarray:
 
 def _trace_2d(q: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """Trace length, widths along the trace (end caps removed) and the trace polyline (m, 2)."""
+    # Points that project within 0.1 mm of each other (deep cracks) count once.
+    q = q[np.unique(np.round(q / DEDUPE), axis=0, return_index=True)[1]]
     n = q.shape[0]
     if n < 2:
         return 0.0, np.zeros(1), q.copy()
     nn = cKDTree(q).query(q, k=2)[0][:, 1]
-    nn = nn[nn > 0]
-    if nn.size == 0:  # all points coincide
-        return 0.0, np.zeros(1), q[:1].copy()
     delta = float(np.median(nn))
     h = min(delta, 0.5 * delta * math.sqrt(max(1.0, 4.0 * n / MAX_PIXELS)))
     rho = delta
@@ -243,7 +245,7 @@ def measure_cracks(
         xyz: Coordinates, (N, 3), float64.
         crack_ids: Crack id per point, (N,); 0 = no crack.
         probs: Crack probability per point, (N,), or None.
-        surface_xyz: Surface points, (S, 3), used for the local plane, or None.
+        surface_xyz: Non-crack surface points, (S, 3), for the local plane, or None.
 
     Returns:
         One :class:`CrackMeasure` per crack id, in increasing id order.

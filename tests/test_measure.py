@@ -1,0 +1,175 @@
+"""Tests of crack measurement on synthetic cracks of known length, width and orientation."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from pointcrack3d.errors import BadInputError, OutputExistsError
+from pointcrack3d.measure import CrackMeasure, measure_cracks, write_crack_table
+
+SPACING = 0.005
+
+
+def strip_2d(length: float, width: float, arc_radius: float | None, seed: int = 0) -> np.ndarray:
+    """Points at ~5 mm spacing filling a straight or circular-arc strip, centreline length L."""
+    rng = np.random.default_rng(seed)
+    s = np.arange(SPACING / 2, length, SPACING)
+    v = np.arange(-width / 2 + SPACING / 2, width / 2, SPACING)
+    s, v = (a.ravel() for a in np.meshgrid(s, v))
+    if arc_radius is None:
+        uv = np.column_stack([s, v])
+    else:
+        ang = s / arc_radius
+        uv = np.column_stack([(arc_radius + v) * np.cos(ang), (arc_radius + v) * np.sin(ang)])
+    return uv + rng.normal(0, 0.0005, uv.shape)
+
+
+def on_plane(uv: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Map (n, 2) plane coordinates to 3D along the orthonormal in-plane axes a, b."""
+    return uv[:, :1] * a + uv[:, 1:] * b
+
+
+VERTICAL = (np.array([1.0, 0, 0]), np.array([0, 0, 1.0]))
+_R = Rotation.from_euler("xyz", [35, -20, 60], degrees=True).as_matrix()
+TILTED = (_R[:, 0], _R[:, 1])
+
+
+@pytest.mark.parametrize("width", [0.01, 0.05, 0.2])
+@pytest.mark.parametrize("arc", [None, 1.2])
+@pytest.mark.parametrize("plane", [VERTICAL, TILTED], ids=["vertical", "tilted"])
+def test_length_and_width_of_known_strips(width, arc, plane):
+    length = 2.0 if width == 0.2 else 1.0
+    xyz = on_plane(strip_2d(length, width, arc), *plane)
+    (row,) = measure_cracks(xyz, np.ones(len(xyz), dtype=np.int32))
+    assert row.id == 1 and row.n_points == len(xyz)
+    assert row.length_m == pytest.approx(length, rel=0.10)
+    tol = max(0.25 * width, 0.005)
+    assert abs(row.width_mean_m - width) <= tol
+    assert abs(row.width_max_m - width) <= tol
+    assert row.width_max_m >= row.width_mean_m
+    assert math.isnan(row.mean_prob)
+
+
+def test_length_follows_the_trace_not_the_bounding_box():
+    # A half circle of radius 0.5: trace length pi/2, bounding-box diagonal about 1.1.
+    xyz = on_plane(strip_2d(math.pi * 0.5, 0.03, 0.5), *TILTED)
+    (row,) = measure_cracks(xyz, np.ones(len(xyz), dtype=int))
+    assert row.length_m == pytest.approx(math.pi / 2, rel=0.05)
+
+
+def test_invariant_under_rigid_motion_and_survey_translation():
+    xyz = on_plane(strip_2d(1.0, 0.05, 1.0), *TILTED)
+    ids = np.ones(len(xyz), dtype=int)
+    (ref,) = measure_cracks(xyz, ids)
+    rot = Rotation.from_euler("zyx", [123, 17, -41], degrees=True).as_matrix()
+    shift = np.array([5e5, 7e6, 312.0])
+    moved = xyz @ rot.T + shift
+    (row,) = measure_cracks(moved, ids)
+    assert row.length_m == pytest.approx(ref.length_m, rel=0.03)
+    assert row.width_mean_m == pytest.approx(ref.width_mean_m, rel=0.05)
+    assert row.width_max_m == pytest.approx(ref.width_max_m, rel=0.10)
+    centroid = np.array([row.centroid_x, row.centroid_y, row.centroid_z])
+    np.testing.assert_allclose(centroid, xyz.mean(axis=0) @ rot.T + shift, atol=1e-6)
+
+
+def test_orientation_trend_and_plunge():
+    trend, plunge = math.radians(30.0), math.radians(20.0)
+    d = np.array([math.sin(trend) * math.cos(plunge), math.cos(trend) * math.cos(plunge)])
+    along = np.append(d, -math.sin(plunge))
+    across = np.cross(along, [0.0, 0.0, 1.0])
+    across /= np.linalg.norm(across)
+    xyz = on_plane(strip_2d(1.0, 0.02, None), along, across)
+    # Flipping the direction of the samples must not change the answer (an axis, not a vector).
+    for pts in (xyz, -xyz):
+        (row,) = measure_cracks(pts, np.ones(len(pts), dtype=int))
+        assert row.trend_deg == pytest.approx(30.0, abs=1.0)
+        assert row.plunge_deg == pytest.approx(20.0, abs=1.0)
+    # A vertical crack plunges 90; a horizontal one along x has plunge 0.
+    vertical = on_plane(strip_2d(1.0, 0.02, None), *VERTICAL[::-1])
+    (row,) = measure_cracks(vertical, np.ones(len(vertical)))
+    assert row.plunge_deg == pytest.approx(90.0, abs=1.0)
+    (row,) = measure_cracks(vertical[:, [2, 1, 0]], np.ones(len(vertical)))
+    # Near-horizontal: the downward end decides between trend 90 and 270.
+    assert min(abs(row.trend_deg - 90.0), abs(row.trend_deg - 270.0)) < 1.0
+    assert row.plunge_deg < 1.0
+
+
+def test_deep_crack_needs_the_surface_plane():
+    # Opening 3 cm wide, 10 cm deep into a horizontal surface; crack points fill the opening.
+    uv = strip_2d(1.0, 0.03, None)
+    depth = np.arange(0.0, 0.1, SPACING)
+    crack = np.vstack([np.column_stack([uv, np.full(len(uv), -z)]) for z in depth])
+    g = np.arange(-0.2, 1.2, 0.01)
+    sx, sy = (a.ravel() for a in np.meshgrid(g, np.arange(-0.2, 0.2, 0.01)))
+    outside = np.abs(sy) > 0.015
+    surface = np.column_stack([sx[outside], sy[outside], np.zeros(outside.sum())])
+    xyz = np.vstack([crack, surface])
+    ids = np.r_[np.ones(len(crack), dtype=int), np.zeros(len(surface), dtype=int)]
+    (row,) = measure_cracks(xyz, ids, surface_xyz=surface)
+    assert abs(row.width_mean_m - 0.03) <= 0.0075
+    assert row.length_m == pytest.approx(1.0, rel=0.10)
+    assert row.plunge_deg < 2.0
+
+
+def test_several_cracks_probs_and_order():
+    a = on_plane(strip_2d(1.0, 0.02, None), *VERTICAL)
+    b = on_plane(strip_2d(0.5, 0.05, None, seed=1), *VERTICAL) + [0, 3.0, 0]
+    xyz = np.vstack([b, a])
+    ids = np.r_[np.full(len(b), 2), np.full(len(a), 1)]
+    probs = np.r_[np.full(len(b), 0.8), np.full(len(a), 0.6)]
+    xyz = np.vstack([xyz, [[9.0, 9, 9]]])
+    ids, probs = np.r_[ids, 0], np.r_[probs, 0.1]
+    rows = measure_cracks(xyz, ids, probs)
+    assert [r.id for r in rows] == [1, 2]
+    assert [r.n_points for r in rows] == [len(a), len(b)]
+    assert rows[0].mean_prob == pytest.approx(0.6) and rows[1].mean_prob == pytest.approx(0.8)
+    assert rows[1].centroid_y == pytest.approx(3.0, abs=1e-3)
+    assert rows[0].length_m == pytest.approx(1.0, rel=0.1)
+    assert rows[1].length_m == pytest.approx(0.5, rel=0.1)
+
+
+def test_tiny_and_empty_cracks():
+    assert measure_cracks(np.zeros((3, 3)), np.zeros(3)) == []
+    (one,) = measure_cracks(np.ones((1, 3)), np.ones(1))
+    assert one.n_points == 1 and one.length_m == 0.0
+    (two,) = measure_cracks(np.array([[0.0, 0, 0], [0.1, 0, 0]]), np.ones(2))
+    assert two.length_m == pytest.approx(0.0, abs=0.2)
+
+
+def test_bad_input():
+    with pytest.raises(BadInputError, match="crack_ids"):
+        measure_cracks(np.zeros((3, 3)), np.zeros(2))
+    with pytest.raises(BadInputError, match="xyz"):
+        measure_cracks(np.zeros((3, 2)), np.zeros(3))
+    with pytest.raises(BadInputError, match="probs"):
+        measure_cracks(np.zeros((3, 3)), np.zeros(3), probs=np.zeros(4))
+
+
+def test_write_crack_table_round_trip(tmp_path):
+    rows = [
+        CrackMeasure(1, 20, 5e5 + 0.125, 7e6, 3.5, 1.0, 0.01, 0.02, 45.0, 10.0, 0.7),
+        CrackMeasure(2, 21, 1.0, 2.0, 3.0, 0.5, 0.03, 0.04, 350.0, 80.0, math.nan),
+    ]
+    csv_path, json_path = tmp_path / "cracks.csv", tmp_path / "cracks.json"
+    write_crack_table(rows, csv_path, json_path)
+    table = list(csv.DictReader(csv_path.open()))
+    assert list(table[0]) == [
+        "id", "n_points", "centroid_x", "centroid_y", "centroid_z", "length_m",
+        "width_mean_m", "width_max_m", "trend_deg", "plunge_deg", "mean_prob",
+    ]  # fmt: skip
+    assert float(table[0]["centroid_x"]) == 5e5 + 0.125 and table[1]["mean_prob"] == "nan"
+    data = json.loads(json_path.read_text())
+    assert data[0]["id"] == 1 and data[0]["centroid_y"] == 7e6 and data[1]["mean_prob"] is None
+    with pytest.raises(OutputExistsError):
+        write_crack_table(rows, csv_path, tmp_path / "other.json")
+    assert not (tmp_path / "other.json").exists()
+    write_crack_table([], csv_path, json_path, overwrite=True)
+    assert csv_path.read_text().strip().split(",")[0] == "id"
+    assert len(csv_path.read_text().strip().splitlines()) == 1
+    assert json.loads(json_path.read_text()) == []
