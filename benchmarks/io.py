@@ -55,7 +55,7 @@ def main() -> None:
         formats.insert(0, "npz")
     cloud = make_cloud(args.points)
     rows = []
-    with tempfile.TemporaryDirectory(dir=".") as tmp:
+    with tempfile.TemporaryDirectory() as tmp:
         for fmt in formats:
             path = Path(tmp) / f"bench.{fmt}"
             t_write = timed(lambda p=path: write_cloud(cloud, p, overwrite=True), args.repeats)

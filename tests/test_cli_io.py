@@ -70,7 +70,7 @@ def test_convert_with_field_mapping_flags(tmp_path):
     cloud = read_cloud(out)
     assert cloud.intensity.tolist() == [9, 8]
     assert cloud.labels.tolist() == [1, 0]
-    assert cloud.fields["crack"].tolist() == [0, 1]
+    assert cloud.fields["crack"].tolist() == [0, 1]  # the file's own column is kept
 
 
 def test_help_and_usage_exit_codes(capsys):

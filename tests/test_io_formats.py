@@ -66,6 +66,7 @@ def test_labels_file_overrides(tmp_path, rng):
     np.save(tmp_path / "mask.npy", mask)
     cloud = read_cloud(path, labels_file=tmp_path / "mask.npy")
     assert cloud.labels.tolist() == [0, 0, 1, 0, 0, 1, 0, 0, 0, 0]
+    assert np.array_equal(cloud.fields["scalar_Classification"], v["scalar_Classification"])
     np.save(tmp_path / "short.npy", mask[:9])
     with pytest.raises(BadInputError, match=r"short.npy.*\(10,\)"):
         read_cloud(path, labels_file=tmp_path / "short.npy")

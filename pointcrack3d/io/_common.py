@@ -186,6 +186,8 @@ def assemble(
         ("labels", label_field, LABEL_NAMES),
         ("instance", instance_field, INSTANCE_NAMES),
     ):
+        if attr == "labels" and labels_file is not None:
+            continue  # the labels file wins; a label column in the file stays a field
         key = _choose(path, columns, choice, defaults, attr)
         if key is None:
             continue
@@ -198,8 +200,6 @@ def assemble(
             attrs[attr] = to_int32(path, values, key)
         if key != {"labels": "label"}.get(attr, attr):
             source_names[attr] = key
-    if labels_file is not None:
-        source_names.pop("labels", None)
     for name in list(columns):
         if name in STANDARD_ATTRIBUTES:  # a raw field that would shadow an attribute
             columns[f"{name}_raw"] = columns.pop(name)
