@@ -187,15 +187,15 @@ def _voxel_core(pts, size, n, seed, sample_out, owner_out):
     while (g + 1) * (g + 1) * (g + 1) <= n:
         g += 1
     g = max(g, 1)
-    cell = np.empty(m, np.int64)
-    cx = np.empty(m, np.int64)
-    cy = np.empty(m, np.int64)
-    cz = np.empty(m, np.int64)
-    while True:
+    # Trial grids only count occupied cells, stopping as soon as the answer is known: n cells
+    # reached (this grid is the one), or too few points left to reach n (grow the grid).
+    while g < GRID_CAP:
         inv = g / size
         tkeys[:] = -1
         occ = 0
         for i in range(m):
+            if occ + (m - i) < n:
+                break
             ix = min(max(int(pts[i, 0] * inv), 0), g - 1)
             iy = min(max(int(pts[i, 1] * inv), 0), g - 1)
             iz = min(max(int(pts[i, 2] * inv), 0), g - 1)
@@ -203,15 +203,34 @@ def _voxel_core(pts, size, n, seed, sample_out, owner_out):
             slot = _find(tkeys, key, mask)
             if tkeys[slot] == -1:
                 tkeys[slot] = key
-                tvals[slot] = occ
-                cx[occ] = ix
-                cy[occ] = iy
-                cz[occ] = iz
                 occ += 1
-            cell[i] = tvals[slot]
-        if occ >= n or g >= GRID_CAP:
+                if occ >= n:
+                    break
+        if occ >= n:
             break
         g += 1
+    # The chosen grid, in full: cell of every point, and the cell coordinates.
+    cell = np.empty(m, np.int64)
+    cx = np.empty(m, np.int64)
+    cy = np.empty(m, np.int64)
+    cz = np.empty(m, np.int64)
+    inv = g / size
+    tkeys[:] = -1
+    occ = 0
+    for i in range(m):
+        ix = min(max(int(pts[i, 0] * inv), 0), g - 1)
+        iy = min(max(int(pts[i, 1] * inv), 0), g - 1)
+        iz = min(max(int(pts[i, 2] * inv), 0), g - 1)
+        key = (ix * g + iy) * g + iz
+        slot = _find(tkeys, key, mask)
+        if tkeys[slot] == -1:
+            tkeys[slot] = key
+            tvals[slot] = occ
+            cx[occ] = ix
+            cy[occ] = iy
+            cz[occ] = iz
+            occ += 1
+        cell[i] = tvals[slot]
 
     if occ < n:  # degenerate: points closer than size / GRID_CAP; keep one per cell, pad
         for i in range(m):
