@@ -114,6 +114,44 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from pointcrack3d.config import SynthConfig, save_config
+    from pointcrack3d.io import write_cloud
+    from pointcrack3d.io.atomic import atomic_path
+    from pointcrack3d.synthetic import DEFAULT_SURVEY_OFFSET, scene_from_config, write_crack_truth
+
+    out = Path(args.output)
+    stem = out.with_suffix("")
+    tables = [Path(f"{stem}.truth.cracks.csv"), Path(f"{stem}.truth.cracks.json")]
+    resolved = Path(f"{stem}.synth.yaml")
+    for path in [out, *tables, resolved]:
+        with atomic_path(path, overwrite=args.overwrite):
+            pass  # fail before simulating if any output exists
+    offset = () if args.survey_offset is None else args.survey_offset or DEFAULT_SURVEY_OFFSET
+    config = SynthConfig(preset=args.preset, seed=args.seed, kind=args.kind, n_scans=args.scans,
+                         n_cracks=args.cracks, survey_offset=tuple(offset))  # fmt: skip
+    scene = scene_from_config(config)
+    write_cloud(scene.cloud, out, overwrite=True)
+    write_crack_truth(scene, tables[0], tables[1], overwrite=True)
+    save_config(config, resolved)
+    n_crack = int((scene.cloud.labels > 0).sum())
+    print(f"wrote {len(scene.cloud)} points ({n_crack} crack points, {len(scene.cracks)} cracks) "
+          f"to {out}; crack table {tables[0]}")  # fmt: skip
+    return 0
+
+
+def _offset(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 3:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected X,Y,Z, e.g. 512000,7010000,100")
+    return values
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser with every subcommand."""
     parser = argparse.ArgumentParser(
@@ -124,6 +162,20 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     # --- subcommands: each adds its parser here and sets func=... ---
+    synth = sub.add_parser("synth", help="simulate a labelled laser scan of cracked rock",
+                           description="Write a simulated scan (labels and instance per point) "
+                           "and its crack table (STEM.truth.cracks.csv / .json).")  # fmt: skip
+    synth.add_argument("output", metavar="OUT_FILE", help="output cloud (.ply .las .laz .npz ...)")
+    synth.add_argument("--preset", choices=("tiny", "train", "benchmark"), default="tiny",
+                       help="tiny (<= 50 k points), train (~0.5 M), benchmark (~10 M)")  # fmt: skip
+    synth.add_argument("--seed", type=int, default=0, help="seed of every random choice")
+    synth.add_argument("--kind", choices=("cliff", "tunnel"), help="scene kind (default cliff)")
+    synth.add_argument("--scans", type=int, help="scanner poses merged into one cloud")
+    synth.add_argument("--cracks", type=int, help="number of cracks (default: the preset's)")
+    synth.add_argument("--survey-offset", nargs="?", const=(), type=_offset, metavar="X,Y,Z",
+                       help="add a survey offset (default 512000,7010000,100)")  # fmt: skip
+    synth.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    synth.set_defaults(func=_cmd_synth)
     info = sub.add_parser("info", help="summarise point-cloud files",
                           description="Points, bounds, fields, median point spacing and which of "
                           "colour, intensity and labels each file has.")  # fmt: skip

@@ -130,10 +130,26 @@ class SynthConfig:
     Attributes:
         preset: "tiny", "train" or "benchmark".
         seed: Seed of every random choice.
+        kind: "cliff" or "tunnel" (None = the preset's, a cliff).
+        size: Cliff (width, height) or tunnel (width, height, length) in metres (empty = preset).
+        n_cracks: Cracks carved (None = preset); cracks no scan sees are dropped.
+        spacing: Point spacing at the nominal range in metres (None = preset).
+        n_scans: Scanner poses merged into one cloud (None = 1).
+        survey_offset: (x, y, z) added to every coordinate (empty = none).
+        orientation: (yaw_deg, tilt_deg) of the rock (empty = drawn from the seed).
+        width_range: (min, max) crack opening in metres (empty = preset, 0.005..0.35).
     """
 
     preset: str = "tiny"
     seed: int = 0
+    kind: str | None = None
+    size: tuple[float, ...] = ()
+    n_cracks: int | None = None
+    spacing: float | None = None
+    n_scans: int | None = None
+    survey_offset: tuple[float, ...] = ()
+    orientation: tuple[float, ...] = ()
+    width_range: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
