@@ -5,8 +5,8 @@ The crack points are taken to be the points inside the crack's opening. For each
 1. **Plane.** The local surface plane is fitted by PCA: its normal is the least principal axis
    of the ``surface_xyz`` points within 0.15 m of the crack when given (non-crack points, e.g.
    ``xyz[crack_ids == 0]``; needed for cracks deeper than they are wide), else of the crack's
-   own points. The crack points are projected onto the plane,
-   with in-plane axes along the crack's first and second principal directions.
+   own points. The crack points are projected onto the plane, with in-plane axes along the
+   crack's principal directions; projections closer than 0.1 mm are merged.
 2. **Opening mask.** The projected points are rasterised on a grid of pixels of side h (half the
    point spacing δ, the median nearest-neighbour distance, coarser for very large cracks); a
    pixel is open when its centre lies within δ of a point. Gaps wider than 2δ are bridged.
@@ -14,16 +14,17 @@ The crack points are taken to be the points inside the crack's opening. For each
    The trace is the cheapest path between them where a step costs its length / D², D being the
    distance to the mask edge, so it follows the crack's mid-line; it is then smoothed with a
    moving average about one half-width long. ``length_m`` is the polyline length of the
-   smoothed trace, tip to tip, less δ (the mask reaches δ/2 past the outermost points at
-   each end). On a rectangle of width w the trace runs into the corners, so the length is
-   about L + 0.4 w.
-4. **Width.** At every trace pixel the opening width is ``2 D - δ`` (the diameter of the
-   largest disc inside the opening there, less the mask's dilation), i.e. the width across
-   the trace. Trace pixels closer to an end than D (the end caps) are left out.
-   ``width_mean_m`` and ``width_max_m`` are the mean and max over the rest.
+   smoothed trace, tip to tip, less δ (the mask reaches δ/2 past the crack's tips). On a
+   rectangle of width w the trace runs into the corners, so the length is about L + 0.4 w.
+4. **Width.** At stations about δ apart along the trace, the opening width is the extent
+   across the trace of the points within δ/2 of the station along it (and within 2D + 2δ
+   across it, so other parts of the crack are not counted), plus δ (each point stands for a
+   cell δ wide). Stations closer to an end than D (the end caps) are left out.
+   ``width_mean_m`` and ``width_max_m`` are the mean and max over the stations.
 5. **Orientation** of the trace's first principal axis, taken pointing downwards (z is up):
    ``plunge_deg`` = angle below the horizontal, 0–90; ``trend_deg`` = azimuth of its horizontal
-   part, clockwise from north (+y), 0–360 (0–180 for a horizontal trace, 0 for a vertical one).
+   part, clockwise from north (+y), 0–360 (0–180 for an exactly horizontal trace, 0 for a
+   vertical one).
 
 ``mean_prob`` is the mean crack probability of the crack's points (NaN without ``probs``).
 """
