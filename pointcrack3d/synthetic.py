@@ -58,7 +58,7 @@ class CrackTruth:
 
     Attributes:
         id: Instance id in ``cloud.instance`` (1..K).
-        length_m: Length of the trace, branches included, in metres.
+        length_m: Length along the surface of the trace, branches included, in metres.
         width_max_m: Largest opening width along the crack.
         width_mean_m: Length-weighted mean opening width (tapering ends included).
         n_points: Points of the scene labelled with this id.
@@ -537,7 +537,7 @@ def _truths(
                 )
                 lines.append(p.to_world(np.column_stack([path.uv, h0[:, 0]])) + offset)
                 widths.append(np.asarray(path.widths, dtype=np.float64))
-                lengths.append(np.linalg.norm(np.diff(path.uv, axis=0), axis=1))
+                lengths.append(np.linalg.norm(np.diff(lines[-1], axis=0), axis=1))
             seg_w = np.concatenate([(w[1:] + w[:-1]) / 2 for w in widths])
             seg_l = np.concatenate(lengths)
             depth = max(float(np.minimum(pa.depth_ratio * pa.widths.max(), 1.0)) for pa in paths)
@@ -669,8 +669,8 @@ def crack_centred(
     """Indices of a crack-centred training set (paper §IV-A).
 
     The points of the given cracks plus the surface points (label 0) within ``distance``
-    metres of any of those crack points (so within ``distance`` of a crack edge). Points of
-    other cracks are left out.
+    metres (inclusive) of any of those crack points, i.e. within ``distance`` of a crack edge.
+    Points of other cracks are left out.
 
     Args:
         cloud: A cloud with ``instance`` (and ``labels``; without them instance > 0 is a crack).
@@ -702,10 +702,9 @@ def crack_centred(
     box = np.all((near >= lo) & (near <= hi), axis=1)
     surface, near = surface[box], near[box]
     if surface.size:
-        dist, _ = cKDTree(pts).query(
-            near, distance_upper_bound=distance * (1 + 1e-9) + 1e-12, workers=-1
-        )
-        surface = surface[dist <= distance]
+        bound = distance * (1 + 1e-9) + 1e-12  # inclusive, forgiving float rounding
+        dist, _ = cKDTree(pts).query(near, distance_upper_bound=bound, workers=-1)
+        surface = surface[dist <= bound]
     return np.union1d(chosen, surface).astype(np.int64)
 
 

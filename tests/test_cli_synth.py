@@ -1,0 +1,50 @@
+"""``pointcrack3d synth`` through ``main([...])`` and the files it writes."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import yaml
+
+from pointcrack3d.cli import main
+from pointcrack3d.io import read_cloud
+from pointcrack3d.synthetic import make_scene
+
+
+def test_synth_writes_cloud_tables_and_config(tmp_path):
+    out = tmp_path / "scan.npz"
+    assert main(["synth", str(out), "--seed", "3"]) == 0
+    scene = make_scene("tiny", 3)
+    cloud = read_cloud(out)
+    np.testing.assert_array_equal(cloud.xyz, scene.cloud.xyz)
+    np.testing.assert_array_equal(cloud.labels, scene.cloud.labels)
+    np.testing.assert_array_equal(cloud.instance, scene.cloud.instance)
+    with open(tmp_path / "scan.truth.cracks.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [int(r["id"]) for r in rows] == [c.id for c in scene.cracks]
+    assert [int(r["n_points"]) for r in rows] == [c.n_points for c in scene.cracks]
+    doc = json.loads((tmp_path / "scan.truth.cracks.json").read_text())
+    assert len(doc["cracks"]) == len(scene.cracks)
+    np.testing.assert_allclose(doc["cracks"][0]["trace"], scene.cracks[0].trace)
+    resolved = yaml.safe_load((tmp_path / "scan.synth.yaml").read_text())
+    assert resolved["seed"] == 3 and resolved["preset"] == "tiny"
+
+
+def test_synth_refuses_to_overwrite_then_overwrites(tmp_path, capsys):
+    out = tmp_path / "scan.ply"
+    assert main(["synth", str(out), "--cracks", "1"]) == 0
+    assert main(["synth", str(out), "--cracks", "1"]) == 1
+    assert "--overwrite" in capsys.readouterr().err
+    assert main(["synth", str(out), "--cracks", "1", "--seed", "1", "--overwrite"]) == 0
+
+
+def test_synth_survey_offset_and_bad_values(tmp_path):
+    out = tmp_path / "a.npz"
+    assert main(["synth", str(out), "--survey-offset", "--cracks", "0"]) == 0
+    xyz = read_cloud(out).xyz
+    assert xyz[:, 0].min() > 511_990 and xyz[:, 1].min() > 7_009_990
+    assert main(["synth", str(tmp_path / "b.npz"), "--survey-offset", "1,2"]) == 2
+    assert main(["synth", str(tmp_path / "c.npz"), "--kind", "cave"]) == 2
+    assert main(["synth", str(tmp_path / "d.npz"), "--scans", "0"]) == 1
