@@ -10,6 +10,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from pointcrack3d.model.ops import gather_points, interpolate
@@ -31,7 +32,7 @@ class SharedMLP(nn.Module):
         for i, out in enumerate(channels):
             layers.append(nn.Linear(c, out))
             if last_activation or i < len(channels) - 1:
-                layers += [nn.BatchNorm1d(out), nn.ReLU()]
+                layers += [nn.BatchNorm1d(out), nn.ReLU(inplace=True)]
             c = out
         self.layers = nn.Sequential(*layers)
         self.out_channels = c
@@ -41,7 +42,26 @@ class SharedMLP(nn.Module):
         if len(self.layers) == 0:
             return x
         shape = x.shape[:-1]
-        return self.layers(x.reshape(-1, x.shape[-1])).view(shape + (self.out_channels,))
+        x = x.reshape(-1, x.shape[-1])
+        if self.training:
+            x = self.layers(x)
+        else:  # eval: each batch norm folded into its linear layer, one pass per layer
+            mods = list(self.layers)
+            for i, m in enumerate(mods):
+                if isinstance(m, nn.Linear):
+                    bn = mods[i + 1] if i + 1 < len(mods) else None
+                    if isinstance(bn, nn.BatchNorm1d):
+                        x = torch.relu_(_linear_bn(x, m, bn))
+                    else:
+                        x = m(x)
+        return x.view(shape + (self.out_channels,))
+
+
+def _linear_bn(x: Tensor, linear: nn.Linear, bn: nn.BatchNorm1d) -> Tensor:
+    """``bn(linear(x))`` in eval mode as one linear layer with folded weights."""
+    scale = bn.weight * torch.rsqrt(bn.running_var + bn.eps)
+    bias = (linear.bias - bn.running_mean) * scale + bn.bias
+    return F.linear(x, linear.weight * scale.unsqueeze(1), bias)
 
 
 class PointConv(nn.Module):
@@ -109,8 +129,12 @@ class PointConv(nn.Module):
         weights = self.weight_net(rel)  # (B, S, K, W)
         out = torch.matmul((grouped * scale).transpose(-1, -2), weights)  # (B, S, C, W)
         b, s = out.shape[:2]
-        out = self.linear(out.reshape(b * s, -1))
-        return torch.relu(self.bn(out)).view(b, s, self.out_channels)
+        out = out.reshape(b * s, -1)
+        if self.training:
+            out = self.bn(self.linear(out))
+        else:
+            out = _linear_bn(out, self.linear, self.bn)
+        return torch.relu_(out).view(b, s, self.out_channels)
 
 
 class PointDeconv(nn.Module):
