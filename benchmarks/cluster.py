@@ -44,6 +44,14 @@ def crack_points(n: int, seed: int = 0, spacing: float = 0.007) -> np.ndarray:
     return np.column_stack([xy + [5e5, 7e6], z + 100.0])
 
 
+def _current_rss_kb() -> float:
+    """Resident memory now, in KiB (Linux /proc), else the peak so far."""
+    try:
+        return int(Path("/proc/self/statm").read_text().split()[1]) * resource.getpagesize() / 1024
+    except OSError:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+
+
 def _run(method: str, path: str, radius: float, repeats: int, out: str, queue) -> None:
     xyz = np.load(path)
     if method == "euclidean_clusters":
@@ -59,7 +67,7 @@ def _run(method: str, path: str, radius: float, repeats: int, out: str, queue) -
         def fn(a):
             return DBSCAN(eps=radius, min_samples=1, n_jobs=1).fit_predict(a)
 
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    base = _current_rss_kb()
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -144,7 +152,7 @@ def main() -> None:
             mem = f"{rm / om:8.1f}x" if om > 0 else f"{'-':>9}"
             ref = f"{rmed:9.2f} {len(rt):4d} {rm:7.0f} | {ratio:>8} {mem}"
         print(f"{n:9d} {k:8d} | {om_med:8.3f} {len(ot):4d} {om:7.0f} | {ref} {eq:>5}")
-    print("MB = peak resident memory added by the call (ru_maxrss, fresh process)")
+    print("MB = peak resident memory (ru_maxrss) over the resident memory just before the call")
 
 
 if __name__ == "__main__":
