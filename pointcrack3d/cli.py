@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from pointcrack3d import __version__
 from pointcrack3d.errors import PointCrackError
@@ -192,7 +193,267 @@ def build_parser() -> argparse.ArgumentParser:
     convert.add_argument("--overwrite", action="store_true", help="replace OUT if it exists")
     add_input_arguments(convert)
     convert.set_defaults(func=_cmd_convert)
+    _add_train_parser(sub)
+    _add_detect_parser(sub)
+    _add_evaluate_parser(sub)
+    _add_demo_parser(sub)
     return parser
+
+
+# --- train / detect / evaluate / demo ---------------------------------------------------------
+
+
+def _add_config_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", metavar="FILE", help="YAML configuration (see configs/default.yaml)")
+    p.add_argument(
+        "--set",
+        metavar="STAGE.KEY=VALUE",
+        action="append",
+        default=[],
+        help="override one configuration value, e.g. --set detect.radius=0.05 (repeatable)",
+    )
+
+
+def _resolve_config(args: argparse.Namespace, flags: dict[str, str]):
+    """Config file, then --set, then the command's own flags (``dest -> stage.key``)."""
+    from pointcrack3d.config import apply_overrides, load_config
+
+    config = apply_overrides(load_config(args.config), args.set)
+    extra = [
+        f"{key}={getattr(args, dest)}"
+        for dest, key in flags.items()
+        if getattr(args, dest, None) is not None
+    ]
+    return apply_overrides(config, extra)
+
+
+def _add_train_parser(sub) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train a crack detector on labelled scans",
+        description="Train on labelled scans (labels from a field or --labels-file). Writes "
+        "model.safetensors (best validation F1), last.ckpt, log.csv, tb/ and config.yaml "
+        "into the run folder.",
+    )
+    p.add_argument("data", nargs="+", metavar="SCAN", help="labelled scans, any supported format")
+    p.add_argument("-o", "--out", required=True, metavar="RUNDIR", help="run folder")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run in RUNDIR")
+    p.add_argument("--epochs", type=int, help="overrides train.epochs")
+    p.add_argument("--device", help="cpu, cuda or auto (overrides train.device)")
+    p.add_argument("--seed", type=int, help="overrides train.seed")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    _add_config_arguments(p)
+    add_input_arguments(p)
+    p.set_defaults(func=_cmd_train)
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from pointcrack3d.config import load_config
+    from pointcrack3d.train import train_model
+
+    if args.resume:
+        saved = Path(args.out) / "config.yaml"
+        if args.config is None and saved.is_file():
+            args.config = str(saved)
+        config = _resolve_config(args, {"epochs": "train.epochs"})
+        if args.config != str(saved) and saved.is_file() and load_config(saved) != config:
+            print(
+                "note: resuming with a configuration that differs from the run's config.yaml",
+                file=sys.stderr,
+            )
+    else:
+        config = _resolve_config(
+            args, {"epochs": "train.epochs", "device": "train.device", "seed": "train.seed"}
+        )
+    clouds = [read_input(path, args) for path in args.data]
+
+    def show(row: dict) -> None:
+        print(
+            f"epoch {row['epoch']:>4}  loss {row['train_loss']:.4f}  val loss {row['val_loss']:.4f}"
+            f"  P {row['val_precision']:.3f}  R {row['val_recall']:.3f}  F1 {row['val_f1']:.3f}"
+            f"  {row['seconds']:.1f}s",
+            flush=True,
+        )
+
+    best = train_model(
+        clouds, config, args.out, resume=args.resume, progress=not args.no_progress, on_epoch=show
+    )
+    print(f"best model: {best}")
+    return 0
+
+
+def _add_detect_parser(sub) -> None:
+    p = sub.add_parser(
+        "detect",
+        help="find and measure cracks in scans",
+        description="Label every point of each scan with crack_prob and crack_id and measure "
+        "each crack. Writes OUTDIR/NAME.cracks.<format>, NAME.cracks.csv, NAME.cracks.json and "
+        "detect.config.yaml.",
+    )
+    p.add_argument("scans", nargs="+", metavar="SCAN", help="scans, any supported format")
+    p.add_argument("-o", "--out", required=True, metavar="OUTDIR", help="output folder")
+    p.add_argument("--model", metavar="FILE", help="model file (default: the shipped model)")
+    p.add_argument("--format", metavar="SUFFIX", help="output cloud format, e.g. ply, laz, npz")
+    p.add_argument("--threshold", type=float, help="Δ_H, crack probability threshold (0.59)")
+    p.add_argument("--radius", type=float, help="Δ_r, clustering distance in metres (0.04)")
+    p.add_argument("--min-points", type=int, help="Δ_n, smallest crack in points (20)")
+    p.add_argument("--stride", type=float, help="tile stride in metres (default: tile size)")
+    p.add_argument("--batch-size", type=int, help="tiles per network call")
+    p.add_argument("--device", help="cpu, cuda or auto")
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_config_arguments(p)
+    add_input_arguments(p)
+    p.set_defaults(func=_cmd_detect)
+
+
+def _cmd_detect(args: argparse.Namespace) -> int:
+    import time
+
+    from pointcrack3d.config import save_config
+    from pointcrack3d.errors import OutputExistsError
+    from pointcrack3d.model_file import default_model_path, load_model
+    from pointcrack3d.predict import (
+        detect_cloud,
+        detection_outputs,
+        resolve_device,
+        write_detection,
+    )
+
+    config = _resolve_config(
+        args,
+        {
+            "threshold": "detect.threshold",
+            "radius": "detect.radius",
+            "min_points": "detect.min_points",
+            "stride": "detect.stride",
+            "batch_size": "detect.batch_size",
+            "device": "detect.device",
+        },
+    )
+    out = Path(args.out)
+    plans = []
+    for scan in args.scans:
+        src = Path(scan)
+        suffix = "." + args.format.lstrip(".") if args.format else src.suffix.lower()
+        if suffix == ".e57":  # E57 is read-only: write the labelled cloud as PLY
+            suffix = ".ply"
+        outputs = detection_outputs(out, src.stem, suffix)
+        if not args.overwrite:
+            for path in outputs.values():
+                if path.exists():
+                    raise OutputExistsError(path)
+        plans.append((scan, outputs))
+    model_path = Path(args.model) if args.model else default_model_path()
+    bundle = load_model(model_path, device=resolve_device(config.detect.device))
+    out.mkdir(parents=True, exist_ok=True)
+    resolved = out / "detect.config.yaml"
+    save_config(config, resolved)
+    for scan, outputs in plans:
+        t0 = time.perf_counter()
+        cloud = read_input(scan, args)
+        t_read = time.perf_counter() - t0
+        detection = detect_cloud(cloud, bundle, config.detect, progress=not args.no_progress)
+        t0 = time.perf_counter()
+        write_detection(cloud, detection, outputs, overwrite=args.overwrite)
+        t_write = time.perf_counter() - t0
+        timings = {"read": t_read, **detection.timings, "write": t_write}
+        n_crack = int((detection.crack_ids > 0).sum())
+        print(
+            f"{scan}: {len(cloud)} points, {len(detection.cracks)} cracks "
+            f"({n_crack} crack points) -> {outputs['cloud']}"
+        )
+        print("  seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in timings.items()))
+        for crack in detection.cracks[:10]:
+            print(
+                f"  crack {crack.id}: {crack.n_points} points, length {crack.length_m:.2f} m, "
+                f"width mean {crack.width_mean_m * 100:.1f} cm, max {crack.width_max_m * 100:.1f}"
+                f" cm, trend {crack.trend_deg:.0f}°, plunge {crack.plunge_deg:.0f}°"
+            )
+        if len(detection.cracks) > 10:
+            print(f"  ... {len(detection.cracks) - 10} more in {outputs['csv']}")
+    print(f"model: {model_path}; configuration: {resolved}")
+    return 0
+
+
+def _add_evaluate_parser(sub) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="score detect's outputs against truth labels",
+        description="Point-wise precision / recall / specificity / F1 and the crack-wise "
+        "metrics of the paper (cr_det with its overlap α, cr_con, cr_pre, cr_det for wide "
+        "cracks) of detect's labelled clouds. Truth comes from the cloud's own label / "
+        "instance fields or --labels-file.",
+    )
+    p.add_argument("clouds", nargs="+", metavar="CLOUD", help="NAME.cracks.* written by detect")
+    p.add_argument("--alpha", type=float, default=0.5, help="overlap α of a hit (default 0.5)")
+    p.add_argument("--wide", type=float, default=0.03, help="'wide' crack width in m (0.03)")
+    p.add_argument(
+        "--threshold", type=float, help="Δ_H for the raw point-wise scores (default: detect's)"
+    )
+    p.add_argument(
+        "-o",
+        "--out",
+        metavar="STEM",
+        help="write STEM.md, STEM.csv and STEM.json (STEM-NAME.* for several clouds)",
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    _add_config_arguments(p)
+    add_input_arguments(p)
+    p.set_defaults(func=_cmd_evaluate)
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from pointcrack3d.evaluate import evaluate_detection, metrics_markdown
+    from pointcrack3d.metrics import write_metrics
+
+    config = _resolve_config(args, {"threshold": "detect.threshold"})
+    rows = []
+    for path in args.clouds:
+        cloud = read_input(path, args)
+        metrics = evaluate_detection(
+            cloud, alpha=args.alpha, wide=args.wide, threshold=config.detect.threshold
+        )
+        rows.append({"cloud": str(path), **metrics})
+    print(metrics_markdown(rows))
+    if args.out:
+        written = []
+        for row in rows:
+            stem = args.out if len(rows) == 1 else f"{args.out}-{Path(row['cloud']).stem}"
+            written += write_metrics(row, stem, overwrite=args.overwrite)
+        print("wrote " + ", ".join(str(w) for w in written))
+    return 0
+
+
+def _add_demo_parser(sub) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="simulate a scan, detect its cracks, score and picture the result",
+        description="Make a synthetic cracked-rock scan, run detect with the shipped model, "
+        "evaluate against the known cracks and draw the result (TP blue, FN red, FP cyan).",
+    )
+    p.add_argument("out", metavar="OUTDIR", help="output folder")
+    p.add_argument("--preset", default="tiny", help="synthetic preset (tiny, train, benchmark)")
+    p.add_argument("--seed", type=int, default=2026, help="seed of the synthetic scan")
+    p.add_argument("--model", metavar="FILE", help="model file (default: the shipped model)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_demo)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from pointcrack3d.demo import run_demo
+
+    summary = run_demo(
+        args.out,
+        preset=args.preset,
+        seed=args.seed,
+        model=args.model,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+    )
+    print(summary)
+    return 0
 
 
 def main(argv: Sequence[str] | None = None) -> int:

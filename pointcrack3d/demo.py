@@ -25,8 +25,9 @@ def run_demo(
     Returns:
         A printable summary: the crack table and the scores.
     """
+    from pointcrack3d.evaluate import evaluate_detection, metrics_markdown
     from pointcrack3d.io import write_cloud
-    from pointcrack3d.metrics import evaluate_detection, metrics_markdown, write_metrics
+    from pointcrack3d.metrics import write_metrics
     from pointcrack3d.model_file import default_model_path, load_model
     from pointcrack3d.predict import detect_cloud, detection_outputs, write_detection
     from pointcrack3d.report import render_cloud
@@ -47,7 +48,7 @@ def run_demo(
     labelled = write_detection(scene.cloud, detection, outputs, overwrite=overwrite)
     metrics = evaluate_detection(labelled, threshold=config.threshold)
     rows = [{"cloud": str(outputs["cloud"]), **metrics}]
-    write_metrics(rows, out / "metrics", overwrite=overwrite)
+    write_metrics(rows[0], out / "metrics", overwrite=overwrite)
     truth = scene.cloud.labels > 0
     pred = detection.crack_ids > 0
     picture = render_cloud(

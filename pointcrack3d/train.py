@@ -309,7 +309,7 @@ def train_model(
             optim.zero_grad(set_to_none=True)
             loss.backward()
             optim.step()
-            total += float(loss) * idx.size
+            total += float(loss.detach()) * idx.size
             seen += idx.size
             bar.set_postfix(loss=f"{total / max(seen, 1):.4f}")
         lr = optim.param_groups[0]["lr"]

@@ -1,0 +1,81 @@
+"""Scoring detect's labelled clouds against their truth (``pointcrack3d evaluate``).
+
+A labelled cloud holds the input's truth (``labels``, and ``instance`` where the input had it)
+beside detect's ``crack_prob`` and ``crack_id``. Point-wise scores are given twice: for the
+final crack points (``crack_id > 0``, after clustering) and, prefixed ``raw_``, for the network's
+points at ``crack_prob >= threshold`` before clustering. Crack-wise scores follow paper §IV-C;
+"wide" cracks are judged by the max width that :func:`~pointcrack3d.measure.measure_cracks`
+measures on the true crack points, so no hand measurement is needed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import numpy as np
+
+from pointcrack3d.cloud import PointCloud
+from pointcrack3d.errors import BadInputError
+
+#: Metrics shown by :func:`metrics_markdown`, in order.
+SUMMARY = (
+    "n_true", "n_pred", "cr_det", "cr_det_wide", "cr_con", "cr_pre", "alpha", "precision",
+    "recall", "specificity", "f1", "raw_precision", "raw_recall", "raw_specificity", "raw_f1",
+    "threshold",
+)  # fmt: skip
+
+
+def evaluate_detection(
+    cloud: PointCloud,
+    *,
+    alpha: float = 0.5,
+    wide: float = 0.03,
+    threshold: float = 0.59,
+) -> dict[str, Any]:
+    """Point-wise and crack-wise scores of one labelled cloud.
+
+    Args:
+        cloud: A cloud written by detect: truth ``labels`` (and ``instance``), fields
+            ``crack_id`` and ``crack_prob``.
+        alpha: Overlap share for a predicted crack to hit a real one.
+        wide: Max width in metres from which a crack counts as wide (``cr_det_wide``).
+        threshold: Δ_H for the ``raw_`` point-wise scores.
+    """
+    from pointcrack3d.measure import measure_cracks
+    from pointcrack3d.metrics import crack_metrics, point_metrics
+    from pointcrack3d.train import crack_instances
+
+    where = cloud.meta.get("path")
+    for name in ("crack_id", "crack_prob"):
+        if name not in cloud.fields:
+            raise BadInputError(where, f"no '{name}' field: evaluate reads the output of detect")
+    if cloud.labels is None:
+        raise BadInputError(where, "no truth labels: give --label-field or --labels-file")
+    truth_instance = crack_instances(cloud)
+    pred_ids = np.asarray(cloud.fields["crack_id"]).astype(np.int64)
+    probs = np.asarray(cloud.fields["crack_prob"], dtype=np.float32)
+    truth_cracks = measure_cracks(cloud.xyz, truth_instance)
+    widths = {c.id: c.width_max_m for c in truth_cracks}
+    out: dict[str, Any] = {}
+    out.update(crack_metrics(truth_instance, pred_ids, alpha=alpha, true_widths=widths, wide=wide))
+    out.update(point_metrics(truth_instance, pred_ids))
+    raw = point_metrics(truth_instance, probs >= threshold)
+    out.update({f"raw_{k}": v for k, v in raw.items()})
+    out["threshold"] = float(threshold)
+    return out
+
+
+def _text(value: Any) -> str:
+    if isinstance(value, float | np.floating):
+        return "nan" if not np.isfinite(value) else f"{float(value):.3f}"
+    return str(value)
+
+
+def metrics_markdown(rows: Sequence[Mapping[str, Any]]) -> str:
+    """A Markdown table: one row per summary metric, one column per evaluated cloud."""
+    names = [str(r.get("cloud", i)) for i, r in enumerate(rows)]
+    lines = ["| metric | " + " | ".join(names) + " |", "| --- |" + " --: |" * len(rows)]
+    for key in SUMMARY:
+        lines.append(f"| {key} | " + " | ".join(_text(r.get(key, "")) for r in rows) + " |")
+    return "\n".join(lines)

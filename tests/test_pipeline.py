@@ -1,0 +1,176 @@
+"""End to end through the CLI: train, resume, detect, evaluate, on tiny simulated scans."""
+
+from __future__ import annotations
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from pointcrack3d.cli import main
+from pointcrack3d.cloud import PointCloud
+from pointcrack3d.config import Config, apply_overrides
+from pointcrack3d.io import read_cloud, write_cloud
+from pointcrack3d.model_file import load_model
+
+SMALL = [
+    "tile.n_points=256",
+    "tile.min_points=64",
+    "model.width=0.125",
+    "model.n_centroids=256,64,16,8",
+    "train.augment_copies=1",
+    "train.batch_size=4",
+    "train.threads=1",
+]
+
+
+def _set_args(values):
+    out = []
+    for v in values:
+        out += ["--set", v]
+    return out
+
+
+@pytest.fixture(scope="module")
+def scan(tmp_path_factory):
+    from pointcrack3d.synthetic import make_scene
+
+    folder = tmp_path_factory.mktemp("scan")
+    scene = make_scene("tiny", seed=3)
+    return write_cloud(scene.cloud, folder / "scan.ply")
+
+
+@pytest.fixture(scope="module")
+def trained(scan, tmp_path_factory):
+    run = tmp_path_factory.mktemp("run") / "run"
+    code = main(
+        ["train", str(scan), "-o", str(run), "--epochs", "2", "--no-progress"] + _set_args(SMALL)
+    )
+    assert code == 0
+    return run
+
+
+def test_train_writes_the_run_folder(trained):
+    for name in ("model.safetensors", "last.safetensors", "last.ckpt", "log.csv", "config.yaml"):
+        assert (trained / name).is_file(), name
+    rows = list(csv.DictReader(open(trained / "log.csv")))
+    assert [int(r["epoch"]) for r in rows] == [1, 2]
+    assert all(np.isfinite(float(r["train_loss"])) for r in rows)
+    bundle = load_model(trained / "model.safetensors")
+    assert bundle.tile.n_points == 256 and bundle.features == ("rgb", "intensity")
+
+
+def test_resume_reaches_the_same_weights(scan, tmp_path):
+    from pointcrack3d.train import train_model
+
+    cloud = read_cloud(scan)
+    config = apply_overrides(Config(), SMALL + ["train.epochs=2"])
+    full = train_model([cloud], config, tmp_path / "full")
+    train_model([cloud], config, tmp_path / "part", stop_after=1)
+    rows = list(csv.DictReader(open(tmp_path / "part" / "log.csv")))
+    assert len(rows) == 1
+    assert (
+        main(["train", str(scan), "-o", str(tmp_path / "part"), "--resume", "--no-progress"]) == 0
+    )
+    a = load_model(full).model.state_dict()
+    b = load_model(tmp_path / "part" / "last.safetensors").model.state_dict()
+    c = load_model(tmp_path / "full" / "last.safetensors").model.state_dict()
+    for key in a:
+        assert torch.equal(b[key], c[key]), key
+
+
+def test_detect_labels_every_point_in_order(scan, trained, tmp_path):
+    out = tmp_path / "out"
+    code = main(
+        [
+            "detect",
+            str(scan),
+            "-o",
+            str(out),
+            "--model",
+            str(trained / "model.safetensors"),
+            "--threshold",
+            "0.3",
+            "--no-progress",
+        ]
+    )
+    assert code == 0
+    cloud = read_cloud(scan)
+    labelled = read_cloud(out / "scan.cracks.ply")
+    assert len(labelled) == len(cloud)
+    np.testing.assert_allclose(labelled.xyz, cloud.xyz, atol=1e-9)
+    np.testing.assert_array_equal(labelled.rgb, cloud.rgb)
+    np.testing.assert_array_equal(labelled.labels, cloud.labels)
+    prob = labelled.fields["crack_prob"]
+    ids = labelled.fields["crack_id"]
+    assert prob.dtype == np.float32 and ((prob >= 0) & (prob <= 1)).all()
+    assert ids.dtype == np.int32
+    table = json.loads((out / "scan.cracks.json").read_text())
+    assert len(table) == len(np.unique(ids[ids > 0]))
+    assert (out / "scan.cracks.csv").is_file() and (out / "detect.config.yaml").is_file()
+    # outputs are not overwritten without --overwrite
+    assert (
+        main(
+            [
+                "detect",
+                str(scan),
+                "-o",
+                str(out),
+                "--model",
+                str(trained / "model.safetensors"),
+                "--no-progress",
+            ]
+        )
+        == 1
+    )
+    assert main(["evaluate", str(out / "scan.cracks.ply"), "-o", str(out / "metrics")]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["alpha"] == 0.5 and 0 <= metrics["cr_det"] <= 1
+
+
+def test_detect_on_a_scan_without_cracks_gives_an_empty_table(trained, tmp_path):
+    rng = np.random.default_rng(0)
+    xyz = np.c_[rng.uniform(0, 1, 5000), rng.uniform(0, 1, 5000), rng.normal(0, 0.002, 5000)]
+    plane = PointCloud(xyz=xyz, rgb=np.full((5000, 3), 120), intensity=np.full(5000, 0.5))
+    scan = write_cloud(plane, tmp_path / "plane.ply")
+    out = tmp_path / "out"
+    code = main(
+        [
+            "detect",
+            str(scan),
+            "-o",
+            str(out),
+            "--model",
+            str(trained / "model.safetensors"),
+            "--threshold",
+            "1.0",
+            "--no-progress",
+        ]
+    )
+    assert code == 0
+    assert json.loads((out / "plane.cracks.json").read_text()) == []
+    rows = list(csv.reader(open(out / "plane.cracks.csv")))
+    assert len(rows) == 1  # header only
+
+
+def test_bad_model_file_is_a_clear_error(scan, tmp_path, capsys):
+    bad = tmp_path / "model.safetensors"
+    bad.write_bytes(b"not a model at all")
+    assert main(["detect", str(scan), "-o", str(tmp_path / "o"), "--model", str(bad)]) == 1
+    err = capsys.readouterr().err
+    assert "model.safetensors" in err and "Traceback" not in err
+    assert (
+        main(
+            [
+                "detect",
+                str(scan),
+                "-o",
+                str(tmp_path / "o"),
+                "--model",
+                str(tmp_path / "missing.safetensors"),
+            ]
+        )
+        == 1
+    )
