@@ -42,7 +42,7 @@ def evaluate_detection(
         wide: Max width in metres from which a crack counts as wide (``cr_det_wide``).
         threshold: Δ_H for the ``raw_`` point-wise scores.
     """
-    from pointcrack3d.measure import measure_cracks
+    from pointcrack3d.measure import measure_cracks, surface_near
     from pointcrack3d.metrics import crack_metrics, point_metrics
     from pointcrack3d.train import crack_instances
 
@@ -55,7 +55,8 @@ def evaluate_detection(
     truth_instance = crack_instances(cloud)
     pred_ids = np.asarray(cloud.fields["crack_id"]).astype(np.int64)
     probs = np.asarray(cloud.fields["crack_prob"], dtype=np.float32)
-    truth_cracks = measure_cracks(cloud.xyz, truth_instance)
+    surface = surface_near(cloud.xyz, truth_instance > 0)
+    truth_cracks = measure_cracks(cloud.xyz, truth_instance, surface_xyz=surface)
     widths = {c.id: c.width_max_m for c in truth_cracks}
     out: dict[str, Any] = {}
     out.update(crack_metrics(truth_instance, pred_ids, alpha=alpha, true_widths=widths, wide=wide))

@@ -353,3 +353,35 @@ def write_crack_table(
         records.append({k: finite.get(k) for k in rec})
     with atomic_path(json_path, overwrite=overwrite) as tmp:
         Path(tmp).write_text(json.dumps(records, indent=2) + "\n")
+
+
+def surface_near(
+    xyz: np.ndarray, crack_mask: np.ndarray, radius: float = SURFACE_RADIUS
+) -> np.ndarray:
+    """Non-crack points in the grid cells (side ``radius``) at or next to a crack point.
+
+    A cheap superset of the surface within ``radius`` of any crack, to pass as
+    ``surface_xyz`` to :func:`measure_cracks` without building a tree over a whole scan.
+
+    Returns:
+        (S, 3) float64 coordinates.
+    """
+    crack_mask = np.asarray(crack_mask, dtype=bool)
+    if not crack_mask.any():
+        return np.zeros((0, 3))
+    origin = xyz[crack_mask].min(axis=0) - 2 * radius
+    cells = np.floor((xyz - origin) / radius).astype(np.int64)
+    span = cells.max(axis=0) + 2
+    np.maximum(cells, -1, out=cells)
+
+    def key(c: np.ndarray) -> np.ndarray:
+        c = np.clip(c + 1, 0, span)
+        return (c[:, 0] * (span[1] + 1) + c[:, 1]) * (span[2] + 1) + c[:, 2]
+
+    crack_cells = np.unique(cells[crack_mask], axis=0)
+    offsets = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    dilated = np.unique(key((crack_cells[:, None, :] + offsets[None]).reshape(-1, 3)))
+    surface = ~crack_mask
+    near = np.zeros(len(xyz), dtype=bool)
+    near[surface] = np.isin(key(cells[surface]), dilated)
+    return xyz[near]

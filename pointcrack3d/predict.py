@@ -139,7 +139,7 @@ def detect_cloud(
 ) -> Detection:
     """Probabilities, crack instances (threshold Δ_H, radius Δ_r, size Δ_n) and measurements."""
     from pointcrack3d.cluster import cluster_cracks
-    from pointcrack3d.measure import measure_cracks
+    from pointcrack3d.measure import measure_cracks, surface_near
 
     if len(cloud) == 0:
         raise BadInputError(cloud.meta.get("path"), "the cloud has no points")
@@ -162,7 +162,8 @@ def detect_cloud(
         min_points=config.min_points,
     )
     t2 = time.perf_counter()
-    cracks = measure_cracks(cloud.xyz, crack_ids, probs)
+    surface = surface_near(cloud.xyz, crack_ids > 0)
+    cracks = measure_cracks(cloud.xyz, crack_ids, probs, surface_xyz=surface)
     t3 = time.perf_counter()
     timings.update({"cluster": t2 - t1, "measure": t3 - t2})
     return Detection(probs=probs, crack_ids=crack_ids, cracks=cracks, timings=timings)

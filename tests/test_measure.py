@@ -173,3 +173,22 @@ def test_write_crack_table_round_trip(tmp_path):
     assert csv_path.read_text().strip().split(",")[0] == "id"
     assert len(csv_path.read_text().strip().splitlines()) == 1
     assert json.loads(json_path.read_text()) == []
+
+
+def test_surface_near_is_a_tight_superset_of_the_surface_within_radius():
+    from scipy.spatial import cKDTree
+
+    from pointcrack3d.measure import surface_near
+
+    rng = np.random.default_rng(4)
+    xyz = rng.uniform(-1, 1, (20000, 3)) + np.array([5e5, 7e6, 100.0])
+    crack = np.linalg.norm(xyz[:, :2] - [5e5 + 0.3, 7e6 - 0.2], axis=1) < 0.1
+    near = surface_near(xyz, crack, radius=0.15)
+    dist, _ = cKDTree(xyz[crack]).query(xyz[~crack])
+    within = xyz[~crack][dist <= 0.15]
+    got = {tuple(p) for p in near}
+    assert all(tuple(p) in got for p in within)
+    far, _ = cKDTree(xyz[crack]).query(near)
+    assert far.max() <= 2 * np.sqrt(3) * 0.15
+    assert len(near) < (~crack).sum() / 2
+    assert surface_near(xyz, np.zeros(len(xyz), bool)).shape == (0, 3)
