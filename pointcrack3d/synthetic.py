@@ -183,8 +183,8 @@ _CLIFF = {
     "benchmark": dict(
         size=(8.0, 5.0),
         n_cracks=60,
-        spacing=0.0021,
-        cell=0.002,
+        spacing=0.00175,
+        cell=0.00175,
         distance=(5.0, 6.0),
         width_range=(0.005, 0.35),
         length_range=(0.5, 3.0),
@@ -562,7 +562,7 @@ def make_scene(preset: str = "tiny", seed: int = 0, **overrides: Any) -> Scene:
     """Simulate a labelled laser scan of cracked rock; the same arguments give the same scene.
 
     Presets: ``tiny`` (a ~1 m² cliff patch, 2-3 cracks, <= 50 k points), ``train`` (6 m², 15
-    cracks, ~1 M points), ``benchmark`` (40 m², 60 cracks, ~10 M points). Overrides: ``kind``
+    cracks, ~0.5 M points), ``benchmark`` (40 m², 60 cracks, ~10 M points). Overrides: ``kind``
     ("cliff" or "tunnel"), ``size`` (cliff (width, height); tunnel (width, height, length)),
     ``n_cracks``, ``spacing`` (point spacing at the nominal range, m), ``cell`` (height-field
     grid, m), ``n_scans``, ``distance`` (scanner range interval, m), ``width_range``,
