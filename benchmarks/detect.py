@@ -1,7 +1,7 @@
 """Detection on a large simulated scan: wall time per stage and peak memory.
 
-    python benchmarks/detect.py                  # 10 M points (the issue's target size)
-    python benchmarks/detect.py --points 1000000 # quicker
+    python benchmarks/detect.py                  # the 10 M-point "benchmark" preset
+    python benchmarks/detect.py --preset train   # ~0.5 M points, quicker
 
 The scan is simulated once and cached under benchmarks/.data/. Each run happens in a fresh
 process so its peak resident memory (ru_maxrss of that child) is the detection's alone.
@@ -56,19 +56,18 @@ def run(mode: str, scan: Path, out: Path) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--points", type=int, default=10_000_000, help="scan size (approximate)")
+    ap.add_argument("--preset", default="benchmark", help="synthetic preset (benchmark, train)")
     ap.add_argument("--seed", type=int, default=11)
     args = ap.parse_args()
-    from pointcrack3d.synthetic import make_scene
-
     from pointcrack3d.io import write_cloud
+    from pointcrack3d.synthetic import make_scene
 
     data = HERE / ".data"
     data.mkdir(exist_ok=True)
-    scan = data / f"detect_{args.points}_{args.seed}.ply"
+    scan = data / f"detect_{args.preset}_{args.seed}.ply"
     if not scan.exists():
         t0 = time.perf_counter()
-        scene = make_scene("benchmark", seed=args.seed, n_points=args.points)
+        scene = make_scene(args.preset, seed=args.seed)
         write_cloud(scene.cloud, scan, overwrite=True)
         print(f"simulated {len(scene.cloud)} points in {time.perf_counter() - t0:.1f} s")
     out = data / "out"
