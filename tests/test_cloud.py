@@ -55,3 +55,12 @@ def test_local_xyz_keeps_millimetres_in_survey_coordinates():
     local = PointCloud(xyz=xyz).local_xyz(origin=xyz[0])
     back = local.astype(np.float64) + xyz[0]
     assert np.abs(back - xyz).max() < 1e-6
+
+
+def test_every_public_verb_resolves():
+    import pointcrack3d
+
+    for name in pointcrack3d.__all__:
+        assert getattr(pointcrack3d, name) is not None, name
+    with pytest.raises(AttributeError):
+        pointcrack3d.no_such_verb  # noqa: B018
