@@ -4,7 +4,8 @@ The reference ("ref") runs the same layers with the same weights, but computes t
 neighbourhoods the way the public pointconv_pytorch code does: a full pairwise-distance
 matrix and a sort for every kNN, a Python loop for farthest point sampling, a full N x N
 Gaussian for every density, each layer on its own. Both give the same logits (the largest
-difference is printed). Peak memory is the growth of the resident set (VmHWM) over the run.
+difference is printed). Peak memory: growth of the resident set (VmHWM) during one training
+step, in a fresh child process per row (``--memory-only`` prints only that table).
 
     python benchmarks/model.py                   # 5 tiles x 2048 points, widths 1.0 and 0.25
     python benchmarks/model.py --points 512 --repeats 2 --widths 0.25    # quick
@@ -13,7 +14,10 @@ difference is printed). Peak memory is the growth of the resident set (VmHWM) ov
 from __future__ import annotations
 
 import argparse
+import json
 import statistics
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -123,6 +127,34 @@ def matmul_gflops(repeats: int = 5, n: int = 2048) -> float:
     return 2 * n**3 / t / 1e9
 
 
+def _inputs(args: argparse.Namespace):
+    g = torch.Generator().manual_seed(0)
+    xyz = torch.rand(args.batch, args.points, 3, generator=g)
+    feats = torch.rand(args.batch, args.points, 4, generator=g)
+    target = (torch.rand(args.batch, args.points, generator=g) < 0.1).float()
+    return xyz, feats, target
+
+
+def _child(args: argparse.Namespace) -> None:
+    """One training step of one implementation; prints the peak RSS growth in MiB."""
+    impl, width = args.child.split(",")
+    torch.set_num_threads(args.threads)
+    xyz, feats, target = _inputs(args)
+    torch.manual_seed(0)
+    net = PointConvSegNet(4, ModelConfig(width=float(width)), pos_fraction=0.1)
+    fn = net if impl == "ours" else (lambda x, f: reference_forward(net, x, f))
+    base = _rss_kib("VmRSS")
+    torch.nn.functional.binary_cross_entropy_with_logits(fn(xyz, feats), target).backward()
+    print(json.dumps({"peak_mib": (_rss_kib("VmHWM") - base) / 1024}))
+
+
+def peak_memory(impl: str, width: float, args: argparse.Namespace) -> float:
+    cmd = [sys.executable, __file__, "--child", f"{impl},{width}", "--points", str(args.points)]
+    cmd += ["--batch", str(args.batch), "--threads", str(args.threads)]
+    out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+    return json.loads(out.strip().splitlines()[-1])["peak_mib"]
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--points", type=int, default=2048, help="points per tile")
@@ -130,12 +162,20 @@ def main() -> None:
     parser.add_argument("--widths", default="1.0,0.25", help="width multipliers, comma-separated")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--memory-only", action="store_true", help="only the peak-memory table")
+    parser.add_argument("--child", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.child:
+        return _child(args)
+    widths = [float(w) for w in args.widths.split(",")]
+    if args.memory_only:
+        print(f"peak RSS growth of one training step, batch {args.batch} x {args.points} points")
+        for width in widths:
+            for impl in ("ours", "ref"):
+                print(f"width {width:>5} {impl:>5} {peak_memory(impl, width, args):>8.0f} MiB")
+        return None
     torch.set_num_threads(args.threads)
-    g = torch.Generator().manual_seed(0)
-    xyz = torch.rand(args.batch, args.points, 3, generator=g)
-    feats = torch.rand(args.batch, args.points, 4, generator=g)
-    target = (torch.rand(args.batch, args.points, generator=g) < 0.1).float()
+    xyz, feats, target = _inputs(args)
     peak = matmul_gflops()
     print(
         f"batch {args.batch} x {args.points} points, {args.threads} threads, "
@@ -143,7 +183,7 @@ def main() -> None:
     )
     head = f"{'width':>5} {'impl':>5} {'fwd ms':>9} {'fwd+bwd ms':>11} {'peak MiB':>9} "
     print(head + f"{'fwd GFLOP/s':>12} {'speedup fwd':>12} {'speedup f+b':>12} {'max |diff|':>11}")
-    for width in (float(w) for w in args.widths.split(",")):
+    for width in widths:
         torch.manual_seed(0)
         net = PointConvSegNet(4, ModelConfig(width=width), pos_fraction=0.1)
         impls = {
@@ -167,8 +207,8 @@ def main() -> None:
                 net.zero_grad(set_to_none=True)
                 torch.nn.functional.binary_cross_entropy_with_logits(fn(), target).backward()
 
-            t_fb, mem = measure(step, args.repeats)
-            rows[name] = (t_fwd, t_fb, mem)
+            t_fb, _ = measure(step, args.repeats)
+            rows[name] = (t_fwd, t_fb, peak_memory(name, width, args))
         for name, (t_fwd, t_fb, mem) in rows.items():
             sf, sb = rows["ref"][0] / t_fwd, rows["ref"][1] / t_fb
             print(
