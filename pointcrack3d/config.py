@@ -76,7 +76,7 @@ class TrainConfig:
         jitter_sigma: Per-point jitter standard deviation in metres.
         jitter_clip: Per-point jitter clip in metres.
         edge_distance: Surface kept within this distance of a crack (crack-centred set).
-        negatives: Share of the remaining surface added as hard negatives (0 = paper).
+        negatives: Share of the remaining surface blocks added as hard negatives (0 = paper).
         val_fraction: Share of cracks held out for validation.
         seed: Seed of every random choice in training.
         device: "cpu", "cuda" or "auto".

@@ -76,7 +76,8 @@ def split_training_points(
 
     Cracks are split by instance (``val_fraction`` to validation); each part keeps its cracks'
     points and the surface within ``edge_distance`` of them. ``negatives`` adds that share of
-    the remaining surface as hard negatives (0 = the paper's crack-centred set only).
+    the remaining surface, in blocks of one tile side, as hard negatives (0 = the paper's
+    crack-centred set only).
     """
     from pointcrack3d.synthetic import crack_centred
 
@@ -94,9 +95,13 @@ def split_training_points(
     val_idx = crack_centred(labelled, val_ids, tc.edge_distance) if n_val else np.zeros(0, np.int64)
     val_idx = np.setdiff1d(val_idx, train_idx)
     if tc.negatives > 0:
+        # Hard negatives come as whole blocks of surface (one tile side wide), so that they
+        # keep the point density a scan has, never as scattered single points.
         rest = np.setdiff1d(np.arange(len(cloud)), np.union1d(train_idx, val_idx))
-        pick = rng.random(rest.size) < tc.negatives
-        train_idx = np.union1d(train_idx, rest[pick])
+        blocks = np.floor((cloud.xyz[rest] - cloud.xyz.min(axis=0)) / config.tile.size)
+        _, block_of = np.unique(blocks.astype(np.int64), axis=0, return_inverse=True)
+        chosen = rng.random(int(block_of.max()) + 1 if block_of.size else 0) < tc.negatives
+        train_idx = np.union1d(train_idx, rest[chosen[block_of.reshape(-1)]])
     return np.sort(train_idx), np.sort(val_idx)
 
 

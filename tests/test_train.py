@@ -1,0 +1,93 @@
+"""Training-set assembly (paper §IV-A) and the model file."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pointcrack3d.cloud import PointCloud
+from pointcrack3d.config import Config, apply_overrides
+from pointcrack3d.errors import BadInputError, ModelFileError
+from pointcrack3d.train import crack_instances, split_training_points
+
+
+def _strips(n_cracks: int = 6, seed: int = 0) -> PointCloud:
+    """A 3 m x 1 m plane at 1 cm spacing with straight 2 cm-wide cracks every 0.5 m."""
+    rng = np.random.default_rng(seed)
+    u, v = np.meshgrid(np.arange(0, 3, 0.01), np.arange(0, 1, 0.01), indexing="ij")
+    xyz = np.c_[u.ravel(), v.ravel(), rng.normal(0, 1e-3, u.size)]
+    instance = np.zeros(u.size, np.int32)
+    for k in range(n_cracks):
+        instance[np.abs(xyz[:, 0] - (0.25 + 0.5 * k)) < 0.01] = k + 1
+    return PointCloud(xyz=xyz, labels=(instance > 0).astype(np.int32), instance=instance)
+
+
+def test_split_keeps_cracks_whole_and_apart():
+    cloud = _strips()
+    config = apply_overrides(Config(), ["train.edge_distance=0.05"])
+    train, val = split_training_points(cloud, config, np.random.default_rng(1))
+    assert np.intersect1d(train, val).size == 0
+    train_ids = set(np.unique(cloud.instance[train])) - {0}
+    val_ids = set(np.unique(cloud.instance[val])) - {0}
+    assert train_ids.isdisjoint(val_ids) and len(val_ids) == 2 and len(train_ids) == 4
+    for cid in train_ids:  # every point of a training crack is in the training set
+        assert np.isin(np.flatnonzero(cloud.instance == cid), train).all()
+    # surface kept only within edge_distance of a crack (cracks 2 cm wide, centres on a grid)
+    surface = train[cloud.instance[train] == 0]
+    centres = 0.25 + 0.5 * np.arange(6)
+    dist = np.abs(cloud.xyz[surface, 0][:, None] - centres[None]).min(axis=1)
+    assert dist.max() <= 0.01 + 0.05 + 1e-9
+
+
+def test_negatives_add_whole_blocks_of_surface():
+    cloud = _strips()
+    config = apply_overrides(Config(), ["train.edge_distance=0.05", "train.negatives=1.0"])
+    train, val = split_training_points(cloud, config, np.random.default_rng(1))
+    assert np.union1d(train, val).size == len(cloud)
+
+
+def test_instances_from_labels_when_the_scan_has_none():
+    cloud = _strips(3)
+    bare = PointCloud(xyz=cloud.xyz, labels=cloud.labels)
+    inst = crack_instances(bare)
+    assert len(np.unique(inst[inst > 0])) == 3
+    assert ((inst > 0) == (cloud.labels > 0)).all()
+    with pytest.raises(BadInputError, match="labels"):
+        crack_instances(PointCloud(xyz=cloud.xyz))
+
+
+def test_a_scan_without_cracks_cannot_train():
+    cloud = _strips(0)
+    with pytest.raises(BadInputError, match="no crack"):
+        split_training_points(cloud, Config(), np.random.default_rng(0))
+
+
+def test_model_file_round_trip_and_refusals(tmp_path):
+    import torch
+
+    from pointcrack3d.config import ModelConfig, TileConfig
+    from pointcrack3d.model import PointConvSegNet
+    from pointcrack3d.model_file import ModelBundle, load_model, save_model
+
+    torch.manual_seed(0)
+    cfg = ModelConfig(width=0.125, n_centroids=(64, 16, 8, 4))
+    net = PointConvSegNet(4, cfg, pos_fraction=0.1).eval()
+    bundle = ModelBundle(net, ("rgb", "intensity"), {"low": [0] * 4, "high": [1] * 4},
+                         TileConfig(n_points=64), {"note": "test"})  # fmt: skip
+    path = save_model(bundle, tmp_path / "m.safetensors")
+    back = load_model(path)
+    assert back.features == ("rgb", "intensity") and back.tile.n_points == 64
+    assert back.meta["note"] == "test"
+    x, f = torch.rand(2, 64, 3), torch.rand(2, 64, 4)
+    torch.testing.assert_close(back.model(x, f), net(x, f), rtol=0, atol=0)
+    with pytest.raises(FileExistsError):
+        save_model(bundle, path)
+    data = path.read_bytes()
+    (tmp_path / "cut.safetensors").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ModelFileError, match="cut.safetensors"):
+        load_model(tmp_path / "cut.safetensors")
+    from safetensors.torch import save_file
+
+    save_file({"w": torch.zeros(2)}, str(tmp_path / "other.safetensors"))
+    with pytest.raises(ModelFileError, match="not a PointCrack3D model"):
+        load_model(tmp_path / "other.safetensors")
