@@ -395,7 +395,7 @@ def _add_evaluate_parser(sub) -> None:
         "-o",
         "--out",
         metavar="STEM",
-        help="write STEM.md, STEM.csv and STEM.json (STEM-NAME.* for several clouds)",
+        help="write STEM.md, STEM.csv and STEM.json (STEM-NAME.* and STEM-all.* for several)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     _add_config_arguments(p)
@@ -404,17 +404,14 @@ def _add_evaluate_parser(sub) -> None:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from pointcrack3d.evaluate import evaluate_detection, metrics_markdown
+    from pointcrack3d.evaluate import evaluate_many, metrics_markdown
     from pointcrack3d.metrics import write_metrics
 
     config = _resolve_config(args, {"threshold": "detect.threshold"})
-    rows = []
-    for path in args.clouds:
-        cloud = read_input(path, args)
-        metrics = evaluate_detection(
-            cloud, alpha=args.alpha, wide=args.wide, threshold=config.detect.threshold
-        )
-        rows.append({"cloud": str(path), **metrics})
+    clouds = [read_input(path, args) for path in args.clouds]
+    rows = evaluate_many(
+        clouds, alpha=args.alpha, wide=args.wide, threshold=config.detect.threshold
+    )
     print(metrics_markdown(rows))
     if args.out:
         written = []

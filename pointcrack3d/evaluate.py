@@ -26,6 +26,36 @@ SUMMARY = (
 )  # fmt: skip
 
 
+def _truth_and_prediction(cloud: PointCloud) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """True instances, predicted ids, probabilities and true max widths of one labelled cloud."""
+    from pointcrack3d.measure import measure_cracks, surface_near
+    from pointcrack3d.train import crack_instances
+
+    where = cloud.meta.get("path")
+    for name in ("crack_id", "crack_prob"):
+        if name not in cloud.fields:
+            raise BadInputError(where, f"no '{name}' field: evaluate reads the output of detect")
+    if cloud.labels is None:
+        raise BadInputError(where, "no truth labels: give --label-field or --labels-file")
+    truth = crack_instances(cloud).astype(np.int64)
+    pred = np.asarray(cloud.fields["crack_id"]).astype(np.int64)
+    probs = np.asarray(cloud.fields["crack_prob"], dtype=np.float32)
+    surface = surface_near(cloud.xyz, truth > 0)
+    widths = {c.id: c.width_max_m for c in measure_cracks(cloud.xyz, truth, surface_xyz=surface)}
+    return truth, pred, probs, widths
+
+
+def _scores(truth, pred, probs, widths, alpha, wide, threshold) -> dict[str, Any]:
+    from pointcrack3d.metrics import crack_metrics, point_metrics
+
+    out: dict[str, Any] = {}
+    out.update(crack_metrics(truth, pred, alpha=alpha, true_widths=widths, wide=wide))
+    out.update(point_metrics(truth, pred))
+    out.update({f"raw_{k}": v for k, v in point_metrics(truth, probs >= threshold).items()})
+    out["threshold"] = float(threshold)
+    return out
+
+
 def evaluate_detection(
     cloud: PointCloud,
     *,
@@ -42,29 +72,40 @@ def evaluate_detection(
         wide: Max width in metres from which a crack counts as wide (``cr_det_wide``).
         threshold: Δ_H for the ``raw_`` point-wise scores.
     """
-    from pointcrack3d.measure import measure_cracks, surface_near
-    from pointcrack3d.metrics import crack_metrics, point_metrics
-    from pointcrack3d.train import crack_instances
+    return _scores(*_truth_and_prediction(cloud), alpha, wide, threshold)
 
-    where = cloud.meta.get("path")
-    for name in ("crack_id", "crack_prob"):
-        if name not in cloud.fields:
-            raise BadInputError(where, f"no '{name}' field: evaluate reads the output of detect")
-    if cloud.labels is None:
-        raise BadInputError(where, "no truth labels: give --label-field or --labels-file")
-    truth_instance = crack_instances(cloud)
-    pred_ids = np.asarray(cloud.fields["crack_id"]).astype(np.int64)
-    probs = np.asarray(cloud.fields["crack_prob"], dtype=np.float32)
-    surface = surface_near(cloud.xyz, truth_instance > 0)
-    truth_cracks = measure_cracks(cloud.xyz, truth_instance, surface_xyz=surface)
-    widths = {c.id: c.width_max_m for c in truth_cracks}
-    out: dict[str, Any] = {}
-    out.update(crack_metrics(truth_instance, pred_ids, alpha=alpha, true_widths=widths, wide=wide))
-    out.update(point_metrics(truth_instance, pred_ids))
-    raw = point_metrics(truth_instance, probs >= threshold)
-    out.update({f"raw_{k}": v for k, v in raw.items()})
-    out["threshold"] = float(threshold)
-    return out
+
+def evaluate_many(
+    clouds: Sequence[PointCloud],
+    *,
+    alpha: float = 0.5,
+    wide: float = 0.03,
+    threshold: float = 0.59,
+) -> list[dict[str, Any]]:
+    """One row of scores per cloud and, for several clouds, a last row "all" pooling them.
+
+    The pooled row counts every point and every crack of every cloud once (crack ids are
+    offset so that cracks of different clouds never mix).
+    """
+    parts = [_truth_and_prediction(c) for c in clouds]
+    rows = [
+        {"cloud": str(c.meta.get("path", i)), **_scores(*p, alpha, wide, threshold)}
+        for i, (c, p) in enumerate(zip(clouds, parts, strict=True))
+    ]
+    if len(parts) > 1:
+        truths, preds, probs, widths = [], [], [], {}
+        t_off = p_off = 0
+        for truth, pred, prob, width in parts:
+            truths.append(np.where(truth > 0, truth + t_off, 0))
+            preds.append(np.where(pred > 0, pred + p_off, 0))
+            probs.append(prob)
+            widths.update({k + t_off: v for k, v in width.items()})
+            t_off += int(truth.max(initial=0))
+            p_off += int(pred.max(initial=0))
+        pooled = _scores(np.concatenate(truths), np.concatenate(preds), np.concatenate(probs),
+                         widths, alpha, wide, threshold)  # fmt: skip
+        rows.append({"cloud": "all", **pooled})
+    return rows
 
 
 def _text(value: Any) -> str:

@@ -1,0 +1,38 @@
+# Training configuration of the shipped default model (pointcrack3d/data/default_model.safetensors).
+# Re-create it with:  bash scripts/train_default_model.sh
+# Deviations from the paper's settings, for training on a 2-core CPU in minutes, not days:
+# 1024 points per 0.5 m tile (paper 2048), a quarter-width network, 20 epochs with the learning
+# rate halved every 5 (paper 101 / 10), 4 translated copies (paper 10), and half of the surface
+# far from cracks added as hard negatives (paper: crack-centred set only).
+tile:
+  size: 0.5
+  n_points: 1024
+  stride: 0.5
+  sampling: voxel
+  min_points: 256
+model:
+  features: [rgb, intensity]
+  width: 0.25
+  n_centroids: [1024, 256, 64, 16]
+  k_encoder: 32
+  k_decoder: 16
+  radii: [0.1, 0.2, 0.4, 0.8]
+  dropout: 0.5
+train:
+  epochs: 20
+  batch_size: 5
+  lr: 0.01
+  lr_step: 5
+  lr_gamma: 0.5
+  gamma: 4.0
+  alpha: 0.75
+  loss: focal
+  augment_copies: 4
+  jitter_sigma: 0.001
+  jitter_clip: 0.005
+  edge_distance: 0.15
+  negatives: 0.5
+  val_fraction: 0.3333333333333333
+  seed: 0
+  device: auto
+  threads: 2
