@@ -116,20 +116,19 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
     from pointcrack3d.config import SynthConfig, save_config
+    from pointcrack3d.errors import OutputExistsError
     from pointcrack3d.io import write_cloud
-    from pointcrack3d.io.atomic import atomic_path
     from pointcrack3d.synthetic import DEFAULT_SURVEY_OFFSET, scene_from_config, write_crack_truth
 
     out = Path(args.output)
     stem = out.with_suffix("")
     tables = [Path(f"{stem}.truth.cracks.csv"), Path(f"{stem}.truth.cracks.json")]
     resolved = Path(f"{stem}.synth.yaml")
-    for path in [out, *tables, resolved]:
-        with atomic_path(path, overwrite=args.overwrite):
-            pass  # fail before simulating if any output exists
+    if not args.overwrite:  # fail before simulating if any output exists
+        for path in [out, *tables, resolved]:
+            if path.exists():
+                raise OutputExistsError(path)
     offset = () if args.survey_offset is None else args.survey_offset or DEFAULT_SURVEY_OFFSET
     config = SynthConfig(preset=args.preset, seed=args.seed, kind=args.kind, n_scans=args.scans,
                          n_cracks=args.cracks, survey_offset=tuple(offset))  # fmt: skip
