@@ -65,13 +65,7 @@ def _union_cells(
                 dy = xyz[j, 1] - yi
                 dz = xyz[j, 2] - zi
                 if dx * dx + dy * dy + dz * dz <= r2:
-                    ri = _find(parent, i)
-                    rj = _find(parent, j)
-                    if ri != rj:
-                        if ri < rj:
-                            parent[rj] = ri
-                        else:
-                            parent[ri] = rj
+                    _union(parent, i, j)
         # Pairs with the 13 forward neighbour cells.
         for k in range(offsets.shape[0]):
             target = cell_keys[c] + offsets[k]
@@ -89,13 +83,18 @@ def _union_cells(
                     dy = xyz[j, 1] - yi
                     dz = xyz[j, 2] - zi
                     if dx * dx + dy * dy + dz * dz <= r2:
-                        ri = _find(parent, i)
-                        rj = _find(parent, j)
-                        if ri != rj:
-                            if ri < rj:
-                                parent[rj] = ri
-                            else:
-                                parent[ri] = rj
+                        _union(parent, i, j)
+
+
+@numba.njit(cache=True, inline="always")
+def _union(parent: np.ndarray, i: int, j: int) -> None:
+    """Join the sets of i and j; the smaller root index becomes the root."""
+    ri = _find(parent, i)
+    rj = _find(parent, j)
+    if ri < rj:
+        parent[rj] = ri
+    elif rj < ri:
+        parent[ri] = rj
 
 
 @numba.njit(cache=True)
