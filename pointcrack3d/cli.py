@@ -311,6 +311,8 @@ def _cmd_detect(args: argparse.Namespace) -> int:
 
     from pointcrack3d.config import save_config
     from pointcrack3d.errors import OutputExistsError
+    from pointcrack3d.io import format_of
+    from pointcrack3d.io._common import check_input_path
     from pointcrack3d.model_file import default_model_path, load_model
     from pointcrack3d.predict import (
         detect_cloud,
@@ -333,7 +335,8 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     out = Path(args.out)
     plans = []
     for scan in args.scans:
-        src = Path(scan)
+        src = check_input_path(scan)  # every scan checked before any work starts
+        format_of(src)
         suffix = "." + args.format.lstrip(".") if args.format else src.suffix.lower()
         if suffix == ".e57":  # E57 is read-only: write the labelled cloud as PLY
             suffix = ".ply"

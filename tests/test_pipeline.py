@@ -174,3 +174,10 @@ def test_bad_model_file_is_a_clear_error(scan, tmp_path, capsys):
         )
         == 1
     )
+
+
+def test_detect_checks_every_scan_before_starting(scan, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["detect", str(scan), str(tmp_path / "missing.ply"), "-o", str(out)]) == 1
+    assert "missing.ply: no such file" in capsys.readouterr().err
+    assert not (out / "scan.cracks.ply").exists()

@@ -2,8 +2,9 @@
 # Re-create it with:  bash scripts/train_default_model.sh
 # Deviations from the paper's settings, for training on a 2-core CPU in minutes, not days:
 # 1024 points per 0.5 m tile (paper 2048), a quarter-width network, 20 epochs with the learning
-# rate halved every 5 (paper 101 / 10), 4 translated copies (paper 10), and half of the surface
-# far from cracks added as hard negatives (paper: crack-centred set only).
+# rate halved every 5 (paper 101 / 10), 4 translated copies (paper 10), and all of the surface
+# kept (train.negatives = 1; paper: crack-centred set only), so that training tiles hold the
+# same surroundings as the tiles of a whole scan at detection.
 tile:
   size: 0.5
   n_points: 1024
@@ -31,7 +32,7 @@ train:
   jitter_sigma: 0.001
   jitter_clip: 0.005
   edge_distance: 0.15
-  negatives: 0.5
+  negatives: 1.0
   val_fraction: 0.3333333333333333
   seed: 0
   device: auto
