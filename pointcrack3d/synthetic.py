@@ -183,7 +183,7 @@ _CLIFF = {
     "benchmark": dict(
         size=(8.0, 5.0),
         n_cracks=60,
-        spacing=0.00175,
+        spacing=0.0016,
         cell=0.00175,
         distance=(5.0, 6.0),
         width_range=(0.005, 0.35),
