@@ -44,7 +44,7 @@ train:
   device: auto
   threads: 0
 detect:
-  threshold: 0.59
+  threshold: null
   radius: 0.04
   min_points: 20
   stride: null
@@ -53,3 +53,11 @@ detect:
 synth:
   preset: tiny
   seed: 0
+  kind: null
+  size: []
+  n_cracks: null
+  spacing: null
+  n_scans: null
+  survey_offset: []
+  orientation: []
+  width_range: []

@@ -293,7 +293,9 @@ def _add_detect_parser(sub) -> None:
     p.add_argument("-o", "--out", required=True, metavar="OUTDIR", help="output folder")
     p.add_argument("--model", metavar="FILE", help="model file (default: the shipped model)")
     p.add_argument("--format", metavar="SUFFIX", help="output cloud format, e.g. ply, laz, npz")
-    p.add_argument("--threshold", type=float, help="Δ_H, crack probability threshold (0.59)")
+    p.add_argument(
+        "--threshold", type=float, help="Δ_H, crack probability threshold (default: the model's)"
+    )
     p.add_argument("--radius", type=float, help="Δ_r, clustering distance in metres (0.04)")
     p.add_argument("--min-points", type=int, help="Δ_n, smallest crack in points (20)")
     p.add_argument("--stride", type=float, help="tile stride in metres (default: tile size)")
@@ -308,6 +310,7 @@ def _add_detect_parser(sub) -> None:
 
 def _cmd_detect(args: argparse.Namespace) -> int:
     import time
+    from dataclasses import replace
 
     from pointcrack3d.config import save_config
     from pointcrack3d.errors import OutputExistsError
@@ -318,6 +321,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
         detect_cloud,
         detection_outputs,
         resolve_device,
+        resolve_threshold,
         write_detection,
     )
 
@@ -348,6 +352,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
         plans.append((scan, outputs))
     model_path = Path(args.model) if args.model else default_model_path()
     bundle = load_model(model_path, device=resolve_device(config.detect.device))
+    config = replace(config, detect=resolve_threshold(config.detect, bundle))
     out.mkdir(parents=True, exist_ok=True)
     resolved = out / "detect.config.yaml"
     save_config(config, resolved)
@@ -391,7 +396,9 @@ def _add_evaluate_parser(sub) -> None:
     p.add_argument("--alpha", type=float, default=0.5, help="overlap α of a hit (default 0.5)")
     p.add_argument("--wide", type=float, default=0.03, help="'wide' crack width in m (0.03)")
     p.add_argument(
-        "--threshold", type=float, help="Δ_H for the raw point-wise scores (default: detect's)"
+        "--threshold",
+        type=float,
+        help="Δ_H for the raw point-wise scores (default: detect.config.yaml beside the cloud)",
     )
     p.add_argument(
         "-o",
@@ -406,13 +413,18 @@ def _add_evaluate_parser(sub) -> None:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from pointcrack3d.config import PAPER_THRESHOLD, load_config
     from pointcrack3d.evaluate import evaluate_many, metrics_markdown
     from pointcrack3d.metrics import write_metrics
 
     config = _resolve_config(args, {"threshold": "detect.threshold"})
+    threshold = config.detect.threshold
+    if threshold is None:  # the Δ_H detect used, from the configuration it wrote
+        beside = Path(args.clouds[0]).parent / "detect.config.yaml"
+        threshold = load_config(beside).detect.threshold if beside.is_file() else None
     clouds = [read_input(path, args) for path in args.clouds]
     rows = evaluate_many(
-        clouds, alpha=args.alpha, wide=args.wide, threshold=config.detect.threshold
+        clouds, alpha=args.alpha, wide=args.wide, threshold=threshold or PAPER_THRESHOLD
     )
     print(metrics_markdown(rows))
     if args.out:

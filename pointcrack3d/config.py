@@ -102,12 +102,18 @@ class TrainConfig:
     threads: int = 0
 
 
+#: The paper's Δ_H (Table V), used for models that carry no threshold of their own.
+PAPER_THRESHOLD = 0.59
+
+
 @dataclass(frozen=True)
 class DetectConfig:
     """Detection: merge, threshold and cluster (paper §III-C, Table V defaults).
 
     Attributes:
-        threshold: Probability Δ_H at or above which a point is a crack point.
+        threshold: Probability Δ_H at or above which a point is a crack point; None = the
+            model's own, chosen on validation data when it was trained (0.59, the paper's,
+            for a model without one).
         radius: Points closer than Δ_r metres belong to one crack.
         min_points: Clusters with fewer than Δ_n points are dropped.
         stride: Tile stride at detection in metres (None = the model's tile size).
@@ -115,7 +121,7 @@ class DetectConfig:
         device: "cpu", "cuda" or "auto".
     """
 
-    threshold: float = 0.59
+    threshold: float | None = None
     radius: float = 0.04
     min_points: int = 20
     stride: float | None = None

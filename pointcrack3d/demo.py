@@ -29,7 +29,12 @@ def run_demo(
     from pointcrack3d.io import write_cloud
     from pointcrack3d.metrics import write_metrics
     from pointcrack3d.model_file import default_model_path, load_model
-    from pointcrack3d.predict import detect_cloud, detection_outputs, write_detection
+    from pointcrack3d.predict import (
+        detect_cloud,
+        detection_outputs,
+        resolve_threshold,
+        write_detection,
+    )
     from pointcrack3d.report import render_cloud
     from pointcrack3d.synthetic import make_scene, write_crack_truth
 
@@ -40,9 +45,9 @@ def run_demo(
     write_crack_truth(
         scene, out / "truth.cracks.csv", out / "truth.cracks.json", overwrite=overwrite
     )
-    config = DetectConfig()
-    save_config(config, out / "detect.config.yaml")
     bundle = load_model(model or default_model_path())
+    config = resolve_threshold(DetectConfig(), bundle)
+    save_config(config, out / "detect.config.yaml")
     detection = detect_cloud(scene.cloud, bundle, config, progress=progress)
     outputs = detection_outputs(out, "scan", ".ply")
     labelled = write_detection(scene.cloud, detection, outputs, overwrite=overwrite)

@@ -113,6 +113,17 @@ def predict_cloud(
     return result
 
 
+def resolve_threshold(config: DetectConfig, bundle: ModelBundle) -> DetectConfig:
+    """``config`` with Δ_H filled in: the given one, else the model's, else the paper's."""
+    from dataclasses import replace
+
+    from pointcrack3d.config import PAPER_THRESHOLD
+
+    if config.threshold is not None:
+        return config
+    return replace(config, threshold=float(bundle.meta.get("threshold", PAPER_THRESHOLD)))
+
+
 @dataclass
 class Detection:
     """What detection found in one cloud.
@@ -137,12 +148,16 @@ def detect_cloud(
     *,
     progress: bool = False,
 ) -> Detection:
-    """Probabilities, crack instances (threshold Δ_H, radius Δ_r, size Δ_n) and measurements."""
+    """Probabilities, crack instances (threshold Δ_H, radius Δ_r, size Δ_n) and measurements.
+
+    A ``config.threshold`` of None takes the model's own (see :func:`resolve_threshold`).
+    """
     from pointcrack3d.cluster import cluster_cracks
     from pointcrack3d.measure import measure_cracks, surface_near
 
     if len(cloud) == 0:
         raise BadInputError(cloud.meta.get("path"), "the cloud has no points")
+    config = resolve_threshold(config, bundle)
     timings: dict[str, float] = {}
     probs = predict_cloud(
         cloud,

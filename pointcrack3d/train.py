@@ -1,6 +1,7 @@
 """Training on labelled scans (paper §IV): crack-centred tiles, focal loss, Adam, step decay.
 
-The run folder holds ``model.safetensors`` (best validation F1), ``last.safetensors``,
+The run folder holds ``model.safetensors`` (best validation F1, with the Δ_H that maximises
+that F1 recorded in it when training completes), ``last.safetensors``,
 ``last.ckpt`` (everything ``--resume`` needs), ``log.csv``, TensorBoard events under ``tb/``
 and the resolved ``config.yaml``. Every random choice of epoch ``e`` is drawn from generators
 seeded with ``(seed, e)``, so a resumed run continues exactly as an uninterrupted one would.
@@ -152,33 +153,105 @@ def _loss(logits: torch.Tensor, target: torch.Tensor, config: Config) -> torch.T
     raise PointCrackError(f"train.loss {tc.loss!r}: expected 'focal' or 'bce'")
 
 
+def _predict_tiles(model, tiles: TileSet, config: Config, device) -> tuple[np.ndarray, float]:
+    """Sample probabilities (T, n) of the tiles and their mean loss."""
+    model.eval()
+    losses, probs = [], []
+    bs = max(1, config.train.batch_size)
+    with torch.inference_mode():
+        for i in range(0, len(tiles), bs):
+            x = torch.from_numpy(tiles.coords[i : i + bs]).to(device)
+            f = None
+            if tiles.feats.shape[2]:
+                f = torch.from_numpy(tiles.feats[i : i + bs]).to(device)
+            y = torch.from_numpy(tiles.labels[i : i + bs]).to(device)
+            logits = model(x, f)
+            losses.append(float(_loss(logits, y, config)) * x.shape[0])
+            probs.append(torch.sigmoid(logits).float().cpu().numpy())
+    return np.concatenate(probs), sum(losses) / len(tiles)
+
+
 def _evaluate(model, tiles: TileSet, config: Config, device) -> dict[str, float]:
     from pointcrack3d.metrics import point_metrics
 
     if len(tiles) == 0:
         return {"val_loss": math.nan, "precision": math.nan, "recall": math.nan, "f1": math.nan}
-    model.eval()
-    losses, preds = [], []
-    bs = max(1, config.train.batch_size)
-    with torch.inference_mode():
-        for i in range(0, len(tiles), bs):
-            x = torch.from_numpy(tiles.coords[i : i + bs]).to(device)
-            f = (
-                torch.from_numpy(tiles.feats[i : i + bs]).to(device)
-                if tiles.feats.shape[2]
-                else None
-            )
-            y = torch.from_numpy(tiles.labels[i : i + bs]).to(device)
-            logits = model(x, f)
-            losses.append(float(_loss(logits, y, config)) * x.shape[0])
-            preds.append((torch.sigmoid(logits) >= 0.5).cpu().numpy())
-    m = point_metrics(tiles.labels.reshape(-1) > 0, np.concatenate(preds).reshape(-1))
-    return {
-        "val_loss": sum(losses) / len(tiles),
-        "precision": m["precision"],
-        "recall": m["recall"],
-        "f1": m["f1"],
-    }
+    probs, loss = _predict_tiles(model, tiles, config, device)
+    m = point_metrics(tiles.labels.reshape(-1) > 0, probs.reshape(-1) >= 0.5)
+    return {"val_loss": loss, "precision": m["precision"], "recall": m["recall"], "f1": m["f1"]}
+
+
+def best_threshold(truth: np.ndarray, probs: np.ndarray) -> tuple[float, float]:
+    """The probability threshold (0.01 steps) with the best point F1, and that F1.
+
+    Ties go to the lowest threshold (more recall), as missed cracks cost more than false ones.
+    """
+    truth = np.asarray(truth).reshape(-1) > 0
+    probs = np.asarray(probs, dtype=np.float64).reshape(-1)
+    grid = np.round(np.arange(0.01, 1.0, 0.01), 2)
+    bins = np.clip(np.floor(probs * 100 + 1e-9).astype(np.int64), 0, 100)
+    pos = np.bincount(bins[truth], minlength=101)[::-1].cumsum()[::-1]  # count of >= bin
+    neg = np.bincount(bins[~truth], minlength=101)[::-1].cumsum()[::-1]
+    k = np.arange(1, 100)
+    tp, fp = pos[k], neg[k]
+    fn = truth.sum() - tp
+    f1 = np.where(tp > 0, 2 * tp / np.maximum(2 * tp + fp + fn, 1), 0.0)
+    i = int(np.argmax(f1))
+    return float(grid[i]), float(f1[i])
+
+
+def prepare_data(clouds: Sequence[PointCloud], config: Config):
+    """Training and validation tiles and the feature normaliser (a pure function of the seed).
+
+    Returns:
+        (train_tiles, val_tiles, normalizer or None).
+    """
+    from pointcrack3d.tiling import FeatureNormalizer, cloud_features
+
+    tc = config.train
+    split_rng = np.random.default_rng([tc.seed, 7])
+    train_parts, val_parts = [], []
+    for cloud in clouds:
+        tr, va = split_training_points(cloud, config, split_rng)
+        train_parts.append(cloud.subset(tr))
+        if va.size:
+            val_parts.append(cloud.subset(va))
+    features = config.model.features
+    normalizer = None
+    if features:
+        normalizer = FeatureNormalizer.fit(
+            np.concatenate([cloud_features(c, features) for c in train_parts])
+        )
+    train_tiles = build_tiles(
+        train_parts, config, normalizer, copies=tc.augment_copies, seed=tc.seed
+    )
+    val_tiles = build_tiles(val_parts, config, normalizer, copies=0, seed=tc.seed + 1)
+    if len(train_tiles) == 0:
+        raise BadInputError(
+            None,
+            f"no training tile has {config.tile.min_points} points: lower tile.min_points "
+            "or use denser scans",
+        )
+    return train_tiles, val_tiles, normalizer
+
+
+def store_threshold(model_path: str | Path, val_tiles: TileSet, config: Config) -> float | None:
+    """Choose Δ_H for a trained model on its validation tiles and record it in the model file.
+
+    The model's own probabilities set the scale (a focal loss with large γ leaves them near
+    0.5), so detection uses this threshold unless one is given. Returns it, or None when
+    there is no validation tile.
+    """
+    from pointcrack3d.model_file import load_model
+
+    if len(val_tiles) == 0:
+        return None
+    bundle = load_model(model_path)
+    probs, _ = _predict_tiles(bundle.model, val_tiles, config, torch.device("cpu"))
+    threshold, f1 = best_threshold(val_tiles.labels, probs)
+    bundle.meta.update({"threshold": threshold, "threshold_val_f1": f1})
+    save_model(bundle, model_path, overwrite=True)
+    return threshold
 
 
 def train_model(
@@ -206,7 +279,7 @@ def train_model(
 
     from pointcrack3d.model import PointConvSegNet, feature_channels
     from pointcrack3d.predict import resolve_device
-    from pointcrack3d.tiling import FeatureNormalizer, cloud_features, jitter
+    from pointcrack3d.tiling import jitter
 
     out = Path(out_dir)
     ckpt_path = out / "last.ckpt"
@@ -221,30 +294,8 @@ def train_model(
     device = resolve_device(tc.device)
 
     # Data: the split and the tiles are a pure function of the seed, so resume rebuilds them.
-    split_rng = np.random.default_rng([tc.seed, 7])
-    train_parts, val_parts = [], []
-    for cloud in clouds:
-        tr, va = split_training_points(cloud, config, split_rng)
-        train_parts.append(cloud.subset(tr))
-        if va.size:
-            val_parts.append(cloud.subset(va))
+    train_tiles, val_tiles, normalizer = prepare_data(clouds, config)
     features = config.model.features
-    if features:
-        normalizer = FeatureNormalizer.fit(
-            np.concatenate([cloud_features(c, features) for c in train_parts])
-        )
-    else:
-        normalizer = None
-    train_tiles = build_tiles(
-        train_parts, config, normalizer, copies=tc.augment_copies, seed=tc.seed
-    )
-    val_tiles = build_tiles(val_parts, config, normalizer, copies=0, seed=tc.seed + 1)
-    if len(train_tiles) == 0:
-        raise BadInputError(
-            None,
-            f"no training tile has {config.tile.min_points} points: lower tile.min_points "
-            "or use denser scans",
-        )
     pos = float(train_tiles.labels.mean())
 
     torch.manual_seed(tc.seed)
@@ -348,6 +399,8 @@ def train_model(
             on_epoch(row)
     if writer is not None:
         writer.close()
+    if end == tc.epochs:
+        store_threshold(best_path, val_tiles, config)
     return best_path
 
 

@@ -11,7 +11,7 @@ import torch
 
 from pointcrack3d.cli import main
 from pointcrack3d.cloud import PointCloud
-from pointcrack3d.config import Config, apply_overrides
+from pointcrack3d.config import Config, apply_overrides, load_config
 from pointcrack3d.io import read_cloud, write_cloud
 from pointcrack3d.model_file import load_model
 
@@ -60,6 +60,7 @@ def test_train_writes_the_run_folder(trained):
     assert all(np.isfinite(float(r["train_loss"])) for r in rows)
     bundle = load_model(trained / "model.safetensors")
     assert bundle.tile.n_points == 256 and bundle.features == ("rgb", "intensity")
+    assert 0 < bundle.meta["threshold"] < 1  # chosen on the validation tiles
 
 
 def test_resume_reaches_the_same_weights(scan, tmp_path):
@@ -109,7 +110,8 @@ def test_detect_labels_every_point_in_order(scan, trained, tmp_path):
     assert ids.dtype == np.int32
     table = json.loads((out / "scan.cracks.json").read_text())
     assert len(table) == len(np.unique(ids[ids > 0]))
-    assert (out / "scan.cracks.csv").is_file() and (out / "detect.config.yaml").is_file()
+    assert (out / "scan.cracks.csv").is_file()
+    assert load_config(out / "detect.config.yaml").detect.threshold == 0.3
     # outputs are not overwritten without --overwrite
     assert (
         main(

@@ -91,3 +91,16 @@ def test_model_file_round_trip_and_refusals(tmp_path):
     save_file({"w": torch.zeros(2)}, str(tmp_path / "other.safetensors"))
     with pytest.raises(ModelFileError, match="not a PointCrack3D model"):
         load_model(tmp_path / "other.safetensors")
+
+
+def test_best_threshold_on_a_hand_made_case():
+    from pointcrack3d.train import best_threshold
+
+    truth = np.array([1, 1, 1, 0, 0, 0, 0, 0])
+    probs = np.array([0.9, 0.55, 0.45, 0.5, 0.3, 0.2, 0.1, 0.05])
+    # any cut in (0.30, 0.45] takes the three crack points and one surface point: F1 = 6/7,
+    # the best; the lowest such step is 0.31
+    t, f1 = best_threshold(truth, probs)
+    assert t == 0.31 and f1 == pytest.approx(6 / 7)
+    t, f1 = best_threshold(np.array([1, 0]), np.array([0.8, 0.2]))
+    assert t == 0.21 and f1 == 1.0  # ties go to the lowest threshold
