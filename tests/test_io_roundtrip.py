@@ -127,3 +127,17 @@ def test_format_given_explicitly_not_from_temp_name(tmp_path, rng):
     cloud = _cloud(rng, 10)
     path = write_cloud(cloud, tmp_path / "c.bin", format="ply")
     assert path.read_bytes().startswith(b"ply\n")
+
+
+def test_outputs_get_the_permissions_of_an_ordinary_new_file(tmp_path, tiny_cloud):
+    import os
+    import stat
+
+    from pointcrack3d.io import write_cloud
+
+    umask = os.umask(0o022)
+    try:
+        path = write_cloud(tiny_cloud, tmp_path / "a.ply")
+    finally:
+        os.umask(umask)
+    assert stat.S_IMODE(path.stat().st_mode) == 0o644

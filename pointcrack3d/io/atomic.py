@@ -30,6 +30,9 @@ def atomic_path(path: str | os.PathLike[str], overwrite: bool = False) -> Iterat
     folder.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".part{path.suffix}", dir=folder)
     os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)  # as an ordinary new file would be, not mkstemp's 0600
     tmp_path = Path(tmp)
     try:
         yield tmp_path
