@@ -51,6 +51,10 @@ __all__ = ["CrackMeasure", "measure_cracks", "write_crack_table"]
 
 #: Radius in metres of the surface neighbourhood used for the plane when ``surface_xyz`` is given.
 SURFACE_RADIUS = 0.15
+#: At most this many surface points (a seeded random subset) are used for the planes.
+MAX_SURFACE = 200_000
+#: Crack points (evenly spaced in input order) whose surface neighbourhoods make the plane.
+PLANE_PROBES = 64
 #: Pixels per crack above which the raster is made coarser (bounds time and memory).
 MAX_PIXELS = 400_000
 #: Projected points closer than this (metres) are merged before measuring.
@@ -270,9 +274,13 @@ def measure_cracks(
             raise BadInputError(
                 None, f"surface_xyz must have shape (S, 3), got {surface_xyz.shape}"
             )
+        if surface_xyz.shape[0] > MAX_SURFACE:  # a plane needs hundreds of points, not millions
+            keep = np.random.default_rng(0).choice(len(surface_xyz), MAX_SURFACE, replace=False)
+            surface_xyz = surface_xyz[np.sort(keep)]
         if surface_xyz.shape[0] >= 3:
             origin = surface_xyz.mean(axis=0)
             tree = cKDTree(surface_xyz - origin)
+            in_reach = np.zeros(len(surface_xyz), dtype=bool)
 
     order = np.argsort(crack_ids, kind="stable")
     sorted_ids = crack_ids[order]
@@ -289,8 +297,11 @@ def measure_cracks(
         axes = _pca_axes(local) if len(local) >= 3 else np.eye(3)
         normal = axes[:, 2]
         if tree is not None:
-            probe = local[:: max(1, len(local) // 256)] + (centroid - origin)
-            near = np.unique(np.concatenate(tree.query_ball_point(probe, SURFACE_RADIUS)))
+            probe = local[:: max(1, len(local) // PLANE_PROBES)] + (centroid - origin)
+            in_reach[:] = False
+            for hits in tree.query_ball_point(probe, SURFACE_RADIUS):
+                in_reach[hits] = True
+            near = np.flatnonzero(in_reach)
             if near.size >= 3:
                 normal = _pca_axes(tree.data[near.astype(np.int64)])[:, 2]
         # In-plane axes: the crack's principal directions after projection onto the plane.
