@@ -87,10 +87,11 @@ def render_cloud(
         layers = [(truth[idx], FN_COLOUR, "labelled crack")]
     order = np.argsort(p[:, 2])  # draw far points first
     span = np.ptp(p[:, :2], axis=0).max() if idx.size else 1.0
-    size = float(np.clip(3e4 / max(idx.size, 1), 0.05, 4.0))
+    size = float(np.clip(1.5e5 / max(idx.size, 1), 0.05, 6.0))
     extent = np.ptp(p[:, :2], axis=0) if idx.size else np.ones(2)
     aspect = float(np.clip(extent[1] / max(extent[0], 1e-9), 0.3, 3.0))
     fig, ax = plt.subplots(figsize=(10, 10 * aspect), dpi=110)
+    ax.set_facecolor("0.2")  # dark ground so that rock colours and gaps both show
     ax.scatter(p[order, 0], p[order, 1], c=colour[order], s=size, marker=".", linewidths=0)
     for mask, c, label in layers:
         if mask.any():
