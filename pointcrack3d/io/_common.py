@@ -282,3 +282,12 @@ def output_columns(cloud: PointCloud, *, source_names: bool = True) -> dict[str,
                 raise BadInputError(None, f"field '{key}' clashes with another attribute's name")
             out[key] = column
     return out
+
+
+def little_endian_body(columns: Sequence[tuple[str, np.ndarray]]) -> np.ndarray:
+    """One little-endian structured array holding the (name, values) columns, for writing."""
+    dtype = np.dtype([(name, "<" + values.dtype.str[1:]) for name, values in columns])
+    body = np.empty(len(columns[0][1]) if columns else 0, dtype=dtype)
+    for name, values in columns:
+        body[name] = values
+    return body

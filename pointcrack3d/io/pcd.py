@@ -15,7 +15,7 @@ import numpy as np
 
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.errors import BadInputError
-from pointcrack3d.io._common import assemble, check_count, output_columns
+from pointcrack3d.io._common import assemble, check_count, little_endian_body, output_columns
 from pointcrack3d.io._text import parse_table
 
 _KEYS = ("VERSION", "FIELDS", "SIZE", "TYPE", "COUNT", "WIDTH", "HEIGHT", "VIEWPOINT", "POINTS")
@@ -131,10 +131,7 @@ def write_pcd(cloud: PointCloud, path: str | os.PathLike[str]) -> Path:
         if value.dtype.kind not in "iuf" or not name or any(c.isspace() for c in name):
             raise BadInputError(path, f"field '{name}' ({value.dtype}) cannot be stored in PCD")
         cols.append((name, value))
-    dtype = np.dtype([(n, "<" + v.dtype.str[1:]) for n, v in cols])
-    body = np.empty(len(cloud), dtype=dtype)
-    for n, v in cols:
-        body[n] = v
+    body = little_endian_body(cols)
     kinds = {"f": "F", "i": "I", "u": "U"}
     lines = [
         "# .PCD v0.7 - Point Cloud Data file format (written by pointcrack3d)",

@@ -16,7 +16,7 @@ import numpy as np
 
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.errors import BadInputError
-from pointcrack3d.io._common import assemble, check_count, output_columns
+from pointcrack3d.io._common import assemble, check_count, little_endian_body, output_columns
 from pointcrack3d.io._text import parse_table
 
 _TYPES = {
@@ -159,10 +159,7 @@ def write_ply(cloud: PointCloud, path: str | os.PathLike[str]) -> Path:
         if not name or any(c.isspace() for c in name):
             raise BadInputError(path, f"field name '{name}' cannot be a PLY property name")
         cols.append((name, value))
-    dtype = np.dtype([(name, "<" + v.dtype.str[1:]) for name, v in cols])
-    body = np.empty(len(cloud), dtype=dtype)
-    for name, value in cols:
-        body[name] = value
+    body = little_endian_body(cols)
     lines = ["ply", "format binary_little_endian 1.0", "comment written by pointcrack3d",
              f"element vertex {len(cloud)}"]  # fmt: skip
     lines += [f"property {_NAMES[v.dtype.str[1:]]} {name}" for name, v in cols]
