@@ -92,6 +92,15 @@ def _below(state: np.ndarray, k: int) -> int:
     return min(v, k - 1)
 
 
+@numba.njit(cache=True, inline="always")
+def _cell(pts: np.ndarray, i: int, inv: float, g: int) -> tuple[int, int, int, int]:
+    """Grid cell (ix, iy, iz) of point i on a g^3 grid of cells 1/inv wide, and its key."""
+    ix = min(max(int(pts[i, 0] * inv), 0), g - 1)
+    iy = min(max(int(pts[i, 1] * inv), 0), g - 1)
+    iz = min(max(int(pts[i, 2] * inv), 0), g - 1)
+    return ix, iy, iz, (ix * g + iy) * g + iz
+
+
 @numba.njit(cache=True)
 def _find(tkeys: np.ndarray, key: int, mask: int) -> int:
     """Slot of ``key`` in an open-addressing table (-1 marks an empty slot)."""
@@ -196,10 +205,7 @@ def _voxel_core(pts, size, n, seed, sample_out, owner_out):
         for i in range(m):
             if occ + (m - i) < n:
                 break
-            ix = min(max(int(pts[i, 0] * inv), 0), g - 1)
-            iy = min(max(int(pts[i, 1] * inv), 0), g - 1)
-            iz = min(max(int(pts[i, 2] * inv), 0), g - 1)
-            key = (ix * g + iy) * g + iz
+            ix, iy, iz, key = _cell(pts, i, inv, g)
             slot = _find(tkeys, key, mask)
             if tkeys[slot] == -1:
                 tkeys[slot] = key
@@ -218,10 +224,7 @@ def _voxel_core(pts, size, n, seed, sample_out, owner_out):
     tkeys[:] = -1
     occ = 0
     for i in range(m):
-        ix = min(max(int(pts[i, 0] * inv), 0), g - 1)
-        iy = min(max(int(pts[i, 1] * inv), 0), g - 1)
-        iz = min(max(int(pts[i, 2] * inv), 0), g - 1)
-        key = (ix * g + iy) * g + iz
+        ix, iy, iz, key = _cell(pts, i, inv, g)
         slot = _find(tkeys, key, mask)
         if tkeys[slot] == -1:
             tkeys[slot] = key
