@@ -10,7 +10,6 @@ seeded with ``(seed, e)``, so a resumed run continues exactly as an uninterrupte
 from __future__ import annotations
 
 import csv
-import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -21,7 +20,7 @@ import numpy as np
 import torch
 
 from pointcrack3d.cloud import PointCloud
-from pointcrack3d.config import Config, save_config
+from pointcrack3d.config import Config, config_to_dict, save_config
 from pointcrack3d.errors import BadInputError, PointCrackError
 from pointcrack3d.model_file import ModelBundle, save_model
 
@@ -317,7 +316,7 @@ def train_model(
         "train_tiles": len(train_tiles),
         "val_tiles": len(val_tiles),
         "pos_fraction": pos,
-        "config": json.loads(json.dumps(_plain(config))),
+        "config": config_to_dict(config),
     }
     norm_dict = normalizer.to_dict() if normalizer is not None else {}
 
@@ -425,9 +424,3 @@ def _tensorboard(folder: Path):
     except ImportError:
         return None
     return SummaryWriter(log_dir=str(folder))
-
-
-def _plain(config: Config) -> dict:
-    from pointcrack3d.config import config_to_dict
-
-    return config_to_dict(config)
