@@ -26,6 +26,12 @@ SMALL = [
 ]
 
 
+def _detect(scan, out, model, *extra: str) -> int:
+    """Exit code of ``pointcrack3d detect SCAN -o OUT --model MODEL [extra]``."""
+    argv = ["detect", str(scan), "-o", str(out), "--model", str(model), "--no-progress"]
+    return main(argv + list(extra))
+
+
 def _set_args(values):
     out = []
     for v in values:
@@ -84,20 +90,7 @@ def test_resume_reaches_the_same_weights(scan, tmp_path):
 
 def test_detect_labels_every_point_in_order(scan, trained, tmp_path):
     out = tmp_path / "out"
-    code = main(
-        [
-            "detect",
-            str(scan),
-            "-o",
-            str(out),
-            "--model",
-            str(trained / "model.safetensors"),
-            "--threshold",
-            "0.3",
-            "--no-progress",
-        ]
-    )
-    assert code == 0
+    assert _detect(scan, out, trained / "model.safetensors", "--threshold", "0.3") == 0
     cloud = read_cloud(scan)
     labelled = read_cloud(out / "scan.cracks.ply")
     assert len(labelled) == len(cloud)
@@ -113,20 +106,7 @@ def test_detect_labels_every_point_in_order(scan, trained, tmp_path):
     assert (out / "scan.cracks.csv").is_file()
     assert load_config(out / "detect.config.yaml").detect.threshold == 0.3
     # outputs are not overwritten without --overwrite
-    assert (
-        main(
-            [
-                "detect",
-                str(scan),
-                "-o",
-                str(out),
-                "--model",
-                str(trained / "model.safetensors"),
-                "--no-progress",
-            ]
-        )
-        == 1
-    )
+    assert _detect(scan, out, trained / "model.safetensors") == 1
     assert main(["evaluate", str(out / "scan.cracks.ply"), "-o", str(out / "metrics")]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["alpha"] == 0.5 and 0 <= metrics["cr_det"] <= 1
@@ -138,20 +118,7 @@ def test_detect_on_a_scan_without_cracks_gives_an_empty_table(trained, tmp_path)
     plane = PointCloud(xyz=xyz, rgb=np.full((5000, 3), 120), intensity=np.full(5000, 0.5))
     scan = write_cloud(plane, tmp_path / "plane.ply")
     out = tmp_path / "out"
-    code = main(
-        [
-            "detect",
-            str(scan),
-            "-o",
-            str(out),
-            "--model",
-            str(trained / "model.safetensors"),
-            "--threshold",
-            "1.0",
-            "--no-progress",
-        ]
-    )
-    assert code == 0
+    assert _detect(scan, out, trained / "model.safetensors", "--threshold", "1.0") == 0
     assert json.loads((out / "plane.cracks.json").read_text()) == []
     rows = list(csv.reader(open(out / "plane.cracks.csv")))
     assert len(rows) == 1  # header only
@@ -160,22 +127,10 @@ def test_detect_on_a_scan_without_cracks_gives_an_empty_table(trained, tmp_path)
 def test_bad_model_file_is_a_clear_error(scan, tmp_path, capsys):
     bad = tmp_path / "model.safetensors"
     bad.write_bytes(b"not a model at all")
-    assert main(["detect", str(scan), "-o", str(tmp_path / "o"), "--model", str(bad)]) == 1
+    assert _detect(scan, tmp_path / "o", bad) == 1
     err = capsys.readouterr().err
     assert "model.safetensors" in err and "Traceback" not in err
-    assert (
-        main(
-            [
-                "detect",
-                str(scan),
-                "-o",
-                str(tmp_path / "o"),
-                "--model",
-                str(tmp_path / "missing.safetensors"),
-            ]
-        )
-        == 1
-    )
+    assert _detect(scan, tmp_path / "o", tmp_path / "missing.safetensors") == 1
 
 
 def test_detect_checks_every_scan_before_starting(scan, tmp_path, capsys):
