@@ -69,11 +69,11 @@ def predict_cloud(
     from tqdm import tqdm
 
     from pointcrack3d.merge import ProbabilityMerger
-    from pointcrack3d.tiling import FeatureNormalizer, cloud_features, iter_tiles, tile_coordinates
+    from pointcrack3d.tiling import CloudFeatures, FeatureNormalizer, iter_tiles, tile_coordinates
 
     device = torch.device(device)
     tile_cfg = bundle.tile
-    feats_all = cloud_features(cloud, bundle.features) if bundle.features else None
+    source = CloudFeatures(cloud, bundle.features) if bundle.features else None
     normalizer = FeatureNormalizer.from_dict(bundle.normalizer) if bundle.features else None
     merger = ProbabilityMerger(len(cloud))
     tiles = iter_tiles(cloud.xyz, tile_cfg, rng=0, for_training=False, stride=stride)
@@ -85,8 +85,8 @@ def predict_cloud(
         for batch in _batches(tiles, max(1, batch_size)):
             coords = np.stack([tile_coordinates(cloud.xyz, t, tile_cfg.size) for t in batch])
             feats = None
-            if feats_all is not None:
-                feats = np.stack([normalizer.transform(feats_all[t.sample]) for t in batch])
+            if source is not None:
+                feats = np.stack([normalizer.transform(source.take(t.sample)) for t in batch])
             now = time.perf_counter()
             spent["tile"] += now - clock
             clock = now

@@ -28,10 +28,13 @@ import numpy as np
 
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.config import TileConfig
+from pointcrack3d.descriptors import DESCRIPTOR_NAMES, LocalShape
 from pointcrack3d.errors import BadInputError, ConfigError
 
-#: Feature names understood by :func:`cloud_features`, with their column counts.
-FEATURE_COLUMNS = {"rgb": 3, "intensity": 1}
+#: Feature names understood by :func:`cloud_features`, with their column counts: the scan's
+#: colour and intensity (paper Table III) and the full-resolution shape descriptors of
+#: :mod:`pointcrack3d.descriptors`.
+FEATURE_COLUMNS = {"rgb": 3, "intensity": 1, "local": len(DESCRIPTOR_NAMES)}
 
 #: Finest grid Algorithm 1 tries (cells per cube side) before giving up on separating points.
 GRID_CAP = 4096
@@ -588,30 +591,54 @@ def tile_coordinates(xyz: np.ndarray, tile: Tile, size: float) -> np.ndarray:
 # Features, normalisation and augmentation
 
 
-def cloud_features(cloud: PointCloud, names: Sequence[str]) -> np.ndarray:
-    """The raw per-point features beside xyz, as (N, C) float32 columns in the order of names.
+class CloudFeatures:
+    """The raw per-point features beside xyz of one cloud, for any of its points on demand.
 
-    "rgb" gives 3 columns (0..255), "intensity" 1 column.
+    Columns come in the order of ``names``: "rgb" gives 3 (0..255), "intensity" 1, "local" the
+    :data:`~pointcrack3d.descriptors.DESCRIPTOR_NAMES` columns, computed from the whole cloud
+    only for the points asked for (detection needs them only at the tiles' samples).
 
     Raises:
         ConfigError: A name is not a known feature.
         BadInputError: The cloud lacks a requested attribute (names the file when known).
     """
-    cols = []
-    for name in names:
-        if name not in FEATURE_COLUMNS:
-            raise ConfigError(f"unknown feature {name!r}; known: {sorted(FEATURE_COLUMNS)}")
-        value = getattr(cloud, name)
-        if value is None:
-            raise BadInputError(
-                cloud.meta.get("path"),
-                f"the model needs feature '{name}' but the cloud has no {name}; use a scan "
-                f"with {name} or a model trained without it",
-            )
-        cols.append(np.asarray(value, dtype=np.float32).reshape(len(cloud), -1))
-    if not cols:
-        return np.zeros((len(cloud), 0), np.float32)
-    return np.concatenate(cols, axis=1)
+
+    def __init__(self, cloud: PointCloud, names: Sequence[str]) -> None:
+        self.names = tuple(names)
+        self._columns: list[np.ndarray | None] = []
+        self._shape = None
+        for name in self.names:
+            if name not in FEATURE_COLUMNS:
+                raise ConfigError(f"unknown feature {name!r}; known: {sorted(FEATURE_COLUMNS)}")
+            if name == "local":
+                self._shape = self._shape or LocalShape(cloud.xyz)
+                self._columns.append(None)
+                continue
+            value = getattr(cloud, name)
+            if value is None:
+                raise BadInputError(
+                    cloud.meta.get("path"),
+                    f"the model needs feature '{name}' but the cloud has no {name}; use a scan "
+                    f"with {name} or a model trained without it",
+                )
+            self._columns.append(np.asarray(value).reshape(len(cloud), -1))
+        self.n_columns = sum(FEATURE_COLUMNS[name] for name in self.names)
+
+    def take(self, index: np.ndarray) -> np.ndarray:
+        """(len(index), n_columns) float32 features of the points ``index``."""
+        index = np.asarray(index, dtype=np.int64).reshape(-1)
+        out = np.empty((index.size, self.n_columns), np.float32)
+        col = 0
+        for name, values in zip(self.names, self._columns, strict=True):
+            width = FEATURE_COLUMNS[name]
+            out[:, col : col + width] = self._shape.at(index) if values is None else values[index]
+            col += width
+        return out
+
+
+def cloud_features(cloud: PointCloud, names: Sequence[str]) -> np.ndarray:
+    """The raw features of every point, (N, C) float32 (see :class:`CloudFeatures`)."""
+    return CloudFeatures(cloud, names).take(np.arange(len(cloud)))
 
 
 class FeatureNormalizer:

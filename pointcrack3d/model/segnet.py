@@ -26,8 +26,7 @@ from pointcrack3d.config import ModelConfig, config_from_dict, config_to_dict
 from pointcrack3d.errors import BadInputError, ConfigError
 from pointcrack3d.model import ops
 from pointcrack3d.model.layers import PointConv, PointDeconv, SharedMLP
-
-FEATURE_CHANNELS = {"rgb": 3, "intensity": 1}
+from pointcrack3d.tiling import FEATURE_COLUMNS
 
 # PointConv segmentation network (ScanNet model of Wu et al.), before the width multiplier.
 ENCODER_MLPS = ((32, 32, 64), (64, 64, 128), (128, 128, 256), (256, 256, 512))
@@ -37,7 +36,7 @@ WEIGHT_CHANNELS = 32
 
 
 def feature_channels(features: Sequence[str]) -> int:
-    """Input channels of a feature list beside xyz: "rgb" counts 3, "intensity" 1.
+    """Input channels of a feature list beside xyz: "rgb" 3, "intensity" 1, "local" 7.
 
     Raises:
         ConfigError: For a name that is not a known feature.
@@ -46,9 +45,9 @@ def feature_channels(features: Sequence[str]) -> int:
         features = (features,)
     total = 0
     for name in features:
-        if name not in FEATURE_CHANNELS:
-            raise ConfigError(f"unknown input feature {name!r}; known: {sorted(FEATURE_CHANNELS)}")
-        total += FEATURE_CHANNELS[name]
+        if name not in FEATURE_COLUMNS:
+            raise ConfigError(f"unknown input feature {name!r}; known: {sorted(FEATURE_COLUMNS)}")
+        total += FEATURE_COLUMNS[name]
     return total
 
 

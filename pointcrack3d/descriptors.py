@@ -1,0 +1,165 @@
+"""Local shape descriptors of every point, computed at the scan's full resolution.
+
+The network sees each tile down-sampled to ``n_points`` (about 1.6 cm apart for 1024 points in
+a 0.5 m cube), coarser than a 5 mm crack. These descriptors summarise each point's
+neighbourhood in the full-resolution scan, before down-sampling, so that the points the network
+sees still carry what the finer points around them showed. They are feature ``"local"`` of
+:func:`pointcrack3d.tiling.cloud_features` (not in the paper: its network saw xyz, colour and
+intensity only).
+
+Columns, for each neighbourhood of the ``k`` nearest points (the point itself included) in
+:data:`SCALES`, from the eigenvalues l0 <= l1 <= l2 of the neighbourhood's covariance:
+
+- ``curvature_k`` = l0 / (l0 + l1 + l2), 0 on a plane, 1/3 when isotropic;
+- ``linearity_k`` = (l2 - l1) / l2, 1 along a line of points;
+- ``offset_k`` = the point's distance from the neighbourhood's best-fit plane, over
+  sqrt(l0 + l1 + l2) (unitless: the same for a scan at any point spacing);
+
+and ``density`` = log(d) minus the median of log(d) over the point's 32 nearest points, with d
+the distance to the point's 8th nearest neighbour (at least 1 µm), clipped to [-3, 3]: positive
+where the scan is locally sparser than around it, as inside a crack. All columns depend only on
+the shape of the points near each one: they are unchanged by translation, rotation and uniform
+scaling of the cloud (down to the 1 µm floor).
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+__all__ = ["DESCRIPTOR_NAMES", "SCALES", "LocalShape", "local_descriptors"]
+
+#: Neighbourhood sizes (k nearest points, the point included) of the shape columns.
+SCALES = (16, 64)
+#: Neighbour whose distance measures the local spacing, and the neighbours it is compared with.
+DENSITY_K, DENSITY_NEIGHBOURS = 8, 32
+DENSITY_CLIP = 3.0
+#: Distances (m) below this count as this, so coincident points keep a finite log.
+SPACING_FLOOR = 1e-6
+#: Column names, in order.
+DESCRIPTOR_NAMES = tuple(
+    f"{name}_{k}" for k in SCALES for name in ("curvature", "linearity", "offset")
+) + ("density",)
+
+_CHUNK = 65536
+
+
+def _query(tree, pts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    dist, idx = tree.query(pts, k=k)
+    return np.asarray(dist).reshape(len(pts), k), np.asarray(idx, np.int64).reshape(len(pts), k)
+
+
+@numba.njit(cache=True, parallel=True)
+def _shape_kernel(xyz, pts, idx, ks, out):  # pragma: no cover - compiled
+    """For each query point and each k in ``ks``: curvature, linearity, offset (3 columns)."""
+    m = idx.shape[0]
+    for q in numba.prange(m):
+        cov = np.empty((3, 3))
+        for s in range(ks.size):
+            k = ks[s]
+            cx = cy = cz = 0.0
+            for j in range(k):
+                p = idx[q, j]
+                cx += xyz[p, 0]
+                cy += xyz[p, 1]
+                cz += xyz[p, 2]
+            cx /= k
+            cy /= k
+            cz /= k
+            cov[:, :] = 0.0
+            for j in range(k):
+                p = idx[q, j]
+                dx = xyz[p, 0] - cx
+                dy = xyz[p, 1] - cy
+                dz = xyz[p, 2] - cz
+                cov[0, 0] += dx * dx
+                cov[0, 1] += dx * dy
+                cov[0, 2] += dx * dz
+                cov[1, 1] += dy * dy
+                cov[1, 2] += dy * dz
+                cov[2, 2] += dz * dz
+            cov[1, 0] = cov[0, 1]
+            cov[2, 0] = cov[0, 2]
+            cov[2, 1] = cov[1, 2]
+            cov /= k
+            evals, evecs = np.linalg.eigh(cov)
+            l0 = max(evals[0], 0.0)
+            l1 = max(evals[1], 0.0)
+            l2 = max(evals[2], 0.0)
+            total = l0 + l1 + l2
+            c = 3 * s
+            if total > 0:
+                out[q, c] = l0 / total
+                off = (
+                    (pts[q, 0] - cx) * evecs[0, 0]
+                    + (pts[q, 1] - cy) * evecs[1, 0]
+                    + (pts[q, 2] - cz) * evecs[2, 0]
+                )
+                out[q, c + 2] = abs(off) / np.sqrt(total)
+            else:
+                out[q, c] = 0.0
+                out[q, c + 2] = 0.0
+            out[q, c + 1] = (l2 - l1) / l2 if l2 > 0 else 0.0
+
+
+class LocalShape:
+    """The descriptors of any points of one cloud, computed on demand.
+
+    Detection needs them only at the points the network sees (a few per cent of a dense scan),
+    so they are computed for given indices, each in the context of the whole cloud, and the
+    spacing of each point is kept once computed.
+
+    Args:
+        xyz: (N, 3) coordinates (float64; the cloud's minimum corner is removed first).
+    """
+
+    def __init__(self, xyz: np.ndarray) -> None:
+        from pykdtree.kdtree import KDTree
+
+        xyz = np.asarray(xyz, dtype=np.float64)
+        self.n = len(xyz)
+        self._local = np.ascontiguousarray(xyz - xyz.min(axis=0)) if self.n else xyz
+        self._tree = KDTree(self._local) if self.n >= 2 else None
+        self._log_spacing = np.full(self.n, np.nan)
+
+    def _spacing(self, idx: np.ndarray) -> np.ndarray:
+        """log of the distance to the 8th neighbour of points ``idx`` (any shape)."""
+        flat = idx.reshape(-1)
+        todo = np.unique(flat[np.isnan(self._log_spacing[flat])])
+        if todo.size:
+            k = min(DENSITY_K + 1, self.n)  # the first neighbour is the point itself
+            dist, _ = _query(self._tree, self._local[todo], k)
+            self._log_spacing[todo] = np.log(np.maximum(dist[:, -1], SPACING_FLOOR))
+        return self._log_spacing[flat].reshape(idx.shape)
+
+    def at(self, index: np.ndarray, chunk: int = _CHUNK) -> np.ndarray:
+        """(len(index), len(DESCRIPTOR_NAMES)) float32 descriptors of points ``index``.
+
+        A cloud of fewer points than a neighbourhood uses all its points; a neighbourhood of
+        coincident points gives zeros.
+        """
+        index = np.asarray(index, dtype=np.int64).reshape(-1)
+        out = np.zeros((index.size, len(DESCRIPTOR_NAMES)), np.float32)
+        n = self.n
+        if n < 2 or index.size == 0:
+            return out
+        k_max = min(max(max(SCALES), DENSITY_NEIGHBOURS), n)
+        k_nb = min(DENSITY_NEIGHBOURS, n)
+        ks = np.array([min(k, n) for k in SCALES], np.int64)
+        for lo in range(0, index.size, chunk):
+            sel = index[lo : lo + chunk]
+            pts = self._local[sel]
+            _, idx = _query(self._tree, pts, k_max)
+            block = np.empty((len(sel), 3 * len(SCALES)))
+            _shape_kernel(self._local, pts, idx, ks, block)
+            own = self._spacing(sel)
+            rel = own - np.median(self._spacing(idx[:, :k_nb]), axis=1)
+            out[lo : lo + chunk, :-1] = block
+            out[lo : lo + chunk, -1] = np.clip(rel, -DENSITY_CLIP, DENSITY_CLIP)
+        return out
+
+
+def local_descriptors(xyz: np.ndarray) -> np.ndarray:
+    """The :data:`DESCRIPTOR_NAMES` columns of every point of ``xyz``, (N, C) float32."""
+    shape = LocalShape(xyz)
+    return shape.at(np.arange(shape.n))
