@@ -32,6 +32,8 @@ LOG_COLUMNS = (
     "val_precision",
     "val_recall",
     "val_f1",
+    "val_threshold",
+    "val_best_f1",
     "seconds",
 )
 
@@ -77,7 +79,8 @@ def split_training_points(
     Cracks are split by instance (``val_fraction`` to validation); each part keeps its cracks'
     points and the surface within ``edge_distance`` of them. ``negatives`` adds that share of
     the remaining surface, in blocks of one tile side, as hard negatives (0 = the paper's
-    crack-centred set only).
+    crack-centred set only); ``val_fraction`` of those blocks go to validation, so that its
+    F1, which picks the best model and Δ_H, counts the false positives a whole scan gives.
     """
     from pointcrack3d.synthetic import crack_centred
 
@@ -100,8 +103,12 @@ def split_training_points(
         rest = np.setdiff1d(np.arange(len(cloud)), np.union1d(train_idx, val_idx))
         blocks = np.floor((cloud.xyz[rest] - cloud.xyz.min(axis=0)) / config.tile.size)
         _, block_of = np.unique(blocks.astype(np.int64), axis=0, return_inverse=True)
-        chosen = rng.random(int(block_of.max()) + 1 if block_of.size else 0) < tc.negatives
-        train_idx = np.union1d(train_idx, rest[chosen[block_of.reshape(-1)]])
+        draw = rng.random((2, int(block_of.max()) + 1 if block_of.size else 0))
+        chosen = draw[0] < tc.negatives
+        to_val = chosen & (draw[1] < tc.val_fraction) if n_val else np.zeros_like(chosen)
+        block_of = block_of.reshape(-1)
+        train_idx = np.union1d(train_idx, rest[(chosen & ~to_val)[block_of]])
+        val_idx = np.union1d(val_idx, rest[to_val[block_of]])
     return np.sort(train_idx), np.sort(val_idx)
 
 
@@ -112,16 +119,30 @@ def build_tiles(
     *,
     copies: int,
     seed: int,
+    raw_features: Sequence[np.ndarray] | None = None,
 ) -> TileSet:
-    """Tiles of every cloud, each cloud shifted by ``copies`` random offsets (paper §IV-A)."""
-    from pointcrack3d.tiling import augment_offsets, cloud_features, iter_tiles, tile_coordinates
+    """Tiles of every cloud, each cloud shifted by ``copies`` random offsets (paper §IV-A).
+
+    Args:
+        raw_features: Per cloud, its (N, C) raw features; by default taken from the cloud
+            itself (pass them for a part of a scan: its "local" features come from the scan).
+    """
+    from pointcrack3d.tiling import (
+        FEATURE_COLUMNS,
+        augment_offsets,
+        cloud_features,
+        iter_tiles,
+        tile_coordinates,
+    )
 
     features = config.model.features
     coords, feats, labels = [], [], []
     for ci, cloud in enumerate(clouds):
         rng = np.random.default_rng([seed, ci])
         offsets = augment_offsets(rng, copies) if copies > 0 else np.zeros((1, 3))
-        raw = cloud_features(cloud, features) if features else None
+        raw = None
+        if features:
+            raw = raw_features[ci] if raw_features is not None else cloud_features(cloud, features)
         for k, offset in enumerate(offsets):
             xyz = cloud.xyz + offset
             for tile in iter_tiles(
@@ -133,7 +154,7 @@ def build_tiles(
                 if raw is not None:
                     feats.append(normalizer.transform(raw[tile.sample]).astype(np.float32))
     n = config.tile.n_points
-    c = sum(3 if f == "rgb" else 1 for f in features)
+    c = sum(FEATURE_COLUMNS[f] for f in features)
     return TileSet(
         coords=np.stack(coords) if coords else np.zeros((0, n, 3), np.float32),
         feats=np.stack(feats) if feats else np.zeros((len(coords), n, c), np.float32),
@@ -174,10 +195,20 @@ def _evaluate(model, tiles: TileSet, config: Config, device) -> dict[str, float]
     from pointcrack3d.metrics import point_metrics
 
     if len(tiles) == 0:
-        return {"val_loss": math.nan, "precision": math.nan, "recall": math.nan, "f1": math.nan}
+        nan = math.nan
+        return {"val_loss": nan, "precision": nan, "recall": nan, "f1": nan, "threshold": nan,
+                "best_f1": nan}  # fmt: skip
     probs, loss = _predict_tiles(model, tiles, config, device)
     m = point_metrics(tiles.labels.reshape(-1) > 0, probs.reshape(-1) >= 0.5)
-    return {"val_loss": loss, "precision": m["precision"], "recall": m["recall"], "f1": m["f1"]}
+    threshold, best_f1 = best_threshold(tiles.labels, probs)
+    return {
+        "val_loss": loss,
+        "precision": m["precision"],
+        "recall": m["recall"],
+        "f1": m["f1"],
+        "threshold": threshold,
+        "best_f1": best_f1,
+    }
 
 
 def best_threshold(truth: np.ndarray, probs: np.ndarray) -> tuple[float, float]:
@@ -208,23 +239,33 @@ def prepare_data(clouds: Sequence[PointCloud], config: Config):
     from pointcrack3d.tiling import FeatureNormalizer, cloud_features
 
     tc = config.train
+    features = config.model.features
     split_rng = np.random.default_rng([tc.seed, 7])
-    train_parts, val_parts = [], []
+    train_parts, val_parts, train_raw, val_raw = [], [], [], []
     for cloud in clouds:
         tr, va = split_training_points(cloud, config, split_rng)
+        # Features of the whole scan, then cut: a part's shape descriptors near its edge must
+        # be those of the scan, as they are at detection.
+        raw = cloud_features(cloud, features) if features else np.zeros((len(cloud), 0))
         train_parts.append(cloud.subset(tr))
+        train_raw.append(raw[tr])
         if va.size:
             val_parts.append(cloud.subset(va))
-    features = config.model.features
+            val_raw.append(raw[va])
     normalizer = None
     if features:
-        normalizer = FeatureNormalizer.fit(
-            np.concatenate([cloud_features(c, features) for c in train_parts])
-        )
+        normalizer = FeatureNormalizer.fit(np.concatenate(train_raw))
     train_tiles = build_tiles(
-        train_parts, config, normalizer, copies=tc.augment_copies, seed=tc.seed
+        train_parts,
+        config,
+        normalizer,
+        copies=tc.augment_copies,
+        seed=tc.seed,
+        raw_features=train_raw,
     )
-    val_tiles = build_tiles(val_parts, config, normalizer, copies=0, seed=tc.seed + 1)
+    val_tiles = build_tiles(
+        val_parts, config, normalizer, copies=0, seed=tc.seed + 1, raw_features=val_raw
+    )
     if len(train_tiles) == 0:
         raise BadInputError(
             None,
@@ -232,25 +273,6 @@ def prepare_data(clouds: Sequence[PointCloud], config: Config):
             "or use denser scans",
         )
     return train_tiles, val_tiles, normalizer
-
-
-def store_threshold(model_path: str | Path, val_tiles: TileSet, config: Config) -> float | None:
-    """Choose Δ_H for a trained model on its validation tiles and record it in the model file.
-
-    The model's own probabilities set the scale (a focal loss with large γ leaves them near
-    0.5), so detection uses this threshold unless one is given. Returns it, or None when
-    there is no validation tile.
-    """
-    from pointcrack3d.model_file import load_model
-
-    if len(val_tiles) == 0:
-        return None
-    bundle = load_model(model_path)
-    probs, _ = _predict_tiles(bundle.model, val_tiles, config, torch.device("cpu"))
-    threshold, f1 = best_threshold(val_tiles.labels, probs)
-    bundle.meta.update({"threshold": threshold, "threshold_val_f1": f1})
-    save_model(bundle, model_path, overwrite=True)
-    return threshold
 
 
 def train_model(
@@ -378,6 +400,8 @@ def train_model(
             "val_precision": val["precision"],
             "val_recall": val["recall"],
             "val_f1": val["f1"],
+            "val_threshold": val["threshold"],
+            "val_best_f1": val["best_f1"],
             "seconds": time.perf_counter() - t0,
         }
         with open(log_path, "a", newline="") as fh:
@@ -386,20 +410,21 @@ def train_model(
             for key in LOG_COLUMNS[1:]:
                 writer.add_scalar(key, row[key], epoch + 1)
             writer.flush()
-        f1 = val["f1"] if not math.isnan(val["f1"]) else -row["train_loss"]
+        # The best model is the one with the best F1 at its own best threshold, which detect
+        # then uses (the F1 at 0.5 ranks models by a threshold they will not be run at).
+        f1 = val["best_f1"] if not math.isnan(val["best_f1"]) else -row["train_loss"]
+        extra = {"epoch": epoch + 1, "val": val}
+        if not math.isnan(val["threshold"]):
+            extra.update(threshold=val["threshold"], threshold_val_f1=val["best_f1"])
         if f1 > best_f1 or not best_path.exists():
             best_f1 = f1
-            save_model(bundle({"epoch": epoch + 1, "val": val}), best_path, overwrite=True)
-        save_model(
-            bundle({"epoch": epoch + 1, "val": val}), out / "last.safetensors", overwrite=True
-        )
+            save_model(bundle(extra), best_path, overwrite=True)
+        save_model(bundle(extra), out / "last.safetensors", overwrite=True)
         _save_checkpoint(ckpt_path, model, optim, sched, epoch + 1, best_f1)
         if on_epoch is not None:
             on_epoch(row)
     if writer is not None:
         writer.close()
-    if end == tc.epochs:
-        store_threshold(best_path, val_tiles, config)
     return best_path
 
 

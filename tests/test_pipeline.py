@@ -19,6 +19,7 @@ SMALL = [
     "tile.n_points=256",
     "tile.min_points=64",
     "model.width=0.125",
+    "model.features=rgb,intensity,local",
     "model.n_centroids=256,64,16,8",
     "train.augment_copies=1",
     "train.batch_size=4",
@@ -65,8 +66,12 @@ def test_train_writes_the_run_folder(trained):
     assert [int(r["epoch"]) for r in rows] == [1, 2]
     assert all(np.isfinite(float(r["train_loss"])) for r in rows)
     bundle = load_model(trained / "model.safetensors")
-    assert bundle.tile.n_points == 256 and bundle.features == ("rgb", "intensity")
+    assert bundle.tile.n_points == 256 and bundle.features == ("rgb", "intensity", "local")
     assert 0 < bundle.meta["threshold"] < 1  # chosen on the validation tiles
+    # the kept model is the epoch with the best F1 at its own best threshold, which it carries
+    best = max(rows, key=lambda r: float(r["val_best_f1"]))
+    assert bundle.meta["epoch"] == int(best["epoch"])
+    assert bundle.meta["threshold"] == float(best["val_threshold"])
 
 
 def test_resume_reaches_the_same_weights(scan, tmp_path):

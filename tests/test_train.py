@@ -43,7 +43,19 @@ def test_negatives_add_whole_blocks_of_surface():
     cloud = _strips()
     config = apply_overrides(Config(), ["train.edge_distance=0.05", "train.negatives=1.0"])
     train, val = split_training_points(cloud, config, np.random.default_rng(1))
-    assert np.union1d(train, val).size == len(cloud)
+    assert np.union1d(train, val).size == len(cloud) and np.intersect1d(train, val).size == 0
+    # validation holds surface away from its cracks too, in whole blocks of one tile side
+    val_ids = np.unique(cloud.instance[val])
+    centres = 0.25 + 0.5 * (val_ids[val_ids > 0] - 1)
+    far = val[np.abs(cloud.xyz[val, 0][:, None] - centres[None]).min(axis=1) > 0.06]
+    assert far.size > 0
+    block = np.floor((cloud.xyz - cloud.xyz.min(axis=0)) / config.tile.size).astype(int)
+    rest = np.setdiff1d(np.arange(len(cloud)), np.flatnonzero(cloud.instance > 0))
+    rest = rest[np.abs(cloud.xyz[rest, 0][:, None] - (0.25 + 0.5 * np.arange(6))).min(1) > 0.06]
+    in_val = np.isin(rest, val)
+    for b in np.unique(block[rest], axis=0):
+        here = np.all(block[rest] == b, axis=1)
+        assert in_val[here].all() or not in_val[here].any()
 
 
 def test_instances_from_labels_when_the_scan_has_none():
