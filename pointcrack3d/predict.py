@@ -60,8 +60,8 @@ def predict_cloud(
     samples that stand for it over every tile that holds it.
 
     Args:
-        timings: If given, seconds spent tiling, in the network and merging are added to it
-            under "tile", "network" and "merge".
+        timings: If given, seconds spent tiling (with the input features), in the network and
+            merging are added to it under "tile", "network" and "merge".
 
     Returns:
         (N,) float32 in [0, 1].
@@ -73,6 +73,7 @@ def predict_cloud(
 
     device = torch.device(device)
     tile_cfg = bundle.tile
+    clock = time.perf_counter()
     source = CloudFeatures(cloud, bundle.features) if bundle.features else None
     normalizer = FeatureNormalizer.from_dict(bundle.normalizer) if bundle.features else None
     merger = ProbabilityMerger(len(cloud))
@@ -80,7 +81,6 @@ def predict_cloud(
     bar = tqdm(desc="tiles", unit="tile", disable=not progress, leave=False)
     model = bundle.model.to(device).eval()
     spent = {"tile": 0.0, "network": 0.0, "merge": 0.0}
-    clock = time.perf_counter()
     with torch.inference_mode():
         for batch in _batches(tiles, max(1, batch_size)):
             coords = np.stack([tile_coordinates(cloud.xyz, t, tile_cfg.size) for t in batch])
