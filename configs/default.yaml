@@ -47,6 +47,7 @@ detect:
   threshold: null
   radius: 0.04
   min_points: 20
+  min_mean_prob: null
   stride: null
   batch_size: 8
   device: auto

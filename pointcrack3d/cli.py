@@ -298,6 +298,11 @@ def _add_detect_parser(sub) -> None:
     )
     p.add_argument("--radius", type=float, help="Δ_r, clustering distance in metres (0.04)")
     p.add_argument("--min-points", type=int, help="Δ_n, smallest crack in points (20)")
+    p.add_argument(
+        "--min-mean-prob",
+        type=float,
+        help="Δ_p, smallest mean crack probability of a crack (default: the model's; 0 = off)",
+    )
     p.add_argument("--stride", type=float, help="tile stride in metres (default: tile size)")
     p.add_argument("--batch-size", type=int, help="tiles per network call")
     p.add_argument("--device", help="cpu, cuda or auto")
@@ -331,6 +336,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
             "threshold": "detect.threshold",
             "radius": "detect.radius",
             "min_points": "detect.min_points",
+            "min_mean_prob": "detect.min_mean_prob",
             "stride": "detect.stride",
             "batch_size": "detect.batch_size",
             "device": "detect.device",

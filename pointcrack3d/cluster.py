@@ -186,13 +186,15 @@ def cluster_cracks(
     threshold: float = 0.59,
     radius: float = 0.04,
     min_points: int = 20,
+    min_mean_prob: float = 0.0,
 ) -> np.ndarray:
     """Crack instance ids from per-point crack probabilities (paper §III-C).
 
     Points with ``probs >= threshold`` are clustered by :func:`euclidean_clusters`; clusters
-    with fewer than ``min_points`` points become 0. Ids run 1..K by size, largest first; ties
-    go to the cluster whose lexicographically smallest (x, y, z) point is smaller, so the ids
-    do not depend on the order of the points.
+    with fewer than ``min_points`` points, or whose points' mean probability is below
+    ``min_mean_prob`` (Δ_p, not in the paper; 0 = off), become 0. Ids run 1..K by size,
+    largest first; ties go to the cluster whose lexicographically smallest (x, y, z) point is
+    smaller, so the ids do not depend on the order of the points.
 
     Args:
         xyz: Coordinates, (N, 3).
@@ -200,6 +202,7 @@ def cluster_cracks(
         threshold: Δ_H; a point is a crack point at or above it.
         radius: Δ_r in metres (inclusive).
         min_points: Δ_n, >= 1.
+        min_mean_prob: Δ_p; a cluster is kept only if its mean probability reaches it.
 
     Returns:
         Crack ids, (N,) int32: 0 = no crack, 1..K = crack instance.
@@ -216,6 +219,8 @@ def cluster_cracks(
         raise BadInputError(None, f"threshold must be finite, got {threshold!r}")
     if int(min_points) != min_points or min_points < 1:
         raise BadInputError(None, f"min_points must be an integer >= 1, got {min_points!r}")
+    if not np.isfinite(min_mean_prob):
+        raise BadInputError(None, f"min_mean_prob must be finite, got {min_mean_prob!r}")
 
     crack_ids = np.zeros(xyz.shape[0], dtype=np.int32)
     idx = np.flatnonzero(probs >= threshold)
@@ -229,7 +234,11 @@ def cluster_cracks(
     lab_lex = labels[lex]
     first_pos = np.full(sizes.size, lex.size, dtype=np.int64)
     np.minimum.at(first_pos, lab_lex, np.arange(lex.size))
-    keep = np.flatnonzero(sizes >= min_points)
+    big = sizes >= min_points
+    if min_mean_prob > 0:
+        mean = np.bincount(labels, weights=probs[idx].astype(np.float64)) / np.maximum(sizes, 1)
+        big &= mean >= min_mean_prob
+    keep = np.flatnonzero(big)
     if keep.size == 0:
         return crack_ids
     keep = keep[np.lexsort((first_pos[keep], -sizes[keep]))]

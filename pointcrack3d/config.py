@@ -117,6 +117,9 @@ class DetectConfig:
             for a model without one).
         radius: Points closer than Δ_r metres belong to one crack.
         min_points: Clusters with fewer than Δ_n points are dropped.
+        min_mean_prob: Clusters whose points' mean probability is below Δ_p are dropped (not
+            in the paper); None = the model's own, chosen with Δ_H on validation scans when it
+            was trained (0 = off, for a model without one).
         stride: Tile stride at detection in metres (None = the model's tile size).
         batch_size: Tiles per network call.
         device: "cpu", "cuda" or "auto".
@@ -125,6 +128,7 @@ class DetectConfig:
     threshold: float | None = None
     radius: float = 0.04
     min_points: int = 20
+    min_mean_prob: float | None = None
     stride: float | None = None
     batch_size: int = 8
     device: str = "auto"

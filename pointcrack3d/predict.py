@@ -114,14 +114,17 @@ def predict_cloud(
 
 
 def resolve_threshold(config: DetectConfig, bundle: ModelBundle) -> DetectConfig:
-    """``config`` with Δ_H filled in: the given one, else the model's, else the paper's."""
+    """``config`` with Δ_H and Δ_p filled in: the given ones, else the model's, else the
+    paper's Δ_H and no Δ_p."""
     from dataclasses import replace
 
     from pointcrack3d.config import PAPER_THRESHOLD
 
-    if config.threshold is not None:
-        return config
-    return replace(config, threshold=float(bundle.meta.get("threshold", PAPER_THRESHOLD)))
+    if config.threshold is None:
+        config = replace(config, threshold=float(bundle.meta.get("threshold", PAPER_THRESHOLD)))
+    if config.min_mean_prob is None:
+        config = replace(config, min_mean_prob=float(bundle.meta.get("min_mean_prob", 0.0)))
+    return config
 
 
 @dataclass
@@ -148,9 +151,11 @@ def detect_cloud(
     *,
     progress: bool = False,
 ) -> Detection:
-    """Probabilities, crack instances (threshold Δ_H, radius Δ_r, size Δ_n) and measurements.
+    """Probabilities, crack instances (threshold Δ_H, radius Δ_r, size Δ_n, mean probability
+    Δ_p) and measurements.
 
-    A ``config.threshold`` of None takes the model's own (see :func:`resolve_threshold`).
+    A ``config.threshold`` or ``config.min_mean_prob`` of None takes the model's own (see
+    :func:`resolve_threshold`).
     """
     from pointcrack3d.cluster import cluster_cracks
     from pointcrack3d.measure import measure_cracks, surface_near
@@ -175,6 +180,7 @@ def detect_cloud(
         threshold=config.threshold,
         radius=config.radius,
         min_points=config.min_points,
+        min_mean_prob=config.min_mean_prob,
     )
     t2 = time.perf_counter()
     surface = surface_near(cloud.xyz, crack_ids > 0)

@@ -15,6 +15,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -230,11 +231,84 @@ def best_threshold(truth: np.ndarray, probs: np.ndarray) -> tuple[float, float]:
     return float(grid[i]), float(f1[i])
 
 
+def choose_detection_parameters(
+    clouds: Sequence[PointCloud],
+    probs: Sequence[np.ndarray],
+    base: float,
+    radius: float = 0.04,
+    min_points: int = 20,
+) -> tuple[float, float, dict[str, float]]:
+    """The Δ_H and Δ_p with the best crack-wise F1 on clouds with known crack instances.
+
+    Tries Δ_H within ±0.08 of ``base`` (0.01 steps) and, for each, Δ_p = 0 (off) or
+    Δ_H + 0.01 ... Δ_H + 0.12. The score is the harmonic mean of the pooled ``cr_det`` and
+    ``cr_pre`` (α = 0.5). Ties go to the lower Δ_H, then the lower Δ_p; where no choice finds
+    a crack, ``(base, 0.0)``.
+
+    Returns:
+        ``(threshold, min_mean_prob, scores)`` with scores ``crack_f1``, ``cr_det``, ``cr_pre``.
+    """
+    from pointcrack3d.cluster import cluster_cracks
+    from pointcrack3d.metrics import crack_metrics
+
+    best = (float(base), 0.0, {"crack_f1": 0.0, "cr_det": 0.0, "cr_pre": 0.0})
+    for h in np.round(np.arange(base - 0.08, base + 0.081, 0.01), 2):
+        if not 0.0 < h < 1.0:
+            continue
+        ids = [
+            cluster_cracks(c.xyz, p, h, radius, min_points)
+            for c, p in zip(clouds, probs, strict=True)
+        ]
+        for dp in [0.0, *np.round(h + np.arange(0.01, 0.121, 0.01), 2)]:
+            counts = np.zeros(4)
+            for c, p, i in zip(clouds, probs, ids, strict=True):
+                kept = i
+                if dp > 0 and i.any():
+                    mean = np.bincount(i, weights=p) / np.maximum(np.bincount(i), 1)
+                    kept = np.where(mean[i] >= dp, i, 0)
+                m = crack_metrics(c.instance, kept)
+                counts += [m["n_true"], m["n_detected"], m["n_pred"], m["n_pred_hit"]]
+            det = counts[1] / counts[0] if counts[0] else 0.0
+            pre = counts[3] / counts[2] if counts[2] else 0.0
+            f1 = 2 * det * pre / (det + pre) if det + pre > 0 else 0.0
+            if f1 > best[2]["crack_f1"] + 1e-12:
+                best = (float(h), float(dp), {"crack_f1": f1, "cr_det": det, "cr_pre": pre})
+    return best
+
+
+def calibrate_detection(
+    bundle: ModelBundle, clouds: Sequence[PointCloud], config: Config
+) -> dict[str, Any]:
+    """Δ_H and Δ_p of a trained model, chosen on validation scans (not in the paper).
+
+    Runs detection's network over each cloud (labels and crack instances known) and keeps the
+    :func:`choose_detection_parameters` around the model's threshold, with ``config.detect``'s
+    Δ_r and Δ_n: the targets are cracks found and cracks right, which the point F1 that chose
+    the model's threshold weighs neither.
+
+    Returns:
+        ``threshold``, ``min_mean_prob``, and ``calibration`` (its scores).
+    """
+    from pointcrack3d.predict import predict_cloud
+
+    dc = config.detect
+    probs = [predict_cloud(c, bundle, stride=dc.stride, batch_size=dc.batch_size) for c in clouds]
+    base = float(bundle.meta.get("threshold", 0.5))
+    h, dp, scores = choose_detection_parameters(clouds, probs, base, dc.radius, dc.min_points)
+    n_cracks = int(sum(np.unique(c.instance[c.instance > 0]).size for c in clouds))
+    return {
+        "threshold": h,
+        "min_mean_prob": dp,
+        "calibration": {**scores, "tile_threshold": base, "val_cracks": n_cracks},
+    }
+
+
 def prepare_data(clouds: Sequence[PointCloud], config: Config):
     """Training and validation tiles and the feature normaliser (a pure function of the seed).
 
     Returns:
-        (train_tiles, val_tiles, normalizer or None).
+        (train_tiles, val_tiles, normalizer or None, val_clouds): the last are the validation
+        parts of the scans, each with its crack instances, for :func:`calibrate_detection`.
     """
     from pointcrack3d.tiling import FeatureNormalizer, cloud_features
 
@@ -250,7 +324,9 @@ def prepare_data(clouds: Sequence[PointCloud], config: Config):
         train_parts.append(cloud.subset(tr))
         train_raw.append(raw[tr])
         if va.size:
-            val_parts.append(cloud.subset(va))
+            part = cloud.subset(va)
+            part.instance = crack_instances(cloud)[va]
+            val_parts.append(part)
             val_raw.append(raw[va])
     normalizer = None
     if features:
@@ -272,7 +348,7 @@ def prepare_data(clouds: Sequence[PointCloud], config: Config):
             f"no training tile has {config.tile.min_points} points: lower tile.min_points "
             "or use denser scans",
         )
-    return train_tiles, val_tiles, normalizer
+    return train_tiles, val_tiles, normalizer, val_parts
 
 
 def train_model(
@@ -315,7 +391,7 @@ def train_model(
     device = resolve_device(tc.device)
 
     # Data: the split and the tiles are a pure function of the seed, so resume rebuilds them.
-    train_tiles, val_tiles, normalizer = prepare_data(clouds, config)
+    train_tiles, val_tiles, normalizer, val_clouds = prepare_data(clouds, config)
     features = config.model.features
     pos = float(train_tiles.labels.mean())
 
@@ -425,6 +501,12 @@ def train_model(
             on_epoch(row)
     if writer is not None:
         writer.close()
+    if end == tc.epochs and val_clouds:
+        from pointcrack3d.model_file import load_model
+
+        best = load_model(best_path)
+        best.meta.update(calibrate_detection(best, val_clouds, config))
+        save_model(best, best_path, overwrite=True)
     return best_path
 
 

@@ -107,6 +107,22 @@ def test_cluster_cracks_threshold_min_points_and_size_order():
     assert cluster_cracks(xyz, np.zeros(12), 0.59, 0.04, 1).tolist() == [0] * 12
 
 
+def test_cluster_cracks_min_mean_prob_drops_faint_clusters_then_renumbers():
+    xs = [0.0, 0.01, 0.02, 1.0, 1.01, 1.02, 1.03, 2.0, 2.01]
+    xyz = np.column_stack([xs, np.zeros(9), np.zeros(9)])
+    # means (exact in binary): group 0 -> 0.75, group 1 -> 0.625, group 2 -> 0.875
+    probs = np.array([0.75, 0.75, 0.75, 0.5, 0.5, 0.75, 0.75, 0.875, 0.875])
+    assert cluster_cracks(xyz, probs, 0.5, 0.015, 1).tolist() == [2, 2, 2, 1, 1, 1, 1, 3, 3]
+    # exactly at the mean is kept; below it dropped; the survivors are renumbered by size
+    assert cluster_cracks(xyz, probs, 0.5, 0.015, 1, min_mean_prob=0.625).tolist() == [
+        2, 2, 2, 1, 1, 1, 1, 3, 3
+    ]  # fmt: skip
+    assert cluster_cracks(xyz, probs, 0.5, 0.015, 1, min_mean_prob=0.63).tolist() == [
+        1, 1, 1, 0, 0, 0, 0, 2, 2
+    ]  # fmt: skip
+    assert cluster_cracks(xyz, probs, 0.5, 0.015, 1, min_mean_prob=0.9).tolist() == [0] * 9
+
+
 def test_cluster_cracks_ids_do_not_depend_on_point_order():
     rng = np.random.default_rng(3)
     blobs = [

@@ -67,11 +67,17 @@ def test_train_writes_the_run_folder(trained):
     assert all(np.isfinite(float(r["train_loss"])) for r in rows)
     bundle = load_model(trained / "model.safetensors")
     assert bundle.tile.n_points == 256 and bundle.features == ("rgb", "intensity", "local")
-    assert 0 < bundle.meta["threshold"] < 1  # chosen on the validation tiles
-    # the kept model is the epoch with the best F1 at its own best threshold, which it carries
+    # the kept model is the epoch with the best F1 at its own best threshold; Δ_H and Δ_p are
+    # then chosen around that threshold for the crack-wise F1 on the validation scans
     best = max(rows, key=lambda r: float(r["val_best_f1"]))
     assert bundle.meta["epoch"] == int(best["epoch"])
-    assert bundle.meta["threshold"] == float(best["val_threshold"])
+    cal = bundle.meta["calibration"]
+    assert cal["tile_threshold"] == float(best["val_threshold"]) and cal["val_cracks"] >= 1
+    h, dp = bundle.meta["threshold"], bundle.meta["min_mean_prob"]
+    if cal["crack_f1"] > 0:
+        assert abs(h - cal["tile_threshold"]) <= 0.08 + 1e-9 and (dp == 0 or h < dp <= h + 0.12)
+    else:  # nothing found on validation: the tile threshold, no Δ_p
+        assert (h, dp) == (cal["tile_threshold"], 0.0)
 
 
 def test_resume_reaches_the_same_weights(scan, tmp_path):
@@ -109,7 +115,15 @@ def test_detect_labels_every_point_in_order(scan, trained, tmp_path):
     table = json.loads((out / "scan.cracks.json").read_text())
     assert len(table) == len(np.unique(ids[ids > 0]))
     assert (out / "scan.cracks.csv").is_file()
-    assert load_config(out / "detect.config.yaml").detect.threshold == 0.3
+    resolved = load_config(out / "detect.config.yaml").detect
+    assert resolved.threshold == 0.3
+    assert resolved.min_mean_prob == load_model(trained / "model.safetensors").meta["min_mean_prob"]
+    # Δ_H = 0 makes every point a crack point; Δ_p = 1 then keeps no cluster, Δ_p = 0 all
+    for dp, found in (("0", True), ("1.0", False)):
+        args = ["--threshold", "0", "--min-mean-prob", dp]
+        assert _detect(scan, tmp_path / dp, trained / "model.safetensors", *args) == 0
+        ids = read_cloud(tmp_path / dp / "scan.cracks.ply").fields["crack_id"]
+        assert bool(ids.any()) is found
     # outputs are not overwritten without --overwrite
     assert _detect(scan, out, trained / "model.safetensors") == 1
     assert main(["evaluate", str(out / "scan.cracks.ply"), "-o", str(out / "metrics")]) == 0

@@ -105,6 +105,24 @@ def test_model_file_round_trip_and_refusals(tmp_path):
         load_model(tmp_path / "other.safetensors")
 
 
+def test_detection_parameters_chosen_for_the_crack_f1():
+    from pointcrack3d.train import choose_detection_parameters
+
+    # Two cracks (30 points each, prob 0.6) and a false blob (30 points, prob 0.515), 1 m apart.
+    line = np.column_stack([np.arange(30) * 0.01, np.zeros(30), np.zeros(30)])
+    xyz = np.vstack([line, line + [1, 0, 0], line + [2, 0, 0]])
+    instance = np.repeat([1, 2, 0], 30).astype(np.int32)
+    probs = np.repeat([0.6, 0.6, 0.515], 30)
+    cloud = PointCloud(xyz=xyz, labels=(instance > 0).astype(np.int32), instance=instance)
+    h, dp, scores = choose_detection_parameters([cloud], [probs], base=0.5)
+    # Δ_H = 0.42 keeps the blob unless Δ_p > 0.515: the first (lowest) perfect choice.
+    assert (h, dp) == (0.42, 0.52)
+    assert scores == {"crack_f1": 1.0, "cr_det": 1.0, "cr_pre": 1.0}
+    # Nothing found at any choice: the base threshold, no Δ_p.
+    h, dp, scores = choose_detection_parameters([cloud], [np.zeros(90)], base=0.5)
+    assert (h, dp, scores["crack_f1"]) == (0.5, 0.0, 0.0)
+
+
 def test_best_threshold_on_a_hand_made_case():
     from pointcrack3d.train import best_threshold
 

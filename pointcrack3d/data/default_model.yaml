@@ -1,10 +1,12 @@
 # Training configuration of the shipped default model (pointcrack3d/data/default_model.safetensors).
 # Re-create it with:  bash scripts/train_default_model.sh
 # Deviations from the paper's settings, for training on a 2-core CPU in minutes, not days:
-# 1024 points per 0.5 m tile (paper 2048), a quarter-width network, 20 epochs with the learning
+# 1024 points per 0.5 m tile (paper 2048), a quarter-width network, 15 epochs with the learning
 # rate halved every 5 (paper 101 / 10), 4 translated copies (paper 10), and all of the surface
 # kept (train.negatives = 1; paper: crack-centred set only), so that training tiles hold the
-# same surroundings as the tiles of a whole scan at detection.
+# same surroundings as the tiles of a whole scan at detection (a third of those blocks go to
+# validation). Beyond the paper: the "local" shape descriptors computed at full resolution
+# (pointcrack3d/descriptors.py) join colour and intensity as input features.
 tile:
   size: 0.5
   n_points: 1024
@@ -12,7 +14,7 @@ tile:
   sampling: voxel
   min_points: 256
 model:
-  features: [rgb, intensity]
+  features: [rgb, intensity, local]
   width: 0.25
   n_centroids: [1024, 256, 64, 16]
   k_encoder: 32
@@ -20,7 +22,7 @@ model:
   radii: [0.1, 0.2, 0.4, 0.8]
   dropout: 0.5
 train:
-  epochs: 20
+  epochs: 15
   batch_size: 5
   lr: 0.01
   lr_step: 5
