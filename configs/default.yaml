@@ -40,6 +40,7 @@ train:
   edge_distance: 0.15
   negatives: 0.0
   val_fraction: 0.3333333333333333
+  min_crack_precision: 0.5
   seed: 0
   device: auto
   threads: 0

@@ -79,6 +79,8 @@ class TrainConfig:
         edge_distance: Surface kept within this distance of a crack (crack-centred set).
         negatives: Share of the remaining surface blocks added as hard negatives (0 = paper).
         val_fraction: Share of cracks held out for validation.
+        min_crack_precision: After training, Δ_H and Δ_p are chosen on the validation scans
+            to find the most cracks with at least this crack precision (not in the paper).
         seed: Seed of every random choice in training.
         device: "cpu", "cuda" or "auto".
         threads: Torch threads (0 = leave torch's default).
@@ -98,6 +100,7 @@ class TrainConfig:
     edge_distance: float = 0.15
     negatives: float = 0.0
     val_fraction: float = 1 / 3
+    min_crack_precision: float = 0.5
     seed: int = 0
     device: str = "auto"
     threads: int = 0

@@ -237,21 +237,25 @@ def choose_detection_parameters(
     base: float,
     radius: float = 0.04,
     min_points: int = 20,
+    min_precision: float = 0.5,
 ) -> tuple[float, float, dict[str, float]]:
-    """The Δ_H and Δ_p with the best crack-wise F1 on clouds with known crack instances.
+    """The Δ_H and Δ_p that find the most cracks at a crack precision of ``min_precision``.
 
     Tries Δ_H within ±0.08 of ``base`` (0.01 steps) and, for each, Δ_p = 0 (off) or
-    Δ_H + 0.01 ... Δ_H + 0.12. The score is the harmonic mean of the pooled ``cr_det`` and
-    ``cr_pre`` (α = 0.5). Ties go to the lower Δ_H, then the lower Δ_p; where no choice finds
-    a crack, ``(base, 0.0)``.
+    Δ_H + 0.01 ... Δ_H + 0.12, on clouds with known crack instances (α = 0.5, pooled over the
+    clouds). Among the choices whose ``cr_pre`` reaches ``min_precision`` it keeps the highest
+    ``cr_det`` (then the higher ``cr_pre``); when none does, the best harmonic mean of the two.
+    Remaining ties go to the lower Δ_H, then the lower Δ_p; where no choice finds a crack,
+    ``(base, 0.0)``.
 
     Returns:
-        ``(threshold, min_mean_prob, scores)`` with scores ``crack_f1``, ``cr_det``, ``cr_pre``.
+        ``(threshold, min_mean_prob, scores)`` with scores ``cr_det``, ``cr_pre``, ``crack_f1``.
     """
     from pointcrack3d.cluster import cluster_cracks
     from pointcrack3d.metrics import crack_metrics
 
-    best = (float(base), 0.0, {"crack_f1": 0.0, "cr_det": 0.0, "cr_pre": 0.0})
+    best_key = (False, 0.0, 0.0)
+    best = (float(base), 0.0, {"cr_det": 0.0, "cr_pre": 0.0, "crack_f1": 0.0})
     for h in np.round(np.arange(base - 0.08, base + 0.081, 0.01), 2):
         if not 0.0 < h < 1.0:
             continue
@@ -271,8 +275,11 @@ def choose_detection_parameters(
             det = counts[1] / counts[0] if counts[0] else 0.0
             pre = counts[3] / counts[2] if counts[2] else 0.0
             f1 = 2 * det * pre / (det + pre) if det + pre > 0 else 0.0
-            if f1 > best[2]["crack_f1"] + 1e-12:
-                best = (float(h), float(dp), {"crack_f1": f1, "cr_det": det, "cr_pre": pre})
+            ok = pre >= min_precision and det > 0
+            key = (ok, det, pre) if ok else (False, f1, 0.0)
+            if key > best_key:
+                best_key = key
+                best = (float(h), float(dp), {"cr_det": det, "cr_pre": pre, "crack_f1": f1})
     return best
 
 
@@ -283,8 +290,8 @@ def calibrate_detection(
 
     Runs detection's network over each cloud (labels and crack instances known) and keeps the
     :func:`choose_detection_parameters` around the model's threshold, with ``config.detect``'s
-    Δ_r and Δ_n: the targets are cracks found and cracks right, which the point F1 that chose
-    the model's threshold weighs neither.
+    Δ_r and Δ_n and ``config.train.min_crack_precision``: what matters is cracks found, with
+    few false ones, which the point F1 that chose the model's threshold weighs neither.
 
     Returns:
         ``threshold``, ``min_mean_prob``, and ``calibration`` (its scores).
@@ -294,7 +301,9 @@ def calibrate_detection(
     dc = config.detect
     probs = [predict_cloud(c, bundle, stride=dc.stride, batch_size=dc.batch_size) for c in clouds]
     base = float(bundle.meta.get("threshold", 0.5))
-    h, dp, scores = choose_detection_parameters(clouds, probs, base, dc.radius, dc.min_points)
+    h, dp, scores = choose_detection_parameters(
+        clouds, probs, base, dc.radius, dc.min_points, config.train.min_crack_precision
+    )
     n_cracks = int(sum(np.unique(c.instance[c.instance > 0]).size for c in clouds))
     return {
         "threshold": h,
@@ -303,31 +312,50 @@ def calibrate_detection(
     }
 
 
+def split_scans(
+    clouds: Sequence[PointCloud], config: Config
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Per scan, the indices of its training and validation points (a pure function of the
+    seed; see :func:`split_training_points`)."""
+    split_rng = np.random.default_rng([config.train.seed, 7])
+    return [split_training_points(cloud, config, split_rng) for cloud in clouds]
+
+
+def validation_clouds(
+    clouds: Sequence[PointCloud], config: Config, splits: Sequence | None = None
+) -> list[PointCloud]:
+    """The validation parts of the scans, each with its crack instances."""
+    parts = []
+    for cloud, (_, va) in zip(clouds, splits or split_scans(clouds, config), strict=True):
+        if va.size:
+            part = cloud.subset(va)
+            part.instance = crack_instances(cloud)[va]
+            parts.append(part)
+    return parts
+
+
 def prepare_data(clouds: Sequence[PointCloud], config: Config):
     """Training and validation tiles and the feature normaliser (a pure function of the seed).
 
     Returns:
         (train_tiles, val_tiles, normalizer or None, val_clouds): the last are the validation
-        parts of the scans, each with its crack instances, for :func:`calibrate_detection`.
+        parts of the scans (:func:`validation_clouds`), for :func:`calibrate_detection`.
     """
     from pointcrack3d.tiling import FeatureNormalizer, cloud_features
 
     tc = config.train
     features = config.model.features
-    split_rng = np.random.default_rng([tc.seed, 7])
-    train_parts, val_parts, train_raw, val_raw = [], [], [], []
-    for cloud in clouds:
-        tr, va = split_training_points(cloud, config, split_rng)
+    splits = split_scans(clouds, config)
+    train_parts, train_raw, val_raw = [], [], []
+    for cloud, (tr, va) in zip(clouds, splits, strict=True):
         # Features of the whole scan, then cut: a part's shape descriptors near its edge must
         # be those of the scan, as they are at detection.
         raw = cloud_features(cloud, features) if features else np.zeros((len(cloud), 0))
         train_parts.append(cloud.subset(tr))
         train_raw.append(raw[tr])
         if va.size:
-            part = cloud.subset(va)
-            part.instance = crack_instances(cloud)[va]
-            val_parts.append(part)
             val_raw.append(raw[va])
+    val_parts = validation_clouds(clouds, config, splits)
     normalizer = None
     if features:
         normalizer = FeatureNormalizer.fit(np.concatenate(train_raw))

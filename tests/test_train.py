@@ -117,7 +117,17 @@ def test_detection_parameters_chosen_for_the_crack_f1():
     h, dp, scores = choose_detection_parameters([cloud], [probs], base=0.5)
     # Δ_H = 0.42 keeps the blob unless Δ_p > 0.515: the first (lowest) perfect choice.
     assert (h, dp) == (0.42, 0.52)
-    assert scores == {"crack_f1": 1.0, "cr_det": 1.0, "cr_pre": 1.0}
+    assert scores == {"cr_det": 1.0, "cr_pre": 1.0, "crack_f1": 1.0}
+    # A third, faint crack like the blob: keeping it (Δ_p off) finds all three cracks at crack
+    # precision 3/4; dropping both finds 2/3 at precision 1.
+    xyz4 = np.vstack([xyz, line + [3, 0, 0]])
+    instance4 = np.concatenate([instance, np.full(30, 3, np.int32)])
+    cloud4 = PointCloud(xyz=xyz4, labels=(instance4 > 0).astype(np.int32), instance=instance4)
+    probs4 = np.concatenate([probs, np.full(30, 0.515)])
+    h, dp, scores = choose_detection_parameters([cloud4], [probs4], base=0.5)
+    assert (h, dp, scores["cr_det"], scores["cr_pre"]) == (0.42, 0.0, 1.0, 0.75)
+    h, dp, scores = choose_detection_parameters([cloud4], [probs4], 0.5, min_precision=0.8)
+    assert (h, dp, scores["cr_pre"]) == (0.42, 0.52, 1.0) and scores["cr_det"] == 2 / 3
     # Nothing found at any choice: the base threshold, no Δ_p.
     h, dp, scores = choose_detection_parameters([cloud], [np.zeros(90)], base=0.5)
     assert (h, dp, scores["crack_f1"]) == (0.5, 0.0, 0.0)
