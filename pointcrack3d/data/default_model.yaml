@@ -1,7 +1,7 @@
 # Training configuration of the shipped default model (pointcrack3d/data/default_model.safetensors).
 # Re-create it with:  bash scripts/train_default_model.sh
 # Deviations from the paper's settings, for training on a 2-core CPU in minutes, not days:
-# 1024 points per 0.5 m tile (paper 2048), a quarter-width network, 15 epochs with the learning
+# 1024 points per 0.5 m tile (paper 2048), a quarter-width network, 10 epochs with the learning
 # rate halved every 5 (paper 101 / 10), 4 translated copies (paper 10), and all of the surface
 # kept (train.negatives = 1; paper: crack-centred set only), so that training tiles hold the
 # same surroundings as the tiles of a whole scan at detection (a third of those blocks go to
@@ -22,7 +22,7 @@ model:
   radii: [0.1, 0.2, 0.4, 0.8]
   dropout: 0.5
 train:
-  epochs: 15
+  epochs: 10
   batch_size: 5
   lr: 0.01
   lr_step: 5
