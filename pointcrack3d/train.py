@@ -300,7 +300,10 @@ def calibrate_detection(
 
     dc = config.detect
     probs = [predict_cloud(c, bundle, stride=dc.stride, batch_size=dc.batch_size) for c in clouds]
-    base = float(bundle.meta.get("threshold", 0.5))
+    # The threshold the model was kept with: a model calibrated before (a resumed run whose
+    # best epoch did not change) is calibrated again around the same centre.
+    kept = bundle.meta.get("threshold", 0.5)
+    base = float(bundle.meta.get("calibration", {}).get("tile_threshold", kept))
     h, dp, scores = choose_detection_parameters(
         clouds, probs, base, dc.radius, dc.min_points, config.train.min_crack_precision
     )

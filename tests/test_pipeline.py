@@ -80,6 +80,18 @@ def test_train_writes_the_run_folder(trained):
         assert (h, dp) == (cal["tile_threshold"], 0.0)
 
 
+def test_calibrating_again_keeps_the_tile_threshold_as_centre(scan, trained):
+    from pointcrack3d.train import calibrate_detection, validation_clouds
+
+    bundle = load_model(trained / "model.safetensors")
+    first = bundle.meta["calibration"]["tile_threshold"]
+    bundle.meta["threshold"] = 0.9  # as a calibrated model may carry
+    config = apply_overrides(Config(), SMALL)
+    again = calibrate_detection(bundle, validation_clouds([read_cloud(scan)], config), config)
+    assert again["calibration"]["tile_threshold"] == first
+    assert abs(again["threshold"] - first) <= 0.08 + 1e-9
+
+
 def test_resume_reaches_the_same_weights(scan, tmp_path):
     from pointcrack3d.train import train_model
 
