@@ -1,7 +1,8 @@
 """Training on labelled scans (paper §IV): crack-centred tiles, focal loss, Adam, step decay.
 
-The run folder holds ``model.safetensors`` (best validation F1, with the Δ_H that maximises
-that F1 recorded in it when training completes), ``last.safetensors``,
+The run folder holds ``model.safetensors`` (the epoch with the best validation F1 at its own
+threshold, with the Δ_H and Δ_p of :func:`calibrate_detection` recorded in it when training
+completes), ``last.safetensors``,
 ``last.ckpt`` (everything ``--resume`` needs), ``log.csv``, TensorBoard events under ``tb/``
 and the resolved ``config.yaml``. Every random choice of epoch ``e`` is drawn from generators
 seeded with ``(seed, e)``, so a resumed run continues exactly as an uninterrupted one would.
