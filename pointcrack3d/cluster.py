@@ -13,16 +13,28 @@ neighbours of a point then lie in its own or the 26 surrounding cells. Points ar
 key, and a numba kernel scans each cell against itself and its 13 "forward" neighbour cells,
 joining pairs within ``radius`` in a union-find forest. Memory is O(N): a few arrays of N
 integers and one sorted copy of the coordinates, never a list of pairs.
+
+**Seeded growth** (``seed_threshold``, Δ_S, not in the paper): single linkage joins two cracks
+through any bridge of points above Δ_H, and a cluster shared by several cracks hits none of them
+under the α rule (``metrics``). With Δ_S > Δ_H only the points at or above Δ_S are linked into
+clusters, the *seeds*; each point between Δ_H and Δ_S then joins the seed cluster nearest to it
+along a chain of crack points with steps of at most Δ_r (shortest path, exact: a multi-source
+Dijkstra search over the same grid), and is dropped when no chain reaches a seed. Two seed
+clusters never merge, however many faint points lie between them; the faint points still count
+as crack points, so point recall is that of Δ_H. This is the hysteresis thresholding of edge
+detection (Canny, 1986) with the faint points shared out by geodesic distance.
 """
 
 from __future__ import annotations
+
+import heapq
 
 import numba
 import numpy as np
 
 from pointcrack3d.errors import BadInputError
 
-__all__ = ["cluster_cracks", "euclidean_clusters"]
+__all__ = ["cluster_cracks", "euclidean_clusters", "grow_clusters"]
 
 # Cells slightly larger than the radius, so rounding in (x - min) / cell never puts two points
 # that are within the radius more than one cell apart.
@@ -103,6 +115,64 @@ def _roots(parent: np.ndarray) -> None:
         parent[i] = _find(parent, i)
 
 
+@numba.njit(cache=True)
+def _grow_cells(
+    xyz: np.ndarray,
+    cell_keys: np.ndarray,
+    cell_start: np.ndarray,
+    offsets: np.ndarray,
+    r2: float,
+    label: np.ndarray,
+) -> None:
+    """Multi-source Dijkstra over the "distance <= sqrt(r2)" graph, in place on ``label``.
+
+    Points sorted by cell, (M, 3); ``label >= 0`` marks seeds, -1 the points to be reached.
+    Each reached point takes the label of its nearest seed by path length (ties: smaller label).
+    Seeds keep their labels and paths may pass through them.
+    """
+    m = xyz.shape[0]
+    n_cells = cell_keys.shape[0]
+    cell_of = np.empty(m, dtype=np.int64)
+    for c in range(n_cells):
+        for i in range(cell_start[c], cell_start[c + 1]):
+            cell_of[i] = c
+    is_seed = label >= 0
+    dist = np.full(m, np.inf)
+    heap = [(0.0, np.int64(0), np.int64(0))]
+    heap.pop()
+    for i in range(m):
+        if is_seed[i]:
+            dist[i] = 0.0
+            heap.append((0.0, np.int64(label[i]), np.int64(i)))
+    heapq.heapify(heap)
+    while len(heap) > 0:
+        d, lab, i = heapq.heappop(heap)
+        if d != dist[i] or lab != label[i]:
+            continue  # superseded by a shorter path (or an equal one from a smaller label)
+        xi = xyz[i, 0]
+        yi = xyz[i, 1]
+        zi = xyz[i, 2]
+        for k in range(offsets.shape[0]):
+            target = cell_keys[cell_of[i]] + offsets[k]
+            nb = np.searchsorted(cell_keys, target)
+            if nb >= n_cells or cell_keys[nb] != target:
+                continue
+            for j in range(cell_start[nb], cell_start[nb + 1]):
+                if is_seed[j]:
+                    continue
+                dx = xyz[j, 0] - xi
+                dy = xyz[j, 1] - yi
+                dz = xyz[j, 2] - zi
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 > r2:
+                    continue
+                nd = d + np.sqrt(d2)
+                if nd < dist[j] or (nd == dist[j] and lab < label[j]):
+                    dist[j] = nd
+                    label[j] = lab
+                    heapq.heappush(heap, (nd, lab, j))
+
+
 def _check_xyz(xyz: np.ndarray) -> np.ndarray:
     xyz = np.asarray(xyz)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
@@ -114,27 +184,14 @@ def _check_xyz(xyz: np.ndarray) -> np.ndarray:
     return xyz
 
 
-def euclidean_clusters(xyz: np.ndarray, radius: float) -> np.ndarray:
-    """Connected components of the graph "distance <= radius" (inclusive), exactly.
+def _grid(xyz: np.ndarray, radius: float):
+    """Points sorted into cubic cells a hair larger than ``radius``.
 
-    Same partition as single linkage cut at ``radius`` or ``DBSCAN(eps=radius, min_samples=1)``.
-    Labels are numbered by each cluster's first point in input order (point 0 is in cluster 0).
-
-    Args:
-        xyz: Coordinates, (M, 3), float64 (survey coordinates are fine).
-        radius: Linking distance in metres, > 0.
-
-    Returns:
-        Labels 0..K-1, (M,) int64.
+    Returns ``(order, sorted_xyz, cell_keys, cell_start, dims)``: ``sorted_xyz = xyz[order]``,
+    the sorted distinct cell keys, the start of each cell's run in ``sorted_xyz`` (plus the end),
+    and the grid's dimensions (with a padding ring, so neighbour keys never wrap).
     """
-    xyz = _check_xyz(xyz)
-    radius = float(radius)
-    if not np.isfinite(radius) or radius <= 0:
-        raise BadInputError(None, f"radius must be a finite number > 0, got {radius!r}")
     m = xyz.shape[0]
-    if m == 0:
-        return np.zeros(0, dtype=np.int64)
-
     lo = xyz.min(axis=0)
     cell = radius * _CELL_SLACK
     ijk = np.floor((xyz - lo) / cell).astype(np.int64) + 1  # +1: a padding ring of cells
@@ -153,18 +210,49 @@ def euclidean_clusters(xyz: np.ndarray, radius: float) -> np.ndarray:
     first = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
     cell_keys = keys[first]
     cell_start = np.append(first, m).astype(np.int64)
-    del keys, first
+    return order, sorted_xyz, cell_keys, cell_start, dims
 
-    forward = [
+
+def _offsets(dims: np.ndarray, forward_only: bool) -> np.ndarray:
+    """Key offsets of the 13 forward neighbour cells, or of all 27 cells (itself included)."""
+    steps = [
         (dx, dy, dz)
         for dx in (-1, 0, 1)
         for dy in (-1, 0, 1)
         for dz in (-1, 0, 1)
-        if (dx, dy, dz) > (0, 0, 0)
+        if not forward_only or (dx, dy, dz) > (0, 0, 0)
     ]
-    offsets = np.array(
-        [(dx * dims[1] + dy) * dims[2] + dz for dx, dy, dz in forward], dtype=np.int64
-    )
+    return np.array([(dx * dims[1] + dy) * dims[2] + dz for dx, dy, dz in steps], dtype=np.int64)
+
+
+def _check_radius(radius: float) -> float:
+    radius = float(radius)
+    if not np.isfinite(radius) or radius <= 0:
+        raise BadInputError(None, f"radius must be a finite number > 0, got {radius!r}")
+    return radius
+
+
+def euclidean_clusters(xyz: np.ndarray, radius: float) -> np.ndarray:
+    """Connected components of the graph "distance <= radius" (inclusive), exactly.
+
+    Same partition as single linkage cut at ``radius`` or ``DBSCAN(eps=radius, min_samples=1)``.
+    Labels are numbered by each cluster's first point in input order (point 0 is in cluster 0).
+
+    Args:
+        xyz: Coordinates, (M, 3), float64 (survey coordinates are fine).
+        radius: Linking distance in metres, > 0.
+
+    Returns:
+        Labels 0..K-1, (M,) int64.
+    """
+    xyz = _check_xyz(xyz)
+    radius = _check_radius(radius)
+    m = xyz.shape[0]
+    if m == 0:
+        return np.zeros(0, dtype=np.int64)
+
+    order, sorted_xyz, cell_keys, cell_start, dims = _grid(xyz, radius)
+    offsets = _offsets(dims, forward_only=True)
     parent = np.arange(m, dtype=np.int64)
     _union_cells(sorted_xyz, cell_keys, cell_start, offsets, radius * radius, parent)
     _roots(parent)
@@ -180,6 +268,57 @@ def euclidean_clusters(xyz: np.ndarray, radius: float) -> np.ndarray:
     return rank[inverse.ravel()]
 
 
+def grow_clusters(xyz: np.ndarray, labels: np.ndarray, radius: float) -> np.ndarray:
+    """Grow labelled seed points into unlabelled ones along chains of short steps, exactly.
+
+    Every unlabelled point (-1) that a chain of points with steps of at most ``radius``
+    (inclusive) links to a seed takes the label of the seed nearest to it along such chains
+    (shortest path length; equal lengths go to the smaller label); points no chain reaches stay
+    -1. Seeds keep their labels, and chains may pass through seeds of any label.
+
+    Args:
+        xyz: Coordinates, (M, 3).
+        labels: Seed label per point, (M,) integers: >= 0 seed, -1 to be assigned.
+        radius: Longest step in metres, > 0.
+
+    Returns:
+        Labels, (M,) int64: the seeds' own, the grown ones, and -1 where none reached.
+    """
+    xyz = _check_xyz(xyz)
+    radius = _check_radius(radius)
+    labels = np.asarray(labels)
+    if labels.shape != (xyz.shape[0],):
+        raise BadInputError(
+            None, f"labels must have shape ({xyz.shape[0]},) to match xyz, got {labels.shape}"
+        )
+    labels = labels.astype(np.int64)
+    if (labels < -1).any():
+        raise BadInputError(None, "labels must be >= 0 for seeds and -1 for points to assign")
+    if xyz.shape[0] == 0 or not (labels >= 0).any() or (labels >= 0).all():
+        return labels
+    order, sorted_xyz, cell_keys, cell_start, dims = _grid(xyz, radius)
+    sorted_labels = labels[order]
+    _grow_cells(
+        sorted_xyz,
+        cell_keys,
+        cell_start,
+        _offsets(dims, forward_only=False),
+        radius**2,
+        sorted_labels,
+    )
+    out = np.empty_like(labels)
+    out[order] = sorted_labels
+    return out
+
+
+def _lex_first(pts: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
+    """Per cluster 0..n-1, the lexicographic (x, y, z) rank of its smallest point."""
+    lex = np.lexsort((pts[:, 2], pts[:, 1], pts[:, 0]))
+    first_pos = np.full(n, lex.size, dtype=np.int64)
+    np.minimum.at(first_pos, labels[lex], np.arange(lex.size))
+    return first_pos
+
+
 def cluster_cracks(
     xyz: np.ndarray,
     probs: np.ndarray,
@@ -187,14 +326,17 @@ def cluster_cracks(
     radius: float = 0.04,
     min_points: int = 20,
     min_mean_prob: float = 0.0,
+    seed_threshold: float | None = None,
 ) -> np.ndarray:
     """Crack instance ids from per-point crack probabilities (paper §III-C).
 
-    Points with ``probs >= threshold`` are clustered by :func:`euclidean_clusters`; clusters
-    with fewer than ``min_points`` points, or whose points' mean probability is below
-    ``min_mean_prob`` (Δ_p, not in the paper; 0 = off), become 0. Ids run 1..K by size,
-    largest first; ties go to the cluster whose lexicographically smallest (x, y, z) point is
-    smaller, so the ids do not depend on the order of the points.
+    Points with ``probs >= threshold`` are clustered by :func:`euclidean_clusters`; or, with a
+    ``seed_threshold`` above ``threshold``, the points at or above it are, and the others
+    join them by :func:`grow_clusters` (seeded growth, module docstring). Clusters with fewer
+    than ``min_points`` points, or whose points' mean probability is below ``min_mean_prob``
+    (Δ_p, not in the paper; 0 = off), become 0. Ids run 1..K by size, largest first; ties go to
+    the cluster whose lexicographically smallest (x, y, z) point is smaller, so the ids do not
+    depend on the order of the points.
 
     Args:
         xyz: Coordinates, (N, 3).
@@ -203,6 +345,8 @@ def cluster_cracks(
         radius: Δ_r in metres (inclusive).
         min_points: Δ_n, >= 1.
         min_mean_prob: Δ_p; a cluster is kept only if its mean probability reaches it.
+        seed_threshold: Δ_S; None, or at or below ``threshold`` (0 = off), = single linkage
+            of all crack points, as in the paper.
 
     Returns:
         Crack ids, (N,) int32: 0 = no crack, 1..K = crack instance.
@@ -221,19 +365,32 @@ def cluster_cracks(
         raise BadInputError(None, f"min_points must be an integer >= 1, got {min_points!r}")
     if not np.isfinite(min_mean_prob):
         raise BadInputError(None, f"min_mean_prob must be finite, got {min_mean_prob!r}")
+    if seed_threshold is not None and not np.isfinite(seed_threshold):
+        raise BadInputError(None, f"seed_threshold must be finite, got {seed_threshold!r}")
 
     crack_ids = np.zeros(xyz.shape[0], dtype=np.int32)
     idx = np.flatnonzero(probs >= threshold)
     if idx.size == 0:
         return crack_ids
     pts = xyz[idx]
-    labels = euclidean_clusters(pts, radius)
+    if seed_threshold is None or seed_threshold <= threshold:
+        labels = euclidean_clusters(pts, radius)
+    else:
+        seed = probs[idx] >= seed_threshold
+        if not seed.any():
+            return crack_ids
+        seed_labels = euclidean_clusters(pts[seed], radius)
+        # Seed labels by smallest point, so equal-length ties do not depend on point order.
+        first = _lex_first(pts[seed], seed_labels, int(seed_labels.max()) + 1)
+        rank = np.empty_like(first)
+        rank[np.argsort(first)] = np.arange(first.size)
+        labels = np.full(idx.size, -1, dtype=np.int64)
+        labels[seed] = rank[seed_labels]
+        labels = grow_clusters(pts, labels, radius)
+        reached = labels >= 0
+        idx, pts, labels = idx[reached], pts[reached], labels[reached]
     sizes = np.bincount(labels)
-    # Tie-break key: rank of each cluster's lexicographically smallest point.
-    lex = np.lexsort((pts[:, 2], pts[:, 1], pts[:, 0]))
-    lab_lex = labels[lex]
-    first_pos = np.full(sizes.size, lex.size, dtype=np.int64)
-    np.minimum.at(first_pos, lab_lex, np.arange(lex.size))
+    first_pos = _lex_first(pts, labels, sizes.size)  # tie-break key
     big = sizes >= min_points
     if min_mean_prob > 0:
         mean = np.bincount(labels, weights=probs[idx].astype(np.float64)) / np.maximum(sizes, 1)

@@ -1,4 +1,5 @@
-"""Tests of crack clustering: exact partition, inclusive radius, ids by size, invariance."""
+"""Tests of crack clustering: exact partition, inclusive radius, ids by size, invariance, and
+seeded growth against a shortest-path reference."""
 
 from __future__ import annotations
 
@@ -6,10 +7,10 @@ import numpy as np
 import pytest
 from scipy.cluster.hierarchy import fcluster, linkage
 from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
+from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial.distance import pdist, squareform
 
-from pointcrack3d.cluster import cluster_cracks, euclidean_clusters
+from pointcrack3d.cluster import cluster_cracks, euclidean_clusters, grow_clusters
 from pointcrack3d.errors import BadInputError
 
 
@@ -143,3 +144,112 @@ def test_cluster_cracks_bad_input():
         cluster_cracks(np.zeros((2, 3)), np.array([0.9, np.nan]))
     with pytest.raises(BadInputError, match="min_points"):
         cluster_cracks(np.zeros((2, 3)), np.ones(2), min_points=0)
+
+
+def grow_reference(xyz: np.ndarray, labels: np.ndarray, radius: float) -> np.ndarray:
+    """Seeded growth by scipy's multi-source Dijkstra on the full pairwise graph."""
+    dist = squareform(pdist(xyz))
+    graph = np.where(dist <= radius, dist, 0.0)
+    # Growth never steps into a seed's label from outside it, but paths may run through seeds.
+    seeds = np.flatnonzero(labels >= 0)
+    if seeds.size == 0:
+        return labels.copy()
+    _, _, sources = dijkstra(
+        csr_matrix(graph), indices=seeds, min_only=True, return_predecessors=True
+    )
+    out = np.where(sources >= 0, labels[np.maximum(sources, 0)], -1)
+    out[seeds] = labels[seeds]
+    return out
+
+
+def test_grow_clusters_splits_a_bridge_at_its_middle_and_drops_the_unreached():
+    # Seeds A (label 0) at x = 0 and B (label 1) at x = 1; a bridge of points 0.1 apart between
+    # them; a separate chain at y = 5 that no seed reaches.
+    bridge = np.arange(1, 10) * 0.1
+    xyz = np.zeros((14, 3))
+    xyz[1:10, 0] = bridge
+    xyz[10, 0] = 1.0
+    xyz[11:14] = [[0, 5, 0], [0.1, 5, 0], [0.2, 5, 0]]
+    labels = np.array([0] + [-1] * 9 + [1] + [-1] * 3)
+    out = grow_clusters(xyz, labels, 0.1000001)
+    # x = 0.1 .. 0.4 are nearer A; 0.6 .. 0.9 nearer B; 0.5 is equidistant: the smaller label.
+    assert out.tolist() == [0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, -1, -1, -1]
+    # Steps are inclusive at the radius, and a radius too short reaches nothing.
+    assert grow_clusters(xyz[:3], np.array([0, -1, -1]), 0.1).tolist() == [0, 0, 0]
+    assert grow_clusters(xyz[:3], np.array([0, -1, -1]), 0.099).tolist() == [0, -1, -1]
+
+
+def test_grow_clusters_paths_pass_through_seeds_of_other_labels():
+    # A - b - B - c on a line: c is nearer to seed B; b is nearer to A (0.1 against 0.15).
+    xyz = np.array([[0.0, 0, 0], [0.1, 0, 0], [0.25, 0, 0], [0.3, 0, 0]])
+    out = grow_clusters(xyz, np.array([0, -1, 1, -1]), 0.16)
+    assert out.tolist() == [0, 0, 1, 1]
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_grow_clusters_matches_shortest_path_reference(seed):
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(30, 300))
+    xyz = rng.uniform(0, 1, (n, 3)) * rng.uniform(0.3, 2, 3)
+    radius = float(rng.uniform(0.1, 0.4))
+    labels = np.full(n, -1)
+    seeds = rng.choice(n, int(rng.integers(1, 8)), replace=False)
+    labels[seeds] = rng.integers(0, 4, seeds.size)
+    out = grow_clusters(xyz, labels, radius)
+    np.testing.assert_array_equal(out, grow_reference(xyz, labels, radius))
+    perm = rng.permutation(n)
+    np.testing.assert_array_equal(grow_clusters(xyz[perm], labels[perm], radius), out[perm])
+
+
+def test_grow_clusters_trivial_and_bad_input():
+    assert grow_clusters(np.zeros((0, 3)), np.zeros(0, int), 0.1).tolist() == []
+    assert grow_clusters(np.zeros((2, 3)), np.array([-1, -1]), 0.1).tolist() == [-1, -1]
+    assert grow_clusters(np.zeros((2, 3)), np.array([3, 2]), 0.1).tolist() == [3, 2]
+    with pytest.raises(BadInputError, match="labels"):
+        grow_clusters(np.zeros((2, 3)), np.array([0, -2]), 0.1)
+    with pytest.raises(BadInputError, match="labels"):
+        grow_clusters(np.zeros((2, 3)), np.array([0]), 0.1)
+    with pytest.raises(BadInputError, match="radius"):
+        grow_clusters(np.zeros((2, 3)), np.array([0, -1]), 0.0)
+
+
+def test_cluster_cracks_seeds_keep_two_cracks_apart_that_a_faint_bridge_joins():
+    # Points h = 1/128 m apart on a line (exact in binary, so path lengths tie exactly): two
+    # cracks of 5 points (prob 0.9) at 0..4h and 10h..14h, joined by a bridge of faint crack
+    # points (prob 0.6) at 5h..9h; a faint group alone far away.
+    h = 1 / 128
+    xs = np.r_[np.arange(15), 100, 101, 102] * h
+    xyz = np.column_stack([xs, np.zeros(18), np.zeros(18)])
+    probs = np.r_[[0.9] * 5, [0.6] * 5, [0.9] * 5, [0.6] * 3]
+    r = 1.01 * h
+    plain = cluster_cracks(xyz, probs, threshold=0.5, radius=r, min_points=1)
+    assert plain.tolist() == [1] * 15 + [2] * 3
+    seeded = cluster_cracks(xyz, probs, 0.5, r, 1, seed_threshold=0.8)
+    # The bridge is shared by distance (7h is equidistant: the crack with the smaller point, at
+    # x = 0, takes it); the faint group alone has no seed and is dropped.
+    assert seeded.tolist() == [1] * 8 + [2] * 7 + [0] * 3
+    # Δ_S at or below Δ_H is single linkage; Δ_n and Δ_p apply to the grown clusters.
+    assert cluster_cracks(xyz, probs, 0.5, r, 1, seed_threshold=0.5).tolist() == plain.tolist()
+    assert cluster_cracks(xyz, probs, 0.5, r, 1, seed_threshold=0.0).tolist() == plain.tolist()
+    assert cluster_cracks(xyz, probs, 0.5, r, 8, seed_threshold=0.8).tolist() == (
+        [1] * 8 + [0] * 10
+    )
+    # means: first crack (5 * 0.9 + 3 * 0.6) / 8 = 0.7875, second (2 * 0.6 + 5 * 0.9) / 7 ≈ 0.814
+    assert cluster_cracks(xyz, probs, 0.5, r, 1, 0.8, seed_threshold=0.8).tolist() == (
+        [0] * 8 + [1] * 7 + [0] * 3
+    )
+    assert cluster_cracks(xyz, probs, 0.5, r, 1, seed_threshold=0.95).tolist() == [0] * 18
+    with pytest.raises(BadInputError, match="seed_threshold"):
+        cluster_cracks(xyz, probs, 0.5, seed_threshold=float("nan"))
+
+
+def test_cluster_cracks_seeded_ids_do_not_depend_on_point_order():
+    rng = np.random.default_rng(5)
+    xyz = rng.uniform(0, 1, (600, 3)) * [1.0, 1.0, 0.05]
+    probs = rng.uniform(0.3, 1.0, 600)
+    ids = cluster_cracks(xyz, probs, 0.5, 0.06, 3, seed_threshold=0.9)
+    assert ids.max() > 1
+    perm = rng.permutation(600)
+    np.testing.assert_array_equal(
+        cluster_cracks(xyz[perm], probs[perm], 0.5, 0.06, 3, seed_threshold=0.9), ids[perm]
+    )
