@@ -46,9 +46,10 @@ train:
   threads: 0
 detect:
   threshold: null
-  radius: 0.04
+  radius: null
   min_points: 20
   min_mean_prob: null
+  seed_threshold: null
   stride: null
   batch_size: 8
   device: auto

@@ -296,12 +296,20 @@ def _add_detect_parser(sub) -> None:
     p.add_argument(
         "--threshold", type=float, help="Δ_H, crack probability threshold (default: the model's)"
     )
-    p.add_argument("--radius", type=float, help="Δ_r, clustering distance in metres (0.04)")
+    p.add_argument(
+        "--radius", type=float, help="Δ_r, clustering distance in metres (default: the model's)"
+    )
     p.add_argument("--min-points", type=int, help="Δ_n, smallest crack in points (20)")
     p.add_argument(
         "--min-mean-prob",
         type=float,
         help="Δ_p, smallest mean crack probability of a crack (default: the model's; 0 = off)",
+    )
+    p.add_argument(
+        "--seed-threshold",
+        type=float,
+        help="Δ_S: link only points at or above it into cracks, the other crack points join "
+        "the nearest (default: the model's; at or below Δ_H = off)",
     )
     p.add_argument("--stride", type=float, help="tile stride in metres (default: tile size)")
     p.add_argument("--batch-size", type=int, help="tiles per network call")
@@ -337,6 +345,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
             "radius": "detect.radius",
             "min_points": "detect.min_points",
             "min_mean_prob": "detect.min_mean_prob",
+            "seed_threshold": "detect.seed_threshold",
             "stride": "detect.stride",
             "batch_size": "detect.batch_size",
             "device": "detect.device",

@@ -106,8 +106,9 @@ class TrainConfig:
     threads: int = 0
 
 
-#: The paper's Δ_H (Table V), used for models that carry no threshold of their own.
+#: The paper's Δ_H and Δ_r (Table V), used for models that carry none of their own.
 PAPER_THRESHOLD = 0.59
+PAPER_RADIUS = 0.04
 
 
 @dataclass(frozen=True)
@@ -118,20 +119,26 @@ class DetectConfig:
         threshold: Probability Δ_H at or above which a point is a crack point; None = the
             model's own, chosen on validation data when it was trained (0.59, the paper's,
             for a model without one).
-        radius: Points closer than Δ_r metres belong to one crack.
+        radius: Points closer than Δ_r metres belong to one crack; None = the model's own,
+            chosen with Δ_H when it was trained (0.04, the paper's, for a model without one).
         min_points: Clusters with fewer than Δ_n points are dropped.
         min_mean_prob: Clusters whose points' mean probability is below Δ_p are dropped (not
             in the paper); None = the model's own, chosen with Δ_H on validation scans when it
             was trained (0 = off, for a model without one).
+        seed_threshold: Δ_S (not in the paper): only points at or above it are linked into
+            cracks, and the other crack points join the nearest of those (seeded growth,
+            :mod:`pointcrack3d.cluster`); at or below Δ_H = off; None = the model's own, chosen
+            with Δ_H (off for a model without one).
         stride: Tile stride at detection in metres (None = the model's tile size).
         batch_size: Tiles per network call.
         device: "cpu", "cuda" or "auto".
     """
 
     threshold: float | None = None
-    radius: float = 0.04
+    radius: float | None = None
     min_points: int = 20
     min_mean_prob: float | None = None
+    seed_threshold: float | None = None
     stride: float | None = None
     batch_size: int = 8
     device: str = "auto"

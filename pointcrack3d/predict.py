@@ -114,17 +114,20 @@ def predict_cloud(
 
 
 def resolve_threshold(config: DetectConfig, bundle: ModelBundle) -> DetectConfig:
-    """``config`` with Δ_H and Δ_p filled in: the given ones, else the model's, else the
-    paper's Δ_H and no Δ_p."""
+    """``config`` with Δ_H, Δ_r, Δ_p and Δ_S filled in: the given ones, else the model's, else
+    the paper's Δ_H and Δ_r and neither Δ_p nor Δ_S."""
     from dataclasses import replace
 
-    from pointcrack3d.config import PAPER_THRESHOLD
+    from pointcrack3d.config import PAPER_RADIUS, PAPER_THRESHOLD
 
-    if config.threshold is None:
-        config = replace(config, threshold=float(bundle.meta.get("threshold", PAPER_THRESHOLD)))
-    if config.min_mean_prob is None:
-        config = replace(config, min_mean_prob=float(bundle.meta.get("min_mean_prob", 0.0)))
-    return config
+    meta = bundle.meta
+    fill = {
+        "threshold": float(meta.get("threshold", PAPER_THRESHOLD)),
+        "radius": float(meta.get("radius", PAPER_RADIUS)),
+        "min_mean_prob": float(meta.get("min_mean_prob", 0.0)),
+        "seed_threshold": float(meta.get("seed_threshold", 0.0)),
+    }
+    return replace(config, **{k: v for k, v in fill.items() if getattr(config, k) is None})
 
 
 @dataclass
@@ -152,10 +155,10 @@ def detect_cloud(
     progress: bool = False,
 ) -> Detection:
     """Probabilities, crack instances (threshold Δ_H, radius Δ_r, size Δ_n, mean probability
-    Δ_p) and measurements.
+    Δ_p, seed threshold Δ_S) and measurements.
 
-    A ``config.threshold`` or ``config.min_mean_prob`` of None takes the model's own (see
-    :func:`resolve_threshold`).
+    A ``config.threshold``, ``radius``, ``min_mean_prob`` or ``seed_threshold`` of None takes
+    the model's own (see :func:`resolve_threshold`).
     """
     from pointcrack3d.cluster import cluster_cracks
     from pointcrack3d.measure import measure_cracks, surface_near
@@ -181,6 +184,7 @@ def detect_cloud(
         radius=config.radius,
         min_points=config.min_points,
         min_mean_prob=config.min_mean_prob,
+        seed_threshold=config.seed_threshold,
     )
     t2 = time.perf_counter()
     surface = surface_near(cloud.xyz, crack_ids > 0)

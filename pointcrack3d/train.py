@@ -1,10 +1,10 @@
 """Training on labelled scans (paper §IV): crack-centred tiles, focal loss, Adam, step decay.
 
 The run folder holds ``model.safetensors`` (the epoch with the best validation F1 at its own
-threshold, with the Δ_H and Δ_p of :func:`calibrate_detection` recorded in it when training
-completes), ``last.safetensors``,
-``last.ckpt`` (everything ``--resume`` needs), ``log.csv``, TensorBoard events under ``tb/``
-and the resolved ``config.yaml``. Every random choice of epoch ``e`` is drawn from generators
+threshold, with the detection parameters Δ_H, Δ_r, Δ_S and Δ_p of :func:`calibrate_detection`
+recorded in it when training completes), ``last.safetensors``, ``last.ckpt`` (everything
+``--resume`` needs), ``log.csv``, TensorBoard events under ``tb/`` and the resolved
+``config.yaml``. Every random choice of epoch ``e`` is drawn from generators
 seeded with ``(seed, e)``, so a resumed run continues exactly as an uninterrupted one would.
 """
 
@@ -232,70 +232,117 @@ def best_threshold(truth: np.ndarray, probs: np.ndarray) -> tuple[float, float]:
     return float(grid[i]), float(f1[i])
 
 
+#: Δ_r tried when a model's detection parameters are chosen and ``detect.radius`` is not set:
+#: the paper's first, so it wins ties.
+CALIBRATION_RADII = (0.04, 0.03, 0.02)
+#: Δ_S - Δ_H tried (0 = no seeded growth, tried first).
+CALIBRATION_SEED_STEPS = (0.0, 0.05, 0.1, 0.15)
+
+
 def choose_detection_parameters(
     clouds: Sequence[PointCloud],
     probs: Sequence[np.ndarray],
     base: float,
-    radius: float = 0.04,
+    radii: Sequence[float] = (0.04,),
     min_points: int = 20,
     min_precision: float = 0.5,
-) -> tuple[float, float, dict[str, float]]:
-    """The Δ_H and Δ_p that find the most cracks at a crack precision of ``min_precision``.
+    seed_steps: Sequence[float] = CALIBRATION_SEED_STEPS,
+) -> dict[str, Any]:
+    """The Δ_H, Δ_r, Δ_S and Δ_p that find the most cracks at a crack precision of
+    ``min_precision``.
 
-    Tries Δ_H within ±0.08 of ``base`` (0.01 steps) and, for each, Δ_p = 0 (off) or
-    Δ_H + 0.01 ... Δ_H + 0.12, on clouds with known crack instances (α = 0.5, pooled over the
-    clouds). Among the choices whose ``cr_pre`` reaches ``min_precision`` it keeps the highest
-    ``cr_det`` (then the higher ``cr_pre``); when none does, the best harmonic mean of the two.
-    Remaining ties go to the lower Δ_H, then the lower Δ_p; where no choice finds a crack,
-    ``(base, 0.0)``.
+    Tries every Δ_r in ``radii``, Δ_S = Δ_H + each of ``seed_steps`` (a step of 0: no seeded
+    growth), Δ_H within ±0.08 of ``base`` (0.01 steps) and Δ_p = 0 (off) or Δ_H + 0.01 ...
+    Δ_H + 0.12, on clouds with known crack instances (α = 0.5, pooled over the clouds). Among
+    the choices whose ``cr_pre`` reaches ``min_precision`` it keeps the highest ``cr_det``
+    (then the higher ``cr_pre``); when none does, the best harmonic mean of the two. Remaining
+    ties go to the earlier Δ_r and Δ_S step as given, then the lower Δ_H, then the lower Δ_p;
+    where no choice finds a crack, ``base`` with the first Δ_r and neither Δ_S nor Δ_p.
 
     Returns:
-        ``(threshold, min_mean_prob, scores)`` with scores ``cr_det``, ``cr_pre``, ``crack_f1``.
+        ``threshold``, ``radius``, ``seed_threshold`` (0 = off), ``min_mean_prob`` (0 = off)
+        and ``scores``: ``cr_det``, ``cr_pre``, ``crack_f1`` and the point ``recall``.
     """
     from pointcrack3d.cluster import cluster_cracks
     from pointcrack3d.metrics import crack_metrics
 
+    thresholds = [h for h in np.round(np.arange(base - 0.08, base + 0.081, 0.01), 2) if 0 < h < 1]
+    # Points that are neither crack points nor above any Δ_H tried change no score: drop them.
+    lowest = min(thresholds, default=1.0)
+    parts = []
+    for c, p in zip(clouds, probs, strict=True):
+        keep = (c.instance > 0) | (p >= lowest)
+        parts.append((c.xyz[keep], p[keep], c.instance[keep].astype(np.int64)))
+    n_crack_points = sum(int(np.count_nonzero(t > 0)) for _, _, t in parts)
+
     best_key = (False, 0.0, 0.0)
-    best = (float(base), 0.0, {"cr_det": 0.0, "cr_pre": 0.0, "crack_f1": 0.0})
-    for h in np.round(np.arange(base - 0.08, base + 0.081, 0.01), 2):
-        if not 0.0 < h < 1.0:
-            continue
-        ids = [
-            cluster_cracks(c.xyz, p, h, radius, min_points)
-            for c, p in zip(clouds, probs, strict=True)
-        ]
-        for dp in [0.0, *np.round(h + np.arange(0.01, 0.121, 0.01), 2)]:
-            counts = np.zeros(4)
-            for c, p, i in zip(clouds, probs, ids, strict=True):
-                kept = i
-                if dp > 0 and i.any():
-                    mean = np.bincount(i, weights=p) / np.maximum(np.bincount(i), 1)
-                    kept = np.where(mean[i] >= dp, i, 0)
-                m = crack_metrics(c.instance, kept)
-                counts += [m["n_true"], m["n_detected"], m["n_pred"], m["n_pred_hit"]]
-            det = counts[1] / counts[0] if counts[0] else 0.0
-            pre = counts[3] / counts[2] if counts[2] else 0.0
-            f1 = 2 * det * pre / (det + pre) if det + pre > 0 else 0.0
-            ok = pre >= min_precision and det > 0
-            key = (ok, det, pre) if ok else (False, f1, 0.0)
-            if key > best_key:
-                best_key = key
-                best = (float(h), float(dp), {"cr_det": det, "cr_pre": pre, "crack_f1": f1})
+    best = {
+        "threshold": float(base),
+        "radius": float(radii[0]),
+        "seed_threshold": 0.0,
+        "min_mean_prob": 0.0,
+        "scores": {"cr_det": 0.0, "cr_pre": 0.0, "crack_f1": 0.0, "recall": 0.0},
+    }
+    for radius in radii:
+        for step in seed_steps:
+            for h in thresholds:
+                seed = float(round(h + step, 2)) if step > 0 else 0.0
+                ids = [
+                    cluster_cracks(xyz, p, h, radius, min_points, seed_threshold=seed)
+                    for xyz, p, _ in parts
+                ]
+                means = [
+                    np.bincount(i, weights=p) / np.maximum(np.bincount(i), 1)
+                    for (_, p, _), i in zip(parts, ids, strict=True)
+                ]
+                for dp in [0.0, *np.round(h + np.arange(0.01, 0.121, 0.01), 2)]:
+                    counts = np.zeros(5)
+                    for (_, _, truth), i, mean in zip(parts, ids, means, strict=True):
+                        kept = np.where(mean[i] >= dp, i, 0) if dp > 0 else i
+                        m = crack_metrics(truth, kept)
+                        tp = np.count_nonzero((truth > 0) & (kept > 0))
+                        counts += [
+                            m["n_true"], m["n_detected"], m["n_pred"], m["n_pred_hit"], tp
+                        ]  # fmt: skip
+                    det = counts[1] / counts[0] if counts[0] else 0.0
+                    pre = counts[3] / counts[2] if counts[2] else 0.0
+                    f1 = 2 * det * pre / (det + pre) if det + pre > 0 else 0.0
+                    ok = pre >= min_precision and det > 0
+                    key = (ok, det, pre) if ok else (False, f1, 0.0)
+                    if key > best_key:
+                        best_key = key
+                        recall = float(counts[4] / n_crack_points) if n_crack_points else 0.0
+                        det, pre, f1 = float(det), float(pre), float(f1)
+                        best = {
+                            "threshold": float(h),
+                            "radius": float(radius),
+                            "seed_threshold": seed,
+                            "min_mean_prob": float(dp),
+                            "scores": {
+                                "cr_det": det,
+                                "cr_pre": pre,
+                                "crack_f1": f1,
+                                "recall": recall,
+                            },  # fmt: skip
+                        }
     return best
 
 
 def calibrate_detection(
     bundle: ModelBundle, clouds: Sequence[PointCloud], config: Config
 ) -> dict[str, Any]:
-    """Δ_H and Δ_p of a trained model, chosen on validation scans (not in the paper).
+    """Δ_H, Δ_r, Δ_S and Δ_p of a trained model, chosen on validation scans (not in the
+    paper).
 
     Runs detection's network over each cloud (labels and crack instances known) and keeps the
     :func:`choose_detection_parameters` around the model's threshold, with ``config.detect``'s
-    Δ_r and Δ_n and ``config.train.min_crack_precision``: what matters is cracks found, with
-    few false ones, which the point F1 that chose the model's threshold weighs neither.
+    Δ_r (or, when it is None, each of :data:`CALIBRATION_RADII`) and Δ_n and
+    ``config.train.min_crack_precision``: what matters is cracks found, with few false ones,
+    which the point F1 that chose the model's threshold weighs neither.
 
     Returns:
-        ``threshold``, ``min_mean_prob``, and ``calibration`` (its scores).
+        ``threshold``, ``radius``, ``seed_threshold``, ``min_mean_prob``, and ``calibration``
+        (its scores).
     """
     from pointcrack3d.predict import predict_cloud
 
@@ -305,13 +352,14 @@ def calibrate_detection(
     # best epoch did not change) is calibrated again around the same centre.
     kept = bundle.meta.get("threshold", 0.5)
     base = float(bundle.meta.get("calibration", {}).get("tile_threshold", kept))
-    h, dp, scores = choose_detection_parameters(
-        clouds, probs, base, dc.radius, dc.min_points, config.train.min_crack_precision
+    radii = CALIBRATION_RADII if dc.radius is None else (dc.radius,)
+    chosen = choose_detection_parameters(
+        clouds, probs, base, radii, dc.min_points, config.train.min_crack_precision
     )
+    scores = chosen.pop("scores")
     n_cracks = int(sum(np.unique(c.instance[c.instance > 0]).size for c in clouds))
     return {
-        "threshold": h,
-        "min_mean_prob": dp,
+        **chosen,
         "calibration": {**scores, "tile_threshold": base, "val_cracks": n_cracks},
     }
 

@@ -74,10 +74,13 @@ def test_train_writes_the_run_folder(trained):
     cal = bundle.meta["calibration"]
     assert cal["tile_threshold"] == float(best["val_threshold"]) and cal["val_cracks"] >= 1
     h, dp = bundle.meta["threshold"], bundle.meta["min_mean_prob"]
+    ds, r = bundle.meta["seed_threshold"], bundle.meta["radius"]
     if cal["crack_f1"] > 0:
         assert abs(h - cal["tile_threshold"]) <= 0.08 + 1e-9 and (dp == 0 or h < dp <= h + 0.12)
-    else:  # nothing found on validation: the tile threshold, no Δ_p
-        assert (h, dp) == (cal["tile_threshold"], 0.0)
+        assert ds == 0 or h < ds <= h + 0.15 + 1e-9
+        assert r in (0.04, 0.03, 0.02)
+    else:  # nothing found on validation: the tile threshold, the paper's Δ_r, no Δ_S or Δ_p
+        assert (h, dp, ds, r) == (cal["tile_threshold"], 0.0, 0.0, 0.04)
 
 
 def test_calibrating_again_keeps_the_tile_threshold_as_centre(scan, trained):

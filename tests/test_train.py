@@ -105,6 +105,10 @@ def test_model_file_round_trip_and_refusals(tmp_path):
         load_model(tmp_path / "other.safetensors")
 
 
+def _chosen(result: dict) -> tuple:
+    return tuple(result[k] for k in ("threshold", "min_mean_prob"))
+
+
 def test_detection_parameters_chosen_for_the_crack_f1():
     from pointcrack3d.train import choose_detection_parameters
 
@@ -114,23 +118,54 @@ def test_detection_parameters_chosen_for_the_crack_f1():
     instance = np.repeat([1, 2, 0], 30).astype(np.int32)
     probs = np.repeat([0.6, 0.6, 0.515], 30)
     cloud = PointCloud(xyz=xyz, labels=(instance > 0).astype(np.int32), instance=instance)
-    h, dp, scores = choose_detection_parameters([cloud], [probs], base=0.5)
-    # Δ_H = 0.42 keeps the blob unless Δ_p > 0.515: the first (lowest) perfect choice.
-    assert (h, dp) == (0.42, 0.52)
-    assert scores == {"cr_det": 1.0, "cr_pre": 1.0, "crack_f1": 1.0}
+    got = choose_detection_parameters([cloud], [probs], base=0.5)
+    # Δ_H = 0.42 keeps the blob unless Δ_p > 0.515: the first (lowest) perfect choice, without
+    # seeded growth (tried first) and at the one Δ_r given.
+    assert _chosen(got) == (0.42, 0.52) and (got["seed_threshold"], got["radius"]) == (0, 0.04)
+    assert got["scores"] == {"cr_det": 1.0, "cr_pre": 1.0, "crack_f1": 1.0, "recall": 1.0}
     # A third, faint crack like the blob: keeping it (Δ_p off) finds all three cracks at crack
     # precision 3/4; dropping both finds 2/3 at precision 1.
     xyz4 = np.vstack([xyz, line + [3, 0, 0]])
     instance4 = np.concatenate([instance, np.full(30, 3, np.int32)])
     cloud4 = PointCloud(xyz=xyz4, labels=(instance4 > 0).astype(np.int32), instance=instance4)
     probs4 = np.concatenate([probs, np.full(30, 0.515)])
-    h, dp, scores = choose_detection_parameters([cloud4], [probs4], base=0.5)
-    assert (h, dp, scores["cr_det"], scores["cr_pre"]) == (0.42, 0.0, 1.0, 0.75)
-    h, dp, scores = choose_detection_parameters([cloud4], [probs4], 0.5, min_precision=0.8)
-    assert (h, dp, scores["cr_pre"]) == (0.42, 0.52, 1.0) and scores["cr_det"] == 2 / 3
-    # Nothing found at any choice: the base threshold, no Δ_p.
-    h, dp, scores = choose_detection_parameters([cloud], [np.zeros(90)], base=0.5)
-    assert (h, dp, scores["crack_f1"]) == (0.5, 0.0, 0.0)
+    got = choose_detection_parameters([cloud4], [probs4], base=0.5)
+    assert _chosen(got) == (0.42, 0.0) and got["scores"]["cr_pre"] == 0.75
+    assert got["scores"]["cr_det"] == 1.0 and got["scores"]["recall"] == 1.0
+    got = choose_detection_parameters([cloud4], [probs4], 0.5, min_precision=0.8)
+    assert _chosen(got) == (0.42, 0.52) and got["scores"]["cr_pre"] == 1.0
+    assert got["scores"]["cr_det"] == 2 / 3 and got["scores"]["recall"] == 2 / 3
+    # Nothing found at any choice: the base threshold, the first Δ_r, no Δ_S or Δ_p.
+    got = choose_detection_parameters([cloud], [np.zeros(90)], base=0.5, radii=(0.03, 0.02))
+    assert _chosen(got) == (0.5, 0.0) and (got["seed_threshold"], got["radius"]) == (0, 0.03)
+    assert got["scores"]["crack_f1"] == 0.0
+
+
+def test_detection_parameters_choose_the_radius_and_seeds_that_part_two_cracks():
+    from pointcrack3d.train import choose_detection_parameters
+
+    # Crack A: 30 points 1 cm apart (prob 0.7). Crack B: 40 points, 5 cm on along the same
+    # line, faint (0.45) but for its 5 points nearest A (0.7). One faint surface point (0.45)
+    # halfway between the two. B needs Δ_H <= 0.45, which takes the surface point, which at
+    # Δ_r = 0.04 joins A and B into one cluster that hits B alone (40 of 71 points).
+    xyz = np.zeros((71, 3))
+    xyz[:30, 0] = np.arange(30) * 0.01
+    xyz[30, 0] = 0.315
+    xyz[31:, 0] = 0.34 + np.arange(40) * 0.01
+    instance = np.r_[np.full(30, 1), 0, np.full(40, 2)].astype(np.int32)
+    probs = np.r_[np.full(30, 0.7), 0.45, np.full(5, 0.7), np.full(35, 0.45)]
+    cloud = PointCloud(xyz=xyz, labels=(instance > 0).astype(np.int32), instance=instance)
+    plain = choose_detection_parameters([cloud], [probs], 0.5, radii=(0.04,), seed_steps=(0,))
+    assert plain["scores"]["cr_det"] == 0.5
+    # Seeded growth parts them: Δ_H 0.42 and Δ_S 0.47 link only A and B's five strong points;
+    # the faint ones join the nearer seeds.
+    seeded = choose_detection_parameters([cloud], [probs], base=0.5, radii=(0.04,))
+    assert (seeded["threshold"], seeded["seed_threshold"], seeded["radius"]) == (0.42, 0.47, 0.04)
+    assert seeded["scores"]["cr_det"] == 1.0 and seeded["scores"]["cr_pre"] == 1.0
+    # So does a shorter Δ_r, which leaves the surface point alone (and too small to keep).
+    short = choose_detection_parameters([cloud], [probs], 0.5, radii=(0.04, 0.02), seed_steps=(0,))
+    assert (short["threshold"], short["seed_threshold"], short["radius"]) == (0.42, 0.0, 0.02)
+    assert short["scores"] == {"cr_det": 1.0, "cr_pre": 1.0, "crack_f1": 1.0, "recall": 1.0}
 
 
 def test_best_threshold_on_a_hand_made_case():
