@@ -11,6 +11,7 @@ import torch
 
 from pointcrack3d.cli import main
 from pointcrack3d.cloud import PointCloud
+from pointcrack3d.cluster import cluster_cracks
 from pointcrack3d.config import Config, apply_overrides, load_config
 from pointcrack3d.io import read_cloud, write_cloud
 from pointcrack3d.model_file import load_model
@@ -132,7 +133,20 @@ def test_detect_labels_every_point_in_order(scan, trained, tmp_path):
     assert (out / "scan.cracks.csv").is_file()
     resolved = load_config(out / "detect.config.yaml").detect
     assert resolved.threshold == 0.3
-    assert resolved.min_mean_prob == load_model(trained / "model.safetensors").meta["min_mean_prob"]
+    meta = load_model(trained / "model.safetensors").meta
+    assert resolved.min_mean_prob == meta["min_mean_prob"]
+    assert (resolved.radius, resolved.seed_threshold) == (meta["radius"], meta["seed_threshold"])
+    # --seed-threshold and --radius reach the clustering: the ids are cluster_cracks' own
+    seeded = tmp_path / "seeded"
+    args = ["--threshold", "0.3", "--seed-threshold", "0.6", "--radius", "0.03"]
+    assert _detect(scan, seeded, trained / "model.safetensors", *args) == 0
+    used = load_config(seeded / "detect.config.yaml").detect
+    assert (used.threshold, used.seed_threshold, used.radius) == (0.3, 0.6, 0.03)
+    got = read_cloud(seeded / "scan.cracks.ply").fields
+    expect = cluster_cracks(
+        cloud.xyz, got["crack_prob"], 0.3, 0.03, used.min_points, used.min_mean_prob, 0.6
+    )
+    np.testing.assert_array_equal(got["crack_id"], expect)
     # Δ_H = 0 makes every point a crack point; Δ_p = 1 then keeps no cluster, Δ_p = 0 all
     for dp, found in (("0", True), ("1.0", False)):
         args = ["--threshold", "0", "--min-mean-prob", dp]
