@@ -132,19 +132,10 @@ def _grow_cells(
     """
     m = xyz.shape[0]
     n_cells = cell_keys.shape[0]
-    n_off = offsets.shape[0]
     cell_of = np.empty(m, dtype=np.int64)
     for c in range(n_cells):
         for i in range(cell_start[c], cell_start[c + 1]):
             cell_of[i] = c
-    # The occupied neighbour cells of each cell, found once (-1 = empty).
-    near = np.full((n_cells, n_off), -1, dtype=np.int64)
-    for c in range(n_cells):
-        for k in range(n_off):
-            target = cell_keys[c] + offsets[k]
-            nb = np.searchsorted(cell_keys, target)
-            if nb < n_cells and cell_keys[nb] == target:
-                near[c, k] = nb
     is_seed = label >= 0
     dist = np.full(m, np.inf)
     heap = [(0.0, np.int64(0), np.int64(0))]
@@ -161,9 +152,10 @@ def _grow_cells(
         xi = xyz[i, 0]
         yi = xyz[i, 1]
         zi = xyz[i, 2]
-        for k in range(n_off):
-            nb = near[cell_of[i], k]
-            if nb < 0:
+        for k in range(offsets.shape[0]):
+            target = cell_keys[cell_of[i]] + offsets[k]
+            nb = np.searchsorted(cell_keys, target)
+            if nb >= n_cells or cell_keys[nb] != target:
                 continue
             for j in range(cell_start[nb], cell_start[nb + 1]):
                 if is_seed[j]:
