@@ -34,7 +34,7 @@ import numpy as np
 
 from pointcrack3d.errors import BadInputError
 
-__all__ = ["cluster_cracks", "euclidean_clusters", "grow_clusters"]
+__all__ = ["cluster_cracks", "euclidean_clusters", "grow_clusters", "mean_probabilities"]
 
 # Cells slightly larger than the radius, so rounding in (x - min) / cell never puts two points
 # that are within the radius more than one cell apart.
@@ -319,6 +319,13 @@ def _lex_first(pts: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
     return first_pos
 
 
+def mean_probabilities(labels: np.ndarray, probs: np.ndarray) -> np.ndarray:
+    """Mean of ``probs`` over the points of each label 0..max(labels) (0 where a label has
+    no point), float64: what Δ_p is compared with."""
+    counts = np.bincount(labels)
+    return np.bincount(labels, weights=probs.astype(np.float64)) / np.maximum(counts, 1)
+
+
 def cluster_cracks(
     xyz: np.ndarray,
     probs: np.ndarray,
@@ -393,8 +400,7 @@ def cluster_cracks(
     first_pos = _lex_first(pts, labels, sizes.size)  # tie-break key
     big = sizes >= min_points
     if min_mean_prob > 0:
-        mean = np.bincount(labels, weights=probs[idx].astype(np.float64)) / np.maximum(sizes, 1)
-        big &= mean >= min_mean_prob
+        big &= mean_probabilities(labels, probs[idx]) >= min_mean_prob
     keep = np.flatnonzero(big)
     if keep.size == 0:
         return crack_ids

@@ -263,7 +263,7 @@ def choose_detection_parameters(
         ``threshold``, ``radius``, ``seed_threshold`` (0 = off), ``min_mean_prob`` (0 = off)
         and ``scores``: ``cr_det``, ``cr_pre``, ``crack_f1`` and the point ``recall``.
     """
-    from pointcrack3d.cluster import cluster_cracks
+    from pointcrack3d.cluster import cluster_cracks, mean_probabilities
     from pointcrack3d.metrics import crack_metrics
 
     thresholds = [h for h in np.round(np.arange(base - 0.08, base + 0.081, 0.01), 2) if 0 < h < 1]
@@ -291,10 +291,7 @@ def choose_detection_parameters(
                     cluster_cracks(xyz, p, h, radius, min_points, seed_threshold=seed)
                     for xyz, p, _ in parts
                 ]
-                means = [
-                    np.bincount(i, weights=p) / np.maximum(np.bincount(i), 1)
-                    for (_, p, _), i in zip(parts, ids, strict=True)
-                ]
+                means = [mean_probabilities(i, p) for (_, p, _), i in zip(parts, ids, strict=True)]
                 for dp in [0.0, *np.round(h + np.arange(0.01, 0.121, 0.01), 2)]:
                     counts = np.zeros(5)
                     for (_, _, truth), i, mean in zip(parts, ids, means, strict=True):
