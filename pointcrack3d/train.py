@@ -239,6 +239,47 @@ CALIBRATION_RADII = (0.04, 0.03, 0.02)
 CALIBRATION_SEED_STEPS = (0.0, 0.05, 0.1, 0.15)
 
 
+def _cluster_table(truth: np.ndarray, ids: np.ndarray, means: np.ndarray) -> dict[str, Any]:
+    """What :func:`_table_counts` needs of one clustering: its (cluster, real crack) overlaps."""
+    n_clusters = int(ids.max(initial=0)) + 1
+    n_truth = int(truth.max(initial=0)) + 1
+    pair, overlap = np.unique(ids * n_truth + truth, return_counts=True)
+    cluster, crack = np.divmod(pair, n_truth)
+    sizes = np.bincount(ids, minlength=n_clusters)
+    real = (cluster > 0) & (crack > 0)
+    hit = real & (overlap >= 0.5 * sizes[cluster])  # alpha = 0.5, as crack_metrics
+    return {
+        "n_true": np.count_nonzero(np.bincount(truth, minlength=n_truth)[1:]),
+        "means": means,
+        "present": sizes > 0,
+        "cluster": cluster[real],
+        "overlap": overlap[real],
+        "hit_cluster": cluster[hit],
+        "hit_crack": crack[hit],
+    }
+
+
+def _table_counts(table: dict[str, Any], min_mean_prob: float) -> np.ndarray:
+    """n_true, n_detected, n_pred, n_pred_hit and crack points kept, with clusters whose mean
+    probability is below ``min_mean_prob`` (> 0) dropped: the counts :func:`crack_metrics` and
+    :func:`point_metrics` give on the kept ids, from one table for every Δ_p."""
+    kept = table["present"].copy()
+    kept[0] = False
+    if min_mean_prob > 0:
+        kept &= table["means"] >= min_mean_prob
+    hit = kept[table["hit_cluster"]]
+    return np.array(
+        [
+            table["n_true"],
+            np.unique(table["hit_crack"][hit]).size,
+            np.count_nonzero(kept),
+            np.unique(table["hit_cluster"][hit]).size,
+            table["overlap"][kept[table["cluster"]]].sum(),
+        ],
+        dtype=np.float64,
+    )
+
+
 def choose_detection_parameters(
     clouds: Sequence[PointCloud],
     probs: Sequence[np.ndarray],
@@ -264,7 +305,6 @@ def choose_detection_parameters(
         and ``scores``: ``cr_det``, ``cr_pre``, ``crack_f1`` and the point ``recall``.
     """
     from pointcrack3d.cluster import cluster_cracks, mean_probabilities
-    from pointcrack3d.metrics import crack_metrics
 
     thresholds = [h for h in np.round(np.arange(base - 0.08, base + 0.081, 0.01), 2) if 0 < h < 1]
     # Points that are neither crack points nor above any Δ_H tried change no score: drop them.
@@ -291,16 +331,12 @@ def choose_detection_parameters(
                     cluster_cracks(xyz, p, h, radius, min_points, seed_threshold=seed)
                     for xyz, p, _ in parts
                 ]
-                means = [mean_probabilities(i, p) for (_, p, _), i in zip(parts, ids, strict=True)]
+                tables = [
+                    _cluster_table(truth, i, mean_probabilities(i, p))
+                    for (_, p, truth), i in zip(parts, ids, strict=True)
+                ]
                 for dp in [0.0, *np.round(h + np.arange(0.01, 0.121, 0.01), 2)]:
-                    counts = np.zeros(5)
-                    for (_, _, truth), i, mean in zip(parts, ids, means, strict=True):
-                        kept = np.where(mean[i] >= dp, i, 0) if dp > 0 else i
-                        m = crack_metrics(truth, kept)
-                        tp = np.count_nonzero((truth > 0) & (kept > 0))
-                        counts += [
-                            m["n_true"], m["n_detected"], m["n_pred"], m["n_pred_hit"], tp
-                        ]  # fmt: skip
+                    counts = sum((_table_counts(t, dp) for t in tables), np.zeros(5))
                     det = counts[1] / counts[0] if counts[0] else 0.0
                     pre = counts[3] / counts[2] if counts[2] else 0.0
                     f1 = 2 * det * pre / (det + pre) if det + pre > 0 else 0.0

@@ -141,6 +141,29 @@ def test_detection_parameters_chosen_for_the_crack_f1():
     assert got["scores"]["crack_f1"] == 0.0
 
 
+def test_calibration_counts_match_the_metrics_on_random_clusterings():
+    from pointcrack3d.cluster import mean_probabilities
+    from pointcrack3d.metrics import crack_metrics, point_metrics
+    from pointcrack3d.train import _cluster_table, _table_counts
+
+    rng = np.random.default_rng(5)
+    for trial in range(20):
+        n = int(rng.integers(1, 400))
+        truth = rng.integers(0, int(rng.integers(1, 8)), n)
+        # Clusters that follow the truth in part, so that some hit and some do not.
+        ids = np.where(rng.random(n) < 0.6, truth, rng.integers(0, 6, n))
+        ids[rng.random(n) < 0.2] = 0
+        probs = rng.random(n)
+        table = _cluster_table(truth, ids, mean_probabilities(ids, probs))
+        means = mean_probabilities(ids, probs)
+        for dp in (0.0, 0.3, 0.5, 0.7):
+            kept = np.where(means[ids] >= dp, ids, 0) if dp > 0 else ids
+            m = crack_metrics(truth, kept)
+            want = [m["n_true"], m["n_detected"], m["n_pred"], m["n_pred_hit"]]
+            want.append(point_metrics(truth, kept)["tp"])
+            assert _table_counts(table, dp).tolist() == want, (trial, dp)
+
+
 def test_detection_parameters_choose_the_radius_and_seeds_that_part_two_cracks():
     from pointcrack3d.train import choose_detection_parameters
 
