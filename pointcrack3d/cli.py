@@ -193,6 +193,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_input_arguments(convert)
     convert.set_defaults(func=_cmd_convert)
     _add_train_parser(sub)
+    _add_calibrate_parser(sub)
     _add_detect_parser(sub)
     _add_evaluate_parser(sub)
     _add_demo_parser(sub)
@@ -281,6 +282,73 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_calibrate_parser(sub) -> None:
+    p = sub.add_parser(
+        "calibrate",
+        help="choose a model's detection parameters on labelled scans",
+        description="Run a trained model over labelled scans it was not trained on and choose "
+        "Δ_H, Δ_r, Δ_S and Δ_p that find the most cracks at the crack precision asked for; "
+        "write a copy of the model that detect then uses them from. The network is unchanged.",
+    )
+    p.add_argument("data", nargs="+", metavar="SCAN", help="labelled scans, any supported format")
+    p.add_argument("-o", "--out", required=True, metavar="FILE", help="calibrated model file")
+    p.add_argument("--model", metavar="FILE", help="model file (default: the shipped model)")
+    p.add_argument(
+        "--stride",
+        type=float,
+        help="tile stride in metres to choose the values at; detect then uses it (default: "
+        "tile size)",
+    )
+    p.add_argument(
+        "--radius", type=float, help="Δ_r to keep fixed (default: choose among 0.04, 0.03, 0.02)"
+    )
+    p.add_argument(
+        "--min-crack-precision",
+        type=float,
+        help="crack precision the choice must reach (train.min_crack_precision, 0.5)",
+    )
+    p.add_argument("--device", help="cpu, cuda or auto")
+    p.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
+    _add_config_arguments(p)
+    add_input_arguments(p)
+    p.set_defaults(func=_cmd_calibrate)
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from pointcrack3d.errors import OutputExistsError
+    from pointcrack3d.model_file import default_model_path, load_model, save_model
+    from pointcrack3d.predict import resolve_device
+    from pointcrack3d.train import calibrate_model
+
+    config = _resolve_config(
+        args,
+        {
+            "stride": "detect.stride",
+            "radius": "detect.radius",
+            "min_crack_precision": "train.min_crack_precision",
+            "device": "detect.device",
+        },
+    )
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise OutputExistsError(out)
+    model_path = Path(args.model) if args.model else default_model_path()
+    bundle = load_model(model_path, device=resolve_device(config.detect.device))
+    clouds = [read_input(path, args) for path in args.data]
+    calibrated = calibrate_model(bundle, clouds, config)
+    save_model(calibrated, out, overwrite=args.overwrite)
+    meta, scores = calibrated.meta, calibrated.meta["calibration"]
+    stride = meta.get("stride", bundle.tile.size)
+    print(
+        f"Δ_H {meta['threshold']:.2f}, Δ_r {meta['radius']:.2f} m, Δ_S {meta['seed_threshold']:.2f}"
+        f", Δ_p {meta['min_mean_prob']:.2f} at stride {stride:g} m: cr_det {scores['cr_det']:.3f}"
+        f", cr_pre {scores['cr_pre']:.3f}, point recall {scores['recall']:.3f} on "
+        f"{scores['val_cracks']} cracks"
+    )
+    print(f"calibrated model: {out}")
+    return 0
+
+
 def _add_detect_parser(sub) -> None:
     p = sub.add_parser(
         "detect",
@@ -333,8 +401,8 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     from pointcrack3d.predict import (
         detect_cloud,
         detection_outputs,
+        resolve_detect_config,
         resolve_device,
-        resolve_threshold,
         write_detection,
     )
 
@@ -367,7 +435,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
         plans.append((scan, outputs))
     model_path = Path(args.model) if args.model else default_model_path()
     bundle = load_model(model_path, device=resolve_device(config.detect.device))
-    config = replace(config, detect=resolve_threshold(config.detect, bundle))
+    config = replace(config, detect=resolve_detect_config(config.detect, bundle))
     out.mkdir(parents=True, exist_ok=True)
     resolved = out / "detect.config.yaml"
     save_config(config, resolved)

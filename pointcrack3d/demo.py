@@ -32,7 +32,7 @@ def run_demo(
     from pointcrack3d.predict import (
         detect_cloud,
         detection_outputs,
-        resolve_threshold,
+        resolve_detect_config,
         write_detection,
     )
     from pointcrack3d.report import render_cloud
@@ -46,7 +46,7 @@ def run_demo(
         scene, out / "truth.cracks.csv", out / "truth.cracks.json", overwrite=overwrite
     )
     bundle = load_model(model or default_model_path())
-    config = resolve_threshold(DetectConfig(), bundle)
+    config = resolve_detect_config(DetectConfig(), bundle)
     save_config(config, out / "detect.config.yaml")
     detection = detect_cloud(scene.cloud, bundle, config, progress=progress)
     outputs = detection_outputs(out, "scan", ".ply")

@@ -113,9 +113,10 @@ def predict_cloud(
     return result
 
 
-def resolve_threshold(config: DetectConfig, bundle: ModelBundle) -> DetectConfig:
+def resolve_detect_config(config: DetectConfig, bundle: ModelBundle) -> DetectConfig:
     """``config`` with Δ_H, Δ_r, Δ_p and Δ_S filled in: the given ones, else the model's, else
-    the paper's Δ_H and Δ_r and neither Δ_p nor Δ_S."""
+    the paper's Δ_H and Δ_r and neither Δ_p nor Δ_S; and the tile stride, when not given, the
+    one the model's values were chosen at (none recorded: the tile size)."""
     from dataclasses import replace
 
     from pointcrack3d.config import PAPER_RADIUS, PAPER_THRESHOLD
@@ -127,6 +128,8 @@ def resolve_threshold(config: DetectConfig, bundle: ModelBundle) -> DetectConfig
         "min_mean_prob": float(meta.get("min_mean_prob", 0.0)),
         "seed_threshold": float(meta.get("seed_threshold", 0.0)),
     }
+    if meta.get("stride") is not None:
+        fill["stride"] = float(meta["stride"])
     return replace(config, **{k: v for k, v in fill.items() if getattr(config, k) is None})
 
 
@@ -158,14 +161,14 @@ def detect_cloud(
     Δ_p, seed threshold Δ_S) and measurements.
 
     A ``config.threshold``, ``radius``, ``min_mean_prob`` or ``seed_threshold`` of None takes
-    the model's own (see :func:`resolve_threshold`).
+    the model's own (see :func:`resolve_detect_config`).
     """
     from pointcrack3d.cluster import cluster_cracks
     from pointcrack3d.measure import measure_cracks, surface_near
 
     if len(cloud) == 0:
         raise BadInputError(cloud.meta.get("path"), "the cloud has no points")
-    config = resolve_threshold(config, bundle)
+    config = resolve_detect_config(config, bundle)
     timings: dict[str, float] = {}
     probs = predict_cloud(
         cloud,

@@ -14,7 +14,7 @@ import csv
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -391,10 +391,49 @@ def calibrate_detection(
     )
     scores = chosen.pop("scores")
     n_cracks = int(sum(np.unique(c.instance[c.instance > 0]).size for c in clouds))
+    if dc.stride is not None:  # detection then tiles with the stride the values were chosen at
+        chosen["stride"] = float(dc.stride)
     return {
         **chosen,
         "calibration": {**scores, "tile_threshold": base, "val_cracks": n_cracks},
     }
+
+
+def calibrate_model(
+    bundle: ModelBundle, clouds: Sequence[PointCloud], config: Config
+) -> ModelBundle:
+    """A copy of a trained model whose detection parameters are chosen on labelled scans.
+
+    :func:`calibrate_detection` on ``clouds`` (whole scans the model was not trained on, e.g.
+    a user's own labelled scans of their scanner and rock); the crack instances come from
+    each cloud's ``instance`` or, when it has none, from its labels (:func:`crack_instances`).
+    The network and its tiling are unchanged; the new values replace the model's and
+    ``meta["calibrated_on"]`` names the scans.
+
+    Raises:
+        BadInputError: A cloud has no crack labels.
+    """
+    parts = []
+    for cloud in clouds:
+        if cloud.labels is None:
+            raise BadInputError(
+                cloud.meta.get("path"),
+                "calibration needs crack labels (a label field or --labels-file)",
+            )
+        if cloud.instance is None:
+            cloud = replace(cloud, instance=crack_instances(cloud))
+        parts.append(cloud)
+    chosen = calibrate_detection(bundle, parts, config)
+    meta = {k: v for k, v in bundle.meta.items() if k != "stride"}
+    meta.update(chosen)
+    meta["calibrated_on"] = [str(c.meta.get("path", "<memory>")) for c in clouds]
+    return ModelBundle(
+        model=bundle.model,
+        features=bundle.features,
+        normalizer=bundle.normalizer,
+        tile=bundle.tile,
+        meta=meta,
+    )
 
 
 def split_scans(

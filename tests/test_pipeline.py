@@ -96,6 +96,48 @@ def test_calibrating_again_keeps_the_tile_threshold_as_centre(scan, trained):
     assert abs(again["threshold"] - first) <= 0.08 + 1e-9
 
 
+def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsys):
+    from pointcrack3d.synthetic import make_scene
+    from pointcrack3d.train import calibrate_detection, crack_instances
+
+    # A whole scan the model has not seen, its labels only (the instances come from them).
+    other = make_scene("tiny", seed=4).cloud
+    other.instance = None
+    held_out = write_cloud(other, tmp_path / "other.ply")
+    source = trained / "model.safetensors"
+    before = source.read_bytes()
+    out = tmp_path / "calibrated.safetensors"
+    argv = ["calibrate", str(held_out), "--model", str(source), "-o", str(out), "--stride", "0.25"]
+    assert main(argv + _set_args(SMALL)) == 0
+    assert "calibrated model" in capsys.readouterr().out
+    assert source.read_bytes() == before  # the model given is left as it was
+    got = load_model(out)
+    original = load_model(source)
+    for key, value in original.model.state_dict().items():
+        assert torch.equal(got.model.state_dict()[key], value), key
+    # The same values as calibrate_detection on that scan, at that stride, which is recorded
+    config = apply_overrides(Config(), SMALL + ["detect.stride=0.25"])
+    reference = read_cloud(held_out)
+    reference.instance = crack_instances(reference)
+    want = calibrate_detection(original, [reference], config)
+    for key in ("threshold", "radius", "seed_threshold", "min_mean_prob", "stride"):
+        assert got.meta[key] == want[key], key
+    assert got.meta["calibrated_on"] == [str(held_out)]
+    assert got.meta["calibration"]["val_cracks"] == len(np.unique(reference.instance)) - 1
+    # detect takes Δ_H, Δ_r, Δ_S, Δ_p and the stride from it
+    assert _detect(scan, tmp_path / "det", out) == 0
+    used = load_config(tmp_path / "det" / "detect.config.yaml").detect
+    assert (used.threshold, used.radius, used.stride) == (want["threshold"], want["radius"], 0.25)
+    # an existing output is not replaced without --overwrite; a scan without labels is an error
+    assert main(argv) == 1
+    assert "exists" in capsys.readouterr().err
+    other.labels = None
+    bare = write_cloud(other, tmp_path / "bare.ply")
+    assert main(["calibrate", str(bare), "--model", str(source), "-o", str(tmp_path / "b")]) == 1
+    err = capsys.readouterr().err
+    assert "bare.ply" in err and "labels" in err and "Traceback" not in err
+
+
 def test_resume_reaches_the_same_weights(scan, tmp_path):
     from pointcrack3d.train import train_model
 
