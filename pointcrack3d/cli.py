@@ -238,6 +238,12 @@ def _add_train_parser(sub) -> None:
     p.add_argument("data", nargs="+", metavar="SCAN", help="labelled scans, any supported format")
     p.add_argument("-o", "--out", required=True, metavar="RUNDIR", help="run folder")
     p.add_argument("--resume", action="store_true", help="continue an interrupted run in RUNDIR")
+    p.add_argument(
+        "--init",
+        metavar="MODEL",
+        help="fine-tune this model file (e.g. the shipped one) instead of starting from random "
+        "weights; its tile, network and feature settings replace the config's",
+    )
     p.add_argument("--epochs", type=int, help="overrides train.epochs")
     p.add_argument("--device", help="cpu, cuda or auto (overrides train.device)")
     p.add_argument("--seed", type=int, help="overrides train.seed")
@@ -275,8 +281,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
             flush=True,
         )
 
+    if args.init and args.resume:
+        print("note: --resume continues from the run's own copy of the model it started from")
     best = train_model(
-        clouds, config, args.out, resume=args.resume, progress=not args.no_progress, on_epoch=show
+        clouds,
+        config,
+        args.out,
+        resume=args.resume,
+        init=None if args.resume else args.init,
+        progress=not args.no_progress,
+        on_epoch=show,
     )
     print(f"best model: {best}")
     return 0

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import csv
 import math
+import shutil
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
@@ -458,8 +459,12 @@ def validation_clouds(
     return parts
 
 
-def prepare_data(clouds: Sequence[PointCloud], config: Config):
+def prepare_data(clouds: Sequence[PointCloud], config: Config, normalizer=None):
     """Training and validation tiles and the feature normaliser (a pure function of the seed).
+
+    Args:
+        normalizer: The :class:`~pointcrack3d.tiling.FeatureNormalizer` to scale features
+            with (a model's own, to fine-tune it); by default fitted on the training parts.
 
     Returns:
         (train_tiles, val_tiles, normalizer or None, val_clouds): the last are the validation
@@ -480,8 +485,9 @@ def prepare_data(clouds: Sequence[PointCloud], config: Config):
         if va.size:
             val_raw.append(raw[va])
     val_parts = validation_clouds(clouds, config, splits)
-    normalizer = None
-    if features:
+    if not features:
+        normalizer = None
+    elif normalizer is None:
         normalizer = FeatureNormalizer.fit(np.concatenate(train_raw))
     train_tiles = build_tiles(
         train_parts,
@@ -509,6 +515,7 @@ def train_model(
     out_dir: str | Path,
     *,
     resume: bool = False,
+    init: str | Path | None = None,
     progress: bool = False,
     stop_after: int | None = None,
     on_epoch: Callable[[dict], None] | None = None,
@@ -520,6 +527,11 @@ def train_model(
         config: The resolved configuration (tile, model and train sections are used).
         out_dir: Run folder; must be new or empty unless ``resume``.
         resume: Continue from ``out_dir/last.ckpt``.
+        init: A model file to start from instead of random weights (fine-tuning, e.g. the
+            shipped model on a user's own scans). The run takes that model's tiling,
+            architecture, features and feature scaling in place of ``config``'s tile and
+            model sections, and keeps a copy of it as ``out_dir/init.safetensors``, which
+            ``resume`` starts from again.
         progress: Show progress bars.
         stop_after: Stop after this many epochs in this call (for tests of ``resume``).
         on_epoch: Called with each epoch's log row.
@@ -528,7 +540,7 @@ def train_model(
 
     from pointcrack3d.model import PointConvSegNet, feature_channels
     from pointcrack3d.predict import resolve_device
-    from pointcrack3d.tiling import jitter
+    from pointcrack3d.tiling import FeatureNormalizer, jitter
 
     out = Path(out_dir)
     ckpt_path = out / "last.ckpt"
@@ -537,18 +549,32 @@ def train_model(
     if not resume and out.exists() and any(out.iterdir()):
         raise BadInputError(out, "run folder is not empty; use --resume or a new folder")
     out.mkdir(parents=True, exist_ok=True)
+    init_path = out / "init.safetensors"
+    start_from = None
+    if init is not None and not resume:
+        load_init(init, config)  # a readable model file, before anything is copied
+        shutil.copyfile(init, init_path)
+    if init_path.is_file():
+        start_from, config = load_init(init_path, config)
     tc = config.train
     if tc.threads > 0:
         torch.set_num_threads(tc.threads)
     device = resolve_device(tc.device)
 
     # Data: the split and the tiles are a pure function of the seed, so resume rebuilds them.
-    train_tiles, val_tiles, normalizer, val_clouds = prepare_data(clouds, config)
+    given = None
+    if start_from is not None and start_from.features:
+        given = FeatureNormalizer.from_dict(start_from.normalizer)
+    train_tiles, val_tiles, normalizer, val_clouds = prepare_data(clouds, config, given)
     features = config.model.features
     pos = float(train_tiles.labels.mean())
 
     torch.manual_seed(tc.seed)
-    model = PointConvSegNet(feature_channels(features), config.model, pos_fraction=pos).to(device)
+    if start_from is None:
+        model = PointConvSegNet(feature_channels(features), config.model, pos_fraction=pos)
+    else:
+        model = start_from.model
+    model = model.to(device)
     optim = torch.optim.Adam(model.parameters(), lr=tc.lr, betas=(0.9, 0.999), eps=1e-7)
     sched = torch.optim.lr_scheduler.StepLR(optim, step_size=tc.lr_step, gamma=tc.lr_gamma)
     start, best_f1 = 0, -1.0
@@ -568,6 +594,8 @@ def train_model(
         "pos_fraction": pos,
         "config": config_to_dict(config),
     }
+    if start_from is not None:
+        meta["init"] = {"path": str(init or init_path), "meta": start_from.meta}
     norm_dict = normalizer.to_dict() if normalizer is not None else {}
 
     def bundle(extra: dict) -> ModelBundle:
@@ -660,6 +688,19 @@ def train_model(
         best.meta.update(calibrate_detection(best, val_clouds, config))
         save_model(best, best_path, overwrite=True)
     return best_path
+
+
+def load_init(path: str | Path, config: Config) -> tuple[ModelBundle, Config]:
+    """The model to fine-tune and ``config`` with its tile and model sections (see
+    :func:`train_model`'s ``init``)."""
+    from pointcrack3d.model_file import load_model
+
+    path = Path(path)
+    bundle = load_model(path)
+    model_cfg = bundle.model.config
+    if tuple(bundle.features) != tuple(model_cfg.features):
+        raise BadInputError(path, "the model's features and its architecture disagree")
+    return bundle, replace(config, tile=bundle.tile, model=model_cfg)
 
 
 def _save_checkpoint(path: Path, model, optim, sched, epoch: int, best_f1: float) -> None:

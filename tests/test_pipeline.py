@@ -138,6 +138,31 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     assert "bare.ply" in err and "labels" in err and "Traceback" not in err
 
 
+def test_fine_tuning_starts_from_the_model_given(scan, trained, tmp_path):
+    source = trained / "model.safetensors"
+    original = load_model(source)
+    run = tmp_path / "tuned"
+    # lr 0: the weights stay the model's (batch-norm statistics still move); the config's own
+    # tile and network settings (the defaults here, not SMALL) give way to the model's.
+    argv = ["train", str(scan), "-o", str(run), "--init", str(source), "--epochs", "1"]
+    assert main(argv + ["--no-progress", "--set", "train.lr=0", "--set", "train.threads=1"]) == 0
+    tuned = load_model(run / "model.safetensors")
+    assert tuned.tile == original.tile and tuned.model.config == original.model.config
+    assert tuned.normalizer == original.normalizer
+    params = dict(original.model.named_parameters())
+    for key, value in tuned.model.named_parameters():
+        assert torch.equal(value, params[key]), key
+    assert tuned.meta["init"]["path"] == str(source)
+    assert (run / "init.safetensors").read_bytes() == source.read_bytes()
+    assert load_config(run / "config.yaml").tile == original.tile
+    # a file that is not a model: a clear error, and no run folder content
+    bad = tmp_path / "bad.safetensors"
+    bad.write_bytes(b"junk")
+    argv = ["train", str(scan), "-o", str(tmp_path / "b"), "--init", str(bad), "--no-progress"]
+    assert main(argv) == 1
+    assert not (tmp_path / "b" / "init.safetensors").exists()
+
+
 def test_resume_reaches_the_same_weights(scan, tmp_path):
     from pointcrack3d.train import train_model
 
