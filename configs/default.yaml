@@ -51,6 +51,7 @@ detect:
   min_mean_prob: null
   seed_threshold: null
   stride: null
+  n_points: null
   batch_size: 8
   device: auto
 synth:

@@ -314,6 +314,12 @@ def _add_calibrate_parser(sub) -> None:
         "tile size)",
     )
     p.add_argument(
+        "--tile-points",
+        type=int,
+        help="points per tile to choose the values at; detect then uses it (default: the "
+        "model's training tiles')",
+    )
+    p.add_argument(
         "--radius", type=float, help="Δ_r to keep fixed (default: choose among 0.04, 0.03, 0.02)"
     )
     p.add_argument(
@@ -338,6 +344,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         args,
         {
             "stride": "detect.stride",
+            "tile_points": "detect.n_points",
             "radius": "detect.radius",
             "min_crack_precision": "train.min_crack_precision",
             "device": "detect.device",
@@ -353,9 +360,11 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     save_model(calibrated, out, overwrite=args.overwrite)
     meta, scores = calibrated.meta, calibrated.meta["calibration"]
     stride = meta.get("stride", bundle.tile.size)
+    n_points = meta.get("n_points", bundle.tile.n_points)
     print(
         f"Δ_H {meta['threshold']:.2f}, Δ_r {meta['radius']:.2f} m, Δ_S {meta['seed_threshold']:.2f}"
-        f", Δ_p {meta['min_mean_prob']:.2f} at stride {stride:g} m: cr_det {scores['cr_det']:.3f}"
+        f", Δ_p {meta['min_mean_prob']:.2f} at stride {stride:g} m, {n_points} points per tile: "
+        f"cr_det {scores['cr_det']:.3f}"
         f", cr_pre {scores['cr_pre']:.3f}, point recall {scores['recall']:.3f} on "
         f"{scores['val_cracks']} cracks"
     )
@@ -393,7 +402,15 @@ def _add_detect_parser(sub) -> None:
         help="Δ_S: link only points at or above it into cracks, the other crack points join "
         "the nearest (default: the model's; at or below Δ_H = off)",
     )
-    p.add_argument("--stride", type=float, help="tile stride in metres (default: tile size)")
+    p.add_argument(
+        "--stride", type=float, help="tile stride in metres (default: the model's, else tile size)"
+    )
+    p.add_argument(
+        "--tile-points",
+        type=int,
+        help="points per tile seen by the network (default: the model's; more: finer cracks, "
+        "slower)",
+    )
     p.add_argument("--batch-size", type=int, help="tiles per network call")
     p.add_argument("--device", help="cpu, cuda or auto")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
@@ -429,6 +446,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
             "min_mean_prob": "detect.min_mean_prob",
             "seed_threshold": "detect.seed_threshold",
             "stride": "detect.stride",
+            "tile_points": "detect.n_points",
             "batch_size": "detect.batch_size",
             "device": "detect.device",
         },

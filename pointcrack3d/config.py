@@ -129,7 +129,11 @@ class DetectConfig:
             cracks, and the other crack points join the nearest of those (seeded growth,
             :mod:`pointcrack3d.cluster`); at or below Δ_H = off; None = the model's own, chosen
             with Δ_H (off for a model without one).
-        stride: Tile stride at detection in metres (None = the model's tile size).
+        stride: Tile stride at detection in metres (None = the one the model's detection
+            parameters were chosen at, else its tile size).
+        n_points: Points per tile at detection (None = the number the model's detection
+            parameters were chosen at, else its training tiles'). More points show the network
+            finer cracks, for more network time; its coarser levels keep their sizes.
         batch_size: Tiles per network call.
         device: "cpu", "cuda" or "auto".
     """
@@ -140,6 +144,7 @@ class DetectConfig:
     min_mean_prob: float | None = None
     seed_threshold: float | None = None
     stride: float | None = None
+    n_points: int | None = None
     batch_size: int = 8
     device: str = "auto"
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -17,7 +17,7 @@ import torch
 
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.config import DetectConfig
-from pointcrack3d.errors import BadInputError, PointCrackError
+from pointcrack3d.errors import BadInputError, ConfigError, PointCrackError
 from pointcrack3d.model_file import ModelBundle
 
 
@@ -48,6 +48,7 @@ def predict_cloud(
     bundle: ModelBundle,
     *,
     stride: float | None = None,
+    n_points: int | None = None,
     batch_size: int = 8,
     device: str | torch.device = "cpu",
     progress: bool = False,
@@ -60,6 +61,7 @@ def predict_cloud(
     samples that stand for it over every tile that holds it.
 
     Args:
+        n_points: Points per tile (default: the model's training tiles').
         timings: If given, seconds spent tiling (with the input features), in the network and
             merging are added to it under "tile", "network" and "merge".
 
@@ -73,6 +75,10 @@ def predict_cloud(
 
     device = torch.device(device)
     tile_cfg = bundle.tile
+    if n_points is not None:
+        if isinstance(n_points, bool) or int(n_points) != n_points or n_points < 1:
+            raise ConfigError(f"detect n_points must be a whole number >= 1, got {n_points!r}")
+        tile_cfg = replace(tile_cfg, n_points=int(n_points))
     clock = time.perf_counter()
     source = CloudFeatures(cloud, bundle.features) if bundle.features else None
     normalizer = FeatureNormalizer.from_dict(bundle.normalizer) if bundle.features else None
@@ -115,9 +121,9 @@ def predict_cloud(
 
 def resolve_detect_config(config: DetectConfig, bundle: ModelBundle) -> DetectConfig:
     """``config`` with Δ_H, Δ_r, Δ_p and Δ_S filled in: the given ones, else the model's, else
-    the paper's Δ_H and Δ_r and neither Δ_p nor Δ_S; and the tile stride, when not given, the
-    one the model's values were chosen at (none recorded: the tile size)."""
-    from dataclasses import replace
+    the paper's Δ_H and Δ_r and neither Δ_p nor Δ_S; and the tile stride and points per tile,
+    when not given, those the model's values were chosen at (none recorded: its training
+    tiles')."""
 
     from pointcrack3d.config import PAPER_RADIUS, PAPER_THRESHOLD
 
@@ -130,6 +136,8 @@ def resolve_detect_config(config: DetectConfig, bundle: ModelBundle) -> DetectCo
     }
     if meta.get("stride") is not None:
         fill["stride"] = float(meta["stride"])
+    if meta.get("n_points") is not None:
+        fill["n_points"] = int(meta["n_points"])
     return replace(config, **{k: v for k, v in fill.items() if getattr(config, k) is None})
 
 
@@ -174,6 +182,7 @@ def detect_cloud(
         cloud,
         bundle,
         stride=config.stride,
+        n_points=config.n_points,
         batch_size=config.batch_size,
         device=resolve_device(config.device),
         progress=progress,

@@ -381,7 +381,10 @@ def calibrate_detection(
     from pointcrack3d.predict import predict_cloud
 
     dc = config.detect
-    probs = [predict_cloud(c, bundle, stride=dc.stride, batch_size=dc.batch_size) for c in clouds]
+    probs = [
+        predict_cloud(c, bundle, stride=dc.stride, n_points=dc.n_points, batch_size=dc.batch_size)
+        for c in clouds
+    ]
     # The threshold the model was kept with: a model calibrated before (a resumed run whose
     # best epoch did not change) is calibrated again around the same centre.
     kept = bundle.meta.get("threshold", 0.5)
@@ -392,8 +395,11 @@ def calibrate_detection(
     )
     scores = chosen.pop("scores")
     n_cracks = int(sum(np.unique(c.instance[c.instance > 0]).size for c in clouds))
-    if dc.stride is not None:  # detection then tiles with the stride the values were chosen at
+    # Detection then tiles as the values were chosen.
+    if dc.stride is not None:
         chosen["stride"] = float(dc.stride)
+    if dc.n_points is not None:
+        chosen["n_points"] = int(dc.n_points)
     return {
         **chosen,
         "calibration": {**scores, "tile_threshold": base, "val_cracks": n_cracks},
@@ -425,7 +431,7 @@ def calibrate_model(
             cloud = replace(cloud, instance=crack_instances(cloud))
         parts.append(cloud)
     chosen = calibrate_detection(bundle, parts, config)
-    meta = {k: v for k, v in bundle.meta.items() if k != "stride"}
+    meta = {k: v for k, v in bundle.meta.items() if k not in ("stride", "n_points")}
     meta.update(chosen)
     meta["calibrated_on"] = [str(c.meta.get("path", "<memory>")) for c in clouds]
     return ModelBundle(

@@ -108,6 +108,7 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     before = source.read_bytes()
     out = tmp_path / "calibrated.safetensors"
     argv = ["calibrate", str(held_out), "--model", str(source), "-o", str(out), "--stride", "0.25"]
+    argv += ["--tile-points", "384"]
     assert main(argv + _set_args(SMALL)) == 0
     assert "calibrated model" in capsys.readouterr().out
     assert source.read_bytes() == before  # the model given is left as it was
@@ -116,18 +117,19 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     for key, value in original.model.state_dict().items():
         assert torch.equal(got.model.state_dict()[key], value), key
     # The same values as calibrate_detection on that scan, at that stride, which is recorded
-    config = apply_overrides(Config(), SMALL + ["detect.stride=0.25"])
+    config = apply_overrides(Config(), SMALL + ["detect.stride=0.25", "detect.n_points=384"])
     reference = read_cloud(held_out)
     reference.instance = crack_instances(reference)
     want = calibrate_detection(original, [reference], config)
-    for key in ("threshold", "radius", "seed_threshold", "min_mean_prob", "stride"):
+    for key in ("threshold", "radius", "seed_threshold", "min_mean_prob", "stride", "n_points"):
         assert got.meta[key] == want[key], key
     assert got.meta["calibrated_on"] == [str(held_out)]
     assert got.meta["calibration"]["val_cracks"] == len(np.unique(reference.instance)) - 1
-    # detect takes Δ_H, Δ_r, Δ_S, Δ_p and the stride from it
+    # detect takes Δ_H, Δ_r, Δ_S, Δ_p, the stride and the points per tile from it
     assert _detect(scan, tmp_path / "det", out) == 0
     used = load_config(tmp_path / "det" / "detect.config.yaml").detect
     assert (used.threshold, used.radius, used.stride) == (want["threshold"], want["radius"], 0.25)
+    assert used.n_points == 384
     # an existing output is not replaced without --overwrite; a scan without labels is an error
     assert main(argv) == 1
     assert "exists" in capsys.readouterr().err
@@ -161,6 +163,28 @@ def test_fine_tuning_starts_from_the_model_given(scan, trained, tmp_path):
     argv = ["train", str(scan), "-o", str(tmp_path / "b"), "--init", str(bad), "--no-progress"]
     assert main(argv) == 1
     assert not (tmp_path / "b" / "init.safetensors").exists()
+
+
+def test_detection_tiles_take_the_points_per_tile_asked_for(scan, trained, monkeypatch):
+    import pointcrack3d.tiling as tiling
+    from pointcrack3d.errors import ConfigError
+    from pointcrack3d.predict import predict_cloud
+
+    bundle = load_model(trained / "model.safetensors")
+    cloud = read_cloud(scan)
+    own = predict_cloud(cloud, bundle)
+    np.testing.assert_array_equal(predict_cloud(cloud, bundle, n_points=256), own)  # the model's
+    seen = []
+    real = tiling.iter_tiles
+    monkeypatch.setattr(
+        tiling, "iter_tiles", lambda xyz, cfg, **kw: seen.append(cfg) or real(xyz, cfg, **kw)
+    )
+    denser = predict_cloud(cloud, bundle, n_points=512)
+    assert [c.n_points for c in seen] == [512] and seen[0].size == bundle.tile.size
+    assert denser.shape == own.shape and not np.array_equal(denser, own)
+    for bad in (0, 2.5, True):
+        with pytest.raises(ConfigError, match="n_points"):
+            predict_cloud(cloud, bundle, n_points=bad)
 
 
 def test_resume_reaches_the_same_weights(scan, tmp_path):
