@@ -378,13 +378,12 @@ def calibrate_detection(
         ``threshold``, ``radius``, ``seed_threshold``, ``min_mean_prob``, and ``calibration``
         (its scores).
     """
-    from pointcrack3d.predict import predict_cloud
+    from pointcrack3d.predict import predict_cloud, resolve_device
 
     dc = config.detect
-    probs = [
-        predict_cloud(c, bundle, stride=dc.stride, n_points=dc.n_points, batch_size=dc.batch_size)
-        for c in clouds
-    ]
+    device = resolve_device(dc.device)
+    tiles = {"stride": dc.stride, "n_points": dc.n_points, "batch_size": dc.batch_size}
+    probs = [predict_cloud(c, bundle, device=device, **tiles) for c in clouds]
     # The threshold the model was kept with: a model calibrated before (a resumed run whose
     # best epoch did not change) is calibrated again around the same centre.
     kept = bundle.meta.get("threshold", 0.5)
