@@ -1,22 +1,34 @@
 #!/usr/bin/env bash
-# Re-create the shipped default model from simulated scans (about 35 minutes on 2 CPU cores).
+# Re-create the shipped default model from simulated scans (about 45 minutes on 2 CPU cores).
 #   bash scripts/train_default_model.sh [WORKDIR]
-# Training scans: synthetic "train" preset, seeds 11, 12, 14 (cliffs, one scanner pose), 13
-# (tunnel), 15 (cliff merged from two poses) and 16 (tunnel, two poses). The scenes used to
-# score the model (README) use other seeds and scanner poses.
+# 1. train: 10 epochs on the synthetic "train" preset, seeds 11, 12, 14 (cliffs, one scanner
+#    pose), 13 (tunnel), 15 (cliff merged from two poses) and 16 (tunnel, two poses), with
+#    pointcrack3d/data/default_model.yaml.
+# 2. calibrate: Δ_H, Δ_r, Δ_S and Δ_p chosen again on four whole scans of their own, seeds
+#    101-104 (cliff; cliff, two poses; tunnel; tunnel, two poses), at 2048 points per tile.
+# The scenes used to score the model (scripts/evaluate_default_model.sh) use other seeds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 work="${1:-runs/default_model}"
 mkdir -p "$work"
-scans=()
-for spec in 11:cliff:1 12:cliff:1 13:tunnel:1 14:cliff:1 15:cliff:2 16:tunnel:2; do
-  IFS=: read -r seed kind nscans <<< "$spec"
-  scan="$work/train_$seed.ply"
-  [ -f "$scan" ] || pointcrack3d synth "$scan" --preset train --seed "$seed" --kind "$kind" \
-    --scans "$nscans"
-  scans+=("$scan")
-done
+
+synth() {  # synth PREFIX SEED:KIND:SCANS ...: simulate what is missing, print the paths
+  local prefix="$1" spec seed kind nscans
+  shift
+  for spec in "$@"; do
+    IFS=: read -r seed kind nscans <<< "$spec"
+    [ -f "${prefix}_$seed.ply" ] || pointcrack3d synth "${prefix}_$seed.ply" --preset train \
+      --seed "$seed" --kind "$kind" --scans "$nscans" > /dev/null
+    echo "${prefix}_$seed.ply"
+  done
+}
+
+mapfile -t scans < <(synth "$work/train" 11:cliff:1 12:cliff:1 13:tunnel:1 14:cliff:1 \
+  15:cliff:2 16:tunnel:2)
+mapfile -t held_out < <(synth "$work/cal" 101:cliff:1 102:cliff:2 103:tunnel:1 104:tunnel:2)
+
 pointcrack3d train "${scans[@]}" -o "$work/run" \
   --config pointcrack3d/data/default_model.yaml --no-progress
-cp "$work/run/model.safetensors" pointcrack3d/data/default_model.safetensors
+pointcrack3d calibrate "${held_out[@]}" --model "$work/run/model.safetensors" \
+  --tile-points 2048 -o pointcrack3d/data/default_model.safetensors --overwrite
 echo "default model: pointcrack3d/data/default_model.safetensors"

@@ -7,6 +7,8 @@
 # same surroundings as the tiles of a whole scan at detection (a third of those blocks go to
 # validation). Beyond the paper: the "local" shape descriptors computed at full resolution
 # (pointcrack3d/descriptors.py) join colour and intensity as input features.
+# The detection parameters in the shipped file are then chosen by `pointcrack3d calibrate` on
+# four whole scans of their own, at 2048 points per tile (the script's second step).
 tile:
   size: 0.5
   n_points: 1024
