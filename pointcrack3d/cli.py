@@ -311,13 +311,13 @@ def _add_calibrate_parser(sub) -> None:
         "--stride",
         type=float,
         help="tile stride in metres to choose the values at; detect then uses it (default: "
-        "tile size)",
+        "the model's, as detect would tile)",
     )
     p.add_argument(
         "--tile-points",
         type=int,
         help="points per tile to choose the values at; detect then uses it (default: the "
-        "model's training tiles')",
+        "model's, as detect would tile)",
     )
     p.add_argument(
         "--radius", type=float, help="Δ_r to keep fixed (default: choose among 0.04, 0.03, 0.02)"

@@ -413,6 +413,9 @@ def calibrate_model(
     :func:`calibrate_detection` on ``clouds`` (whole scans the model was not trained on, e.g.
     a user's own labelled scans of their scanner and rock); the crack instances come from
     each cloud's ``instance`` or, when it has none, from its labels (:func:`crack_instances`).
+    The values are chosen at ``config.detect``'s stride and points per tile or, where those
+    are None, at the ones the model's values were chosen at before (as detect would tile; none
+    recorded: its training tiles'), so calibrating a calibrated model again keeps its tiling.
     The network and its tiling are unchanged; the new values replace the model's and
     ``meta["calibrated_on"]`` names the scans.
 
@@ -429,6 +432,12 @@ def calibrate_model(
         if cloud.instance is None:
             cloud = replace(cloud, instance=crack_instances(cloud))
         parts.append(cloud)
+    tiling = {
+        key: bundle.meta[key]
+        for key in ("stride", "n_points")
+        if getattr(config.detect, key) is None and bundle.meta.get(key) is not None
+    }
+    config = replace(config, detect=replace(config.detect, **tiling))
     chosen = calibrate_detection(bundle, parts, config)
     meta = {k: v for k, v in bundle.meta.items() if k not in ("stride", "n_points")}
     meta.update(chosen)

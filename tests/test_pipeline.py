@@ -130,6 +130,14 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     used = load_config(tmp_path / "det" / "detect.config.yaml").detect
     assert (used.threshold, used.radius, used.stride) == (want["threshold"], want["radius"], 0.25)
     assert used.n_points == 384
+    # calibrating the calibrated model again keeps its tiling unless told otherwise
+    again = tmp_path / "again.safetensors"
+    argv_again = ["calibrate", str(held_out), "--model", str(out), "-o", str(again)]
+    assert main(argv_again + _set_args(SMALL)) == 0
+    assert "stride 0.25 m, 384 points per tile" in capsys.readouterr().out
+    assert (load_model(again).meta["stride"], load_model(again).meta["n_points"]) == (0.25, 384)
+    assert main(argv_again + ["--tile-points", "256", "--overwrite"] + _set_args(SMALL)) == 0
+    assert (load_model(again).meta["stride"], load_model(again).meta["n_points"]) == (0.25, 256)
     # an existing output is not replaced without --overwrite; a scan without labels is an error
     assert main(argv) == 1
     assert "exists" in capsys.readouterr().err
