@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Re-create the shipped default model from simulated scans (about 45 minutes on 2 CPU cores).
+# Re-create the shipped default model from simulated scans (about 25 minutes on 2 CPU cores).
 #   bash scripts/train_default_model.sh [WORKDIR]
 # 1. train: 10 epochs on the synthetic "train" preset, seeds 11, 12, 14 (cliffs, one scanner
 #    pose), 13 (tunnel), 15 (cliff merged from two poses) and 16 (tunnel, two poses), with
