@@ -133,11 +133,18 @@ def test_outputs_get_the_permissions_of_an_ordinary_new_file(tmp_path, tiny_clou
     import os
     import stat
 
+    from pointcrack3d.config import ModelConfig, TileConfig
     from pointcrack3d.io import write_cloud
+    from pointcrack3d.model import PointConvSegNet
+    from pointcrack3d.model_file import ModelBundle, save_model
 
+    net = PointConvSegNet(0, ModelConfig(width=0.125, n_centroids=(16, 8, 4, 2)))
+    bundle = ModelBundle(net, (), None, TileConfig(n_points=16), {})
     umask = os.umask(0o022)
     try:
-        path = write_cloud(tiny_cloud, tmp_path / "a.ply")
+        paths = [write_cloud(tiny_cloud, tmp_path / "a.ply")]
+        paths.append(save_model(bundle, tmp_path / "m.safetensors"))  # written by safetensors
     finally:
         os.umask(umask)
-    assert stat.S_IMODE(path.stat().st_mode) == 0o644
+    for path in paths:
+        assert stat.S_IMODE(path.stat().st_mode) == 0o644, path

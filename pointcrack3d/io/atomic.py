@@ -32,10 +32,12 @@ def atomic_path(path: str | os.PathLike[str], overwrite: bool = False) -> Iterat
     os.close(fd)
     umask = os.umask(0)
     os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)  # as an ordinary new file would be, not mkstemp's 0600
     tmp_path = Path(tmp)
     try:
         yield tmp_path
+        # As an ordinary new file would be, not mkstemp's 0600; set after writing, since some
+        # writers (safetensors) create the file anew.
+        os.chmod(tmp_path, 0o666 & ~umask)
         os.replace(tmp_path, path)
     finally:
         if tmp_path.exists():
