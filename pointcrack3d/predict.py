@@ -11,6 +11,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -134,11 +135,20 @@ def resolve_detect_config(config: DetectConfig, bundle: ModelBundle) -> DetectCo
         "min_mean_prob": float(meta.get("min_mean_prob", 0.0)),
         "seed_threshold": float(meta.get("seed_threshold", 0.0)),
     }
-    if meta.get("stride") is not None:
-        fill["stride"] = float(meta["stride"])
-    if meta.get("n_points") is not None:
-        fill["n_points"] = int(meta["n_points"])
+    fill.update(recorded_tiling(bundle))
     return replace(config, **{k: v for k, v in fill.items() if getattr(config, k) is None})
+
+
+def recorded_tiling(bundle: ModelBundle) -> dict[str, Any]:
+    """The tile ``stride`` and ``n_points`` a model's detection values were chosen at, where
+    recorded (``{}`` for a model calibrated at its training tiles)."""
+    meta = bundle.meta
+    tiling: dict[str, Any] = {}
+    if meta.get("stride") is not None:
+        tiling["stride"] = float(meta["stride"])
+    if meta.get("n_points") is not None:
+        tiling["n_points"] = int(meta["n_points"])
+    return tiling
 
 
 @dataclass

@@ -432,15 +432,12 @@ def calibrate_model(
         if cloud.instance is None:
             cloud = replace(cloud, instance=crack_instances(cloud))
         parts.append(cloud)
-    tiling = {
-        key: bundle.meta[key]
-        for key in ("stride", "n_points")
-        if getattr(config.detect, key) is None and bundle.meta.get(key) is not None
-    }
+    from pointcrack3d.predict import recorded_tiling
+
+    tiling = {k: v for k, v in recorded_tiling(bundle).items() if getattr(config.detect, k) is None}
     config = replace(config, detect=replace(config.detect, **tiling))
     chosen = calibrate_detection(bundle, parts, config)
-    meta = {k: v for k, v in bundle.meta.items() if k not in ("stride", "n_points")}
-    meta.update(chosen)
+    meta = {**bundle.meta, **chosen}  # the recorded tiling, if any, is in ``chosen`` again
     meta["calibrated_on"] = [str(c.meta.get("path", "<memory>")) for c in clouds]
     return ModelBundle(
         model=bundle.model,
