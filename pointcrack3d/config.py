@@ -79,6 +79,11 @@ class TrainConfig:
         edge_distance: Surface kept within this distance of a crack (crack-centred set).
         negatives: Share of the remaining surface blocks added as hard negatives (0 = paper).
         val_fraction: Share of cracks held out for validation.
+        crack_balance: Exponent β of the per-crack loss weight (not in the paper): a point of
+            a crack of n labelled points weighs (n_median / n)^β, at most
+            :data:`MAX_CRACK_WEIGHT`, n_median being the median crack size of the training
+            scans, so thin, short cracks count for more than their few points; surface points
+            weigh 1. 0 = every point alike (the paper).
         min_crack_precision: After training, Δ_H and Δ_p are chosen on the validation scans
             to find the most cracks with at least this crack precision (not in the paper).
         seed: Seed of every random choice in training.
@@ -100,11 +105,15 @@ class TrainConfig:
     edge_distance: float = 0.15
     negatives: float = 0.0
     val_fraction: float = 1 / 3
+    crack_balance: float = 0.0
     min_crack_precision: float = 0.5
     seed: int = 0
     device: str = "auto"
     threads: int = 0
 
+
+#: Largest loss weight ``train.crack_balance`` gives a crack point.
+MAX_CRACK_WEIGHT = 10.0
 
 #: The paper's Δ_H and Δ_r (Table V), used for models that carry none of their own.
 PAPER_THRESHOLD = 0.59

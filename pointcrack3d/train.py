@@ -23,8 +23,8 @@ import numpy as np
 import torch
 
 from pointcrack3d.cloud import PointCloud
-from pointcrack3d.config import Config, config_to_dict, save_config
-from pointcrack3d.errors import BadInputError, PointCrackError
+from pointcrack3d.config import MAX_CRACK_WEIGHT, Config, config_to_dict, save_config
+from pointcrack3d.errors import BadInputError, ConfigError, PointCrackError
 from pointcrack3d.model_file import ModelBundle, save_model
 
 LOG_COLUMNS = (
@@ -49,11 +49,13 @@ class TileSet:
         coords: (T, n, 3) float32 tile coordinates in [0, 1].
         feats: (T, n, C) float32 normalised features (C may be 0).
         labels: (T, n) float32, 1 = crack.
+        weights: (T, n) float32 loss weights (:func:`crack_weights`), or None: all 1.
     """
 
     coords: np.ndarray
     feats: np.ndarray
     labels: np.ndarray
+    weights: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.coords.shape[0])
@@ -71,6 +73,33 @@ def crack_instances(cloud: PointCloud, radius: float = 0.05) -> np.ndarray:
     crack = np.flatnonzero(cloud.labels > 0)
     if crack.size:
         out[crack] = euclidean_clusters(cloud.xyz[crack], radius) + 1
+    return out
+
+
+def crack_weights(instances: Sequence[np.ndarray], balance: float) -> list[np.ndarray]:
+    """Per-point loss weights (``train.crack_balance``) of scans with crack instance ids.
+
+    A point of a crack of n points weighs min((n_median / n)^balance, MAX_CRACK_WEIGHT), with
+    n_median the median size of all the scans' cracks (instance ids are per scan); surface
+    points weigh 1. ``balance`` = 0 gives all 1. ``instances``: per scan, 0 = surface.
+    """
+    if not (np.isfinite(balance) and balance >= 0):
+        raise ConfigError(f"train.crack_balance must be a number >= 0, got {balance!r}")
+    sizes = []
+    for inst in instances:
+        _, counts = np.unique(inst[inst > 0], return_counts=True)
+        sizes.append(counts)
+    all_sizes = np.concatenate(sizes) if sizes else np.zeros(0, np.int64)
+    out = []
+    for inst, counts in zip(instances, sizes, strict=True):
+        w = np.ones(len(inst), np.float32)
+        if counts.size:
+            n_median = float(np.median(all_sizes))
+            per_crack = np.minimum((n_median / counts) ** balance, MAX_CRACK_WEIGHT)
+            crack = inst > 0
+            _, which = np.unique(inst[crack], return_inverse=True)
+            w[crack] = per_crack[which.reshape(-1)]
+        out.append(w)
     return out
 
 
@@ -123,12 +152,15 @@ def build_tiles(
     copies: int,
     seed: int,
     raw_features: Sequence[np.ndarray] | None = None,
+    point_weights: Sequence[np.ndarray] | None = None,
 ) -> TileSet:
     """Tiles of every cloud, each cloud shifted by ``copies`` random offsets (paper §IV-A).
 
     Args:
         raw_features: Per cloud, its (N, C) raw features; by default taken from the cloud
             itself (pass them for a part of a scan: its "local" features come from the scan).
+        point_weights: Per cloud, its (N,) loss weights; None = all 1 (``TileSet.weights``
+            None).
     """
     from pointcrack3d.tiling import (
         FEATURE_COLUMNS,
@@ -139,7 +171,7 @@ def build_tiles(
     )
 
     features = config.model.features
-    coords, feats, labels = [], [], []
+    coords, feats, labels, weights = [], [], [], []
     for ci, cloud in enumerate(clouds):
         rng = np.random.default_rng([seed, ci])
         offsets = augment_offsets(rng, copies) if copies > 0 else np.zeros((1, 3))
@@ -154,6 +186,8 @@ def build_tiles(
                 coords.append(tile_coordinates(xyz, tile, config.tile.size))
                 lab = cloud.labels[tile.sample] > 0
                 labels.append(lab.astype(np.float32))
+                if point_weights is not None:
+                    weights.append(point_weights[ci][tile.sample].astype(np.float32))
                 if raw is not None:
                     feats.append(normalizer.transform(raw[tile.sample]).astype(np.float32))
     n = config.tile.n_points
@@ -162,18 +196,30 @@ def build_tiles(
         coords=np.stack(coords) if coords else np.zeros((0, n, 3), np.float32),
         feats=np.stack(feats) if feats else np.zeros((len(coords), n, c), np.float32),
         labels=np.stack(labels) if labels else np.zeros((0, n), np.float32),
+        weights=(np.stack(weights) if weights else np.zeros((0, n), np.float32))
+        if point_weights is not None
+        else None,
     )
 
 
-def _loss(logits: torch.Tensor, target: torch.Tensor, config: Config) -> torch.Tensor:
+def _loss(
+    logits: torch.Tensor,
+    target: torch.Tensor,
+    config: Config,
+    weight: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Mean loss over the points, each point's loss times its ``weight`` when given."""
     from pointcrack3d.losses import binary_cross_entropy, focal_loss
 
     tc = config.train
+    reduction = "mean" if weight is None else "none"
     if tc.loss == "focal":
-        return focal_loss(logits, target, gamma=tc.gamma, alpha=tc.alpha)
-    if tc.loss == "bce":
-        return binary_cross_entropy(logits, target)
-    raise PointCrackError(f"train.loss {tc.loss!r}: expected 'focal' or 'bce'")
+        loss = focal_loss(logits, target, gamma=tc.gamma, alpha=tc.alpha, reduction=reduction)
+    elif tc.loss == "bce":
+        loss = binary_cross_entropy(logits, target, reduction=reduction)
+    else:
+        raise PointCrackError(f"train.loss {tc.loss!r}: expected 'focal' or 'bce'")
+    return loss if weight is None else (loss * weight).mean()
 
 
 def _predict_tiles(model, tiles: TileSet, config: Config, device) -> tuple[np.ndarray, float]:
@@ -486,13 +532,18 @@ def prepare_data(clouds: Sequence[PointCloud], config: Config, normalizer=None):
     tc = config.train
     features = config.model.features
     splits = split_scans(clouds, config)
-    train_parts, train_raw, val_raw = [], [], []
-    for cloud, (tr, va) in zip(clouds, splits, strict=True):
+    weights = None
+    if tc.crack_balance:
+        weights = crack_weights([crack_instances(c) for c in clouds], tc.crack_balance)
+    train_parts, train_raw, val_raw, train_weights = [], [], [], []
+    for ci, (cloud, (tr, va)) in enumerate(zip(clouds, splits, strict=True)):
         # Features of the whole scan, then cut: a part's shape descriptors near its edge must
         # be those of the scan, as they are at detection.
         raw = cloud_features(cloud, features) if features else np.zeros((len(cloud), 0))
         train_parts.append(cloud.subset(tr))
         train_raw.append(raw[tr])
+        if weights is not None:
+            train_weights.append(weights[ci][tr])
         if va.size:
             val_raw.append(raw[va])
     val_parts = validation_clouds(clouds, config, splits)
@@ -507,6 +558,7 @@ def prepare_data(clouds: Sequence[PointCloud], config: Config, normalizer=None):
         copies=tc.augment_copies,
         seed=tc.seed,
         raw_features=train_raw,
+        point_weights=train_weights if weights is not None else None,
     )
     val_tiles = build_tiles(
         val_parts, config, normalizer, copies=0, seed=tc.seed + 1, raw_features=val_raw
@@ -649,7 +701,10 @@ def train_model(
             x = torch.from_numpy(coords.astype(np.float32)).to(device)
             f = torch.from_numpy(train_tiles.feats[idx]).to(device) if features else None
             y = torch.from_numpy(train_tiles.labels[idx]).to(device)
-            loss = _loss(model(x, f), y, config)
+            w = None
+            if train_tiles.weights is not None:
+                w = torch.from_numpy(train_tiles.weights[idx]).to(device)
+            loss = _loss(model(x, f), y, config, w)
             optim.zero_grad(set_to_none=True)
             loss.backward()
             optim.step()

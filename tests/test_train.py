@@ -7,8 +7,15 @@ import pytest
 
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.config import Config, apply_overrides
-from pointcrack3d.errors import BadInputError, ModelFileError
-from pointcrack3d.train import crack_instances, split_training_points
+from pointcrack3d.errors import BadInputError, ConfigError, ModelFileError
+from pointcrack3d.train import (
+    _loss,
+    build_tiles,
+    crack_instances,
+    crack_weights,
+    prepare_data,
+    split_training_points,
+)
 
 
 def _strips(n_cracks: int = 6, seed: int = 0) -> PointCloud:
@@ -68,6 +75,75 @@ def test_instances_from_labels_when_the_scan_has_none():
         crack_instances(PointCloud(xyz=cloud.xyz))
 
 
+def test_crack_weights_on_a_hand_made_case():
+    # cracks of 1, 4 and 16 points over two scans: median 4
+    a = np.array([0, 1, 2, 2, 2, 2, 0], np.int32)
+    b = np.array([3] * 16 + [0], np.int32)
+    wa, wb = crack_weights([a, b], 0.5)
+    np.testing.assert_allclose(wa, [1, 2, 1, 1, 1, 1, 1])
+    np.testing.assert_allclose(wb, [0.5] * 16 + [1])
+    wa, wb = crack_weights([a, b], 2.0)  # 16 capped at the largest weight, 10
+    np.testing.assert_allclose(wa, [1, 10, 1, 1, 1, 1, 1])
+    np.testing.assert_allclose(wb, [1 / 16] * 16 + [1])
+    assert all((w == 1).all() for w in crack_weights([a, b], 0.0))
+    assert (crack_weights([np.zeros(3, np.int32)], 1.0)[0] == 1).all()
+    for bad in (-0.5, float("nan")):
+        with pytest.raises(ConfigError, match="crack_balance"):
+            crack_weights([a], bad)
+
+
+def test_weighted_loss_is_the_mean_of_weighted_point_losses():
+    import torch
+
+    from pointcrack3d.losses import focal_loss
+
+    gen = torch.Generator().manual_seed(0)
+    logits = torch.randn(2, 50, generator=gen) * 3
+    target = (torch.rand(2, 50, generator=gen) < 0.3).float()
+    weight = torch.rand(2, 50, generator=gen) * 4
+    for loss in ("focal", "bce"):
+        config = apply_overrides(Config(), [f"train.loss={loss}"])
+        per_point = (
+            focal_loss(logits, target, gamma=4.0, alpha=0.75, reduction="none")
+            if loss == "focal"
+            else torch.nn.functional.binary_cross_entropy_with_logits(
+                logits, target, reduction="none"
+            )
+        )
+        ref = sum(float(per_point.view(-1)[i] * weight.view(-1)[i]) for i in range(100)) / 100
+        assert float(_loss(logits, target, config, weight)) == pytest.approx(ref, rel=1e-5)
+        assert float(_loss(logits, target, config, torch.ones_like(weight))) == pytest.approx(
+            float(_loss(logits, target, config)), rel=1e-6
+        )
+
+
+def test_training_tiles_carry_the_weights_of_their_points():
+    cloud = _strips(6)
+    # crack 1 made a quarter as long as the others: fewer points, more weight
+    narrow = (cloud.instance == 1) & (cloud.xyz[:, 1] > 0.25)
+    cloud.instance[narrow] = 0
+    cloud.labels[narrow] = 0
+    base = ["train.edge_distance=0.05", "tile.n_points=256", "tile.min_points=64"]
+    base += ["model.features=[]", "train.val_fraction=0"]
+    plain = prepare_data([cloud], apply_overrides(Config(), base))[0]
+    assert plain.weights is None
+    config = apply_overrides(Config(), [*base, "train.crack_balance=1"])
+    tiles = prepare_data([cloud], config)[0]
+    assert tiles.weights.shape == tiles.labels.shape
+    np.testing.assert_array_equal(tiles.labels, plain.labels)
+    assert (tiles.weights[tiles.labels == 0] == 1).all()
+    crack_w = np.unique(tiles.weights[tiles.labels > 0])
+    assert crack_w.max() > 1 and crack_w.min() <= 1
+    # tile by tile, the weights are those of the sampled points
+    w = crack_weights([cloud.instance], 1.0)[0]
+    direct = build_tiles([cloud], config, None, copies=0, seed=3, point_weights=[w])
+    sizes = {int(c): int((cloud.instance == c).sum()) for c in np.unique(cloud.instance) if c}
+    median = float(np.median(list(sizes.values())))
+    expect = np.array(sorted({min(median / n, 10.0) for n in sizes.values()} | {1.0}))
+    got = np.unique(direct.weights)
+    assert np.abs(got[:, None] - expect[None]).min(axis=1).max() < 1e-6
+
+
 def test_a_scan_without_cracks_cannot_train():
     cloud = _strips(0)
     with pytest.raises(BadInputError, match="no crack"):
@@ -91,7 +167,10 @@ def test_model_file_round_trip_and_refusals(tmp_path):
     assert back.features == ("rgb", "intensity") and back.tile.n_points == 64
     assert back.meta["note"] == "test"
     x, f = torch.rand(2, 64, 3), torch.rand(2, 64, 4)
-    torch.testing.assert_close(back.model(x, f), net(x, f), rtol=0, atol=0)
+    for name, tensor in net.state_dict().items():  # the weights come back bit for bit
+        torch.testing.assert_close(back.model.state_dict()[name], tensor, rtol=0, atol=0)
+    # the same weights give the same output (to rounding: kernels may differ run to run)
+    torch.testing.assert_close(back.model(x, f), net(x, f), rtol=0, atol=1e-6)
     with pytest.raises(FileExistsError):
         save_model(bundle, path)
     data = path.read_bytes()
