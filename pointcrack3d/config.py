@@ -80,8 +80,8 @@ class TrainConfig:
         negatives: Share of the remaining surface blocks added as hard negatives (0 = paper).
         val_fraction: Share of cracks held out for validation.
         crack_balance: Exponent β of the per-crack loss weight (not in the paper): a point of
-            a crack of n labelled points weighs (n_median / n)^β, at most
-            :data:`MAX_CRACK_WEIGHT`, n_median being the median crack size of the training
+            a crack of n labelled points weighs (n_median / n)^β, clipped to [1,
+            :data:`MAX_CRACK_WEIGHT`], n_median being the median crack size of the training
             scans, so thin, short cracks count for more than their few points; surface points
             weigh 1. 0 = every point alike (the paper).
         min_crack_precision: After training, Δ_H and Δ_p are chosen on the validation scans

@@ -79,9 +79,11 @@ def crack_instances(cloud: PointCloud, radius: float = 0.05) -> np.ndarray:
 def crack_weights(instances: Sequence[np.ndarray], balance: float) -> list[np.ndarray]:
     """Per-point loss weights (``train.crack_balance``) of scans with crack instance ids.
 
-    A point of a crack of n points weighs min((n_median / n)^balance, MAX_CRACK_WEIGHT), with
-    n_median the median size of all the scans' cracks (instance ids are per scan); surface
-    points weigh 1. ``balance`` = 0 gives all 1. ``instances``: per scan, 0 = surface.
+    A point of a crack of n points weighs (n_median / n)^balance, clipped to
+    [1, MAX_CRACK_WEIGHT], with n_median the median size of all the scans' cracks (instance
+    ids are per scan): cracks smaller than the median count for more, the others as they are
+    (point recall is mostly theirs). Surface points weigh 1; ``balance`` = 0 gives all 1.
+    ``instances``: per scan, 0 = surface.
     """
     if not (np.isfinite(balance) and balance >= 0):
         raise ConfigError(f"train.crack_balance must be a number >= 0, got {balance!r}")
@@ -95,7 +97,7 @@ def crack_weights(instances: Sequence[np.ndarray], balance: float) -> list[np.nd
         w = np.ones(len(inst), np.float32)
         if counts.size:
             n_median = float(np.median(all_sizes))
-            per_crack = np.minimum((n_median / counts) ** balance, MAX_CRACK_WEIGHT)
+            per_crack = np.clip((n_median / counts) ** balance, 1.0, MAX_CRACK_WEIGHT)
             crack = inst > 0
             _, which = np.unique(inst[crack], return_inverse=True)
             w[crack] = per_crack[which.reshape(-1)]

@@ -79,12 +79,13 @@ def test_crack_weights_on_a_hand_made_case():
     # cracks of 1, 4 and 16 points over two scans: median 4
     a = np.array([0, 1, 2, 2, 2, 2, 0], np.int32)
     b = np.array([3] * 16 + [0], np.int32)
-    wa, wb = crack_weights([a, b], 0.5)
+    wa, wb = crack_weights([a, b], 0.5)  # cracks above the median weigh 1, not less
     np.testing.assert_allclose(wa, [1, 2, 1, 1, 1, 1, 1])
-    np.testing.assert_allclose(wb, [0.5] * 16 + [1])
+    np.testing.assert_allclose(wb, [1] * 17)
     wa, wb = crack_weights([a, b], 2.0)  # 16 capped at the largest weight, 10
     np.testing.assert_allclose(wa, [1, 10, 1, 1, 1, 1, 1])
-    np.testing.assert_allclose(wb, [1 / 16] * 16 + [1])
+    c = np.array([1, 2, 2, 3, 3, 3, 3, 0], np.int32)  # sizes 1, 2, 4: median 2
+    np.testing.assert_allclose(crack_weights([c], 1.0)[0], [2, 1, 1, 1, 1, 1, 1, 1])
     assert all((w == 1).all() for w in crack_weights([a, b], 0.0))
     assert (crack_weights([np.zeros(3, np.int32)], 1.0)[0] == 1).all()
     for bad in (-0.5, float("nan")):
@@ -133,13 +134,13 @@ def test_training_tiles_carry_the_weights_of_their_points():
     np.testing.assert_array_equal(tiles.labels, plain.labels)
     assert (tiles.weights[tiles.labels == 0] == 1).all()
     crack_w = np.unique(tiles.weights[tiles.labels > 0])
-    assert crack_w.max() > 1 and crack_w.min() <= 1
+    assert crack_w.max() > 1 and crack_w.min() == 1
     # tile by tile, the weights are those of the sampled points
     w = crack_weights([cloud.instance], 1.0)[0]
     direct = build_tiles([cloud], config, None, copies=0, seed=3, point_weights=[w])
     sizes = {int(c): int((cloud.instance == c).sum()) for c in np.unique(cloud.instance) if c}
     median = float(np.median(list(sizes.values())))
-    expect = np.array(sorted({min(median / n, 10.0) for n in sizes.values()} | {1.0}))
+    expect = np.array(sorted({float(np.clip(median / n, 1, 10)) for n in sizes.values()} | {1.0}))
     got = np.unique(direct.weights)
     assert np.abs(got[:, None] - expect[None]).min(axis=1).max() < 1e-6
 
