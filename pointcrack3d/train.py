@@ -76,6 +76,13 @@ def crack_instances(cloud: PointCloud, radius: float = 0.05) -> np.ndarray:
     return out
 
 
+def with_instances(cloud: PointCloud) -> PointCloud:
+    """The cloud with its crack instances (:func:`crack_instances`), computed only if missing."""
+    if cloud.instance is not None:
+        return cloud
+    return replace(cloud, instance=crack_instances(cloud))
+
+
 def crack_weights(instances: Sequence[np.ndarray], balance: float) -> list[np.ndarray]:
     """Per-point loss weights (``train.crack_balance``) of scans with crack instance ids.
 
@@ -87,20 +94,18 @@ def crack_weights(instances: Sequence[np.ndarray], balance: float) -> list[np.nd
     """
     if not (np.isfinite(balance) and balance >= 0):
         raise ConfigError(f"train.crack_balance must be a number >= 0, got {balance!r}")
-    sizes = []
-    for inst in instances:
-        _, counts = np.unique(inst[inst > 0], return_counts=True)
-        sizes.append(counts)
-    all_sizes = np.concatenate(sizes) if sizes else np.zeros(0, np.int64)
+    # per scan: which crack each crack point is in (0..k-1) and the k cracks' sizes
+    cracks = [
+        np.unique(inst[inst > 0], return_inverse=True, return_counts=True)[1:] for inst in instances
+    ]
+    sizes = np.concatenate([counts for _, counts in cracks]) if cracks else np.zeros(0)
+    n_median = float(np.median(sizes)) if sizes.size else 0.0
     out = []
-    for inst, counts in zip(instances, sizes, strict=True):
+    for inst, (which, counts) in zip(instances, cracks, strict=True):
         w = np.ones(len(inst), np.float32)
         if counts.size:
-            n_median = float(np.median(all_sizes))
             per_crack = np.clip((n_median / counts) ** balance, 1.0, MAX_CRACK_WEIGHT)
-            crack = inst > 0
-            _, which = np.unique(inst[crack], return_inverse=True)
-            w[crack] = per_crack[which.reshape(-1)]
+            w[inst > 0] = per_crack[which.reshape(-1)]
         out.append(w)
     return out
 
@@ -477,9 +482,7 @@ def calibrate_model(
                 cloud.meta.get("path"),
                 "calibration needs crack labels (a label field or --labels-file)",
             )
-        if cloud.instance is None:
-            cloud = replace(cloud, instance=crack_instances(cloud))
-        parts.append(cloud)
+        parts.append(with_instances(cloud))
     from pointcrack3d.predict import recorded_tiling
 
     tiling = {k: v for k, v in recorded_tiling(bundle).items() if getattr(config.detect, k) is None}
@@ -533,6 +536,8 @@ def prepare_data(clouds: Sequence[PointCloud], config: Config, normalizer=None):
 
     tc = config.train
     features = config.model.features
+    # Instances once per scan: the split, the validation parts and the weights all use them.
+    clouds = [with_instances(c) for c in clouds]
     splits = split_scans(clouds, config)
     weights = None
     if tc.crack_balance:
