@@ -519,7 +519,8 @@ def _add_evaluate_parser(sub) -> None:
         "-o",
         "--out",
         metavar="STEM",
-        help="write STEM.md, STEM.csv and STEM.json (STEM-NAME.* and STEM-all.* for several)",
+        help="write STEM.md, STEM.csv, STEM.json and STEM.real-cracks.csv, one row per real "
+        "crack: found or not, points per metre of trace (STEM-NAME.* and STEM-all.* for several)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     _add_config_arguments(p)
@@ -529,7 +530,8 @@ def _add_evaluate_parser(sub) -> None:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from pointcrack3d.config import PAPER_THRESHOLD, load_config
-    from pointcrack3d.evaluate import evaluate_many, metrics_markdown
+    from pointcrack3d.errors import OutputExistsError
+    from pointcrack3d.evaluate import evaluate_clouds, metrics_markdown, write_real_cracks
     from pointcrack3d.metrics import write_metrics
 
     config = _resolve_config(args, {"threshold": "detect.threshold"})
@@ -538,15 +540,25 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         beside = Path(args.clouds[0]).parent / "detect.config.yaml"
         threshold = load_config(beside).detect.threshold if beside.is_file() else None
     clouds = [read_input(path, args) for path in args.clouds]
-    rows = evaluate_many(
+    rows, tables = evaluate_clouds(
         clouds, alpha=args.alpha, wide=args.wide, threshold=threshold or PAPER_THRESHOLD
     )
     print(metrics_markdown(rows))
     if args.out:
+        many = len(rows) > 1
+        stems = [f"{args.out}-{Path(r['cloud']).stem}" if many else args.out for r in rows]
+        if not args.overwrite:  # every target checked before anything is written
+            for i, stem in enumerate(stems):
+                suffixes = [".md", ".csv", ".json"] + [".real-cracks.csv"] * (i < len(tables))
+                for path in (Path(stem + s) for s in suffixes):
+                    if path.exists():
+                        raise OutputExistsError(path)
         written = []
-        for row in rows:
-            stem = args.out if len(rows) == 1 else f"{args.out}-{Path(row['cloud']).stem}"
+        for row, stem in zip(rows, stems, strict=True):
             written += write_metrics(row, stem, overwrite=args.overwrite)
+        for table, stem in zip(tables, stems, strict=False):  # no table for the pooled row
+            written.append(write_real_cracks(table, stem + ".real-cracks.csv",
+                                             overwrite=args.overwrite))  # fmt: skip
         print("wrote " + ", ".join(str(w) for w in written))
     return 0
 

@@ -10,7 +10,9 @@ measures on the true crack points, so no hand measurement is needed.
 
 from __future__ import annotations
 
+import csv
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -26,8 +28,9 @@ SUMMARY = (
 )  # fmt: skip
 
 
-def _truth_and_prediction(cloud: PointCloud) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
-    """True instances, predicted ids, probabilities and true max widths of one labelled cloud."""
+def _truth_and_prediction(cloud: PointCloud) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
+    """True instances, predicted ids, probabilities and the measures of the true cracks of one
+    labelled cloud."""
     from pointcrack3d.measure import measure_cracks, surface_near
     from pointcrack3d.train import crack_instances
 
@@ -41,8 +44,31 @@ def _truth_and_prediction(cloud: PointCloud) -> tuple[np.ndarray, np.ndarray, np
     pred = np.asarray(cloud.fields["crack_id"]).astype(np.int64)
     probs = np.asarray(cloud.fields["crack_prob"], dtype=np.float32)
     surface = surface_near(cloud.xyz, truth > 0)
-    widths = {c.id: c.width_max_m for c in measure_cracks(cloud.xyz, truth, surface_xyz=surface)}
-    return truth, pred, probs, widths
+    return truth, pred, probs, measure_cracks(cloud.xyz, truth, probs=probs, surface_xyz=surface)
+
+
+def _widths(measures) -> dict[int, float]:
+    return {c.id: c.width_max_m for c in measures}
+
+
+def _real_cracks(truth, pred, measures, alpha) -> list[dict[str, Any]]:
+    from pointcrack3d.metrics import real_crack_hits
+
+    hits = real_crack_hits(truth, pred, alpha=alpha)
+    rows = []
+    for c, found, n_hits in zip(measures, hits["found_points"], hits["n_hits"], strict=True):
+        rows.append({
+            "id": c.id,
+            "n_points": c.n_points,
+            "length_m": c.length_m,
+            "width_max_m": c.width_max_m,
+            "points_per_m": c.n_points / c.length_m if c.length_m > 0 else np.nan,
+            "mean_prob": c.mean_prob,
+            "found_points": int(found),
+            "n_hits": int(n_hits),
+            "detected": int(n_hits > 0),
+        })  # fmt: skip
+    return rows
 
 
 def _scores(truth, pred, probs, widths, alpha, wide, threshold) -> dict[str, Any]:
@@ -72,7 +98,8 @@ def evaluate_detection(
         wide: Max width in metres from which a crack counts as wide (``cr_det_wide``).
         threshold: Δ_H for the ``raw_`` point-wise scores.
     """
-    return _scores(*_truth_and_prediction(cloud), alpha, wide, threshold)
+    truth, pred, probs, measures = _truth_and_prediction(cloud)
+    return _scores(truth, pred, probs, _widths(measures), alpha, wide, threshold)
 
 
 def evaluate_many(
@@ -87,15 +114,36 @@ def evaluate_many(
     The pooled row counts every point and every crack of every cloud once (crack ids are
     offset so that cracks of different clouds never mix).
     """
+    return evaluate_clouds(clouds, alpha=alpha, wide=wide, threshold=threshold)[0]
+
+
+def evaluate_clouds(
+    clouds: Sequence[PointCloud],
+    *,
+    alpha: float = 0.5,
+    wide: float = 0.03,
+    threshold: float = 0.59,
+) -> tuple[list[dict[str, Any]], list[list[dict[str, Any]]]]:
+    """The rows of :func:`evaluate_many`, and per cloud a table of its real cracks.
+
+    Each real-crack row holds the crack's ``id``, ``n_points``, ``length_m``, ``width_max_m``
+    (measured on its true points), ``points_per_m`` (points per metre of trace: how densely
+    the scan sampled it), ``mean_prob`` (of its points), ``found_points`` (its points in a
+    predicted crack), ``n_hits`` (predicted cracks hitting it under the α rule) and
+    ``detected`` (1 when ``n_hits`` > 0): which cracks were missed, and what they share.
+    """
     parts = [_truth_and_prediction(c) for c in clouds]
     rows = [
-        {"cloud": str(c.meta.get("path", i)), **_scores(*p, alpha, wide, threshold)}
-        for i, (c, p) in enumerate(zip(clouds, parts, strict=True))
-    ]
+        {"cloud": str(c.meta.get("path", i)),
+         **_scores(truth, pred, prob, _widths(measures), alpha, wide, threshold)}
+        for i, (c, (truth, pred, prob, measures)) in enumerate(zip(clouds, parts, strict=True))
+    ]  # fmt: skip
+    tables = [_real_cracks(truth, pred, measures, alpha) for truth, pred, _, measures in parts]
     if len(parts) > 1:
         truths, preds, probs, widths = [], [], [], {}
         t_off = p_off = 0
-        for truth, pred, prob, width in parts:
+        for truth, pred, prob, measures in parts:
+            width = _widths(measures)
             truths.append(np.where(truth > 0, truth + t_off, 0))
             preds.append(np.where(pred > 0, pred + p_off, 0))
             probs.append(prob)
@@ -105,7 +153,39 @@ def evaluate_many(
         pooled = _scores(np.concatenate(truths), np.concatenate(preds), np.concatenate(probs),
                          widths, alpha, wide, threshold)  # fmt: skip
         rows.append({"cloud": "all", **pooled})
-    return rows
+    return rows, tables
+
+
+#: Columns of the real-crack table (:func:`evaluate_clouds`, :func:`write_real_cracks`).
+REAL_CRACK_COLUMNS = (
+    "id", "n_points", "length_m", "width_max_m", "points_per_m", "mean_prob", "found_points",
+    "n_hits", "detected",
+)  # fmt: skip
+
+
+def write_real_cracks(
+    rows: Sequence[Mapping[str, Any]], path: str | Path, *, overwrite: bool = False
+) -> Path:
+    """Write one cloud's real-crack table (:func:`evaluate_clouds`) as CSV, one row per crack."""
+    from pointcrack3d.errors import OutputExistsError
+    from pointcrack3d.io.atomic import atomic_path
+
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise OutputExistsError(path)
+    with atomic_path(path, overwrite=overwrite) as tmp:
+        with open(tmp, "w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(REAL_CRACK_COLUMNS)
+            for row in rows:
+                writer.writerow([_cell(row[k]) for k in REAL_CRACK_COLUMNS])
+    return path
+
+
+def _cell(value: Any) -> str:
+    if isinstance(value, float | np.floating):
+        return "nan" if not np.isfinite(value) else f"{float(value):.6g}"
+    return str(value)
 
 
 def _text(value: Any) -> str:

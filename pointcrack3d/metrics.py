@@ -32,7 +32,7 @@ import numpy as np
 from pointcrack3d.errors import BadInputError
 from pointcrack3d.io.atomic import atomic_path
 
-__all__ = ["crack_metrics", "point_metrics", "write_metrics"]
+__all__ = ["crack_metrics", "point_metrics", "real_crack_hits", "write_metrics"]
 
 
 def _ratio(num: float, den: float) -> float:
@@ -77,6 +77,20 @@ def point_metrics(truth: np.ndarray, pred: np.ndarray) -> dict[str, float]:
     }
 
 
+def _checked(true_instance, pred_ids, alpha) -> tuple[np.ndarray, np.ndarray, float]:
+    """Both id arrays as int64 of one shape, and alpha in (0, 1]."""
+    true_instance = _as_1d(true_instance, "true_instance").astype(np.int64)
+    pred_ids = _as_1d(pred_ids, "pred_ids").astype(np.int64)
+    if true_instance.shape != pred_ids.shape:
+        raise BadInputError(
+            None, f"true_instance has {true_instance.size} points but pred_ids has {pred_ids.size}"
+        )
+    alpha = float(alpha)
+    if not 0.0 < alpha <= 1.0:
+        raise BadInputError(None, f"alpha must be in (0, 1], got {alpha!r}")
+    return true_instance, pred_ids, alpha
+
+
 def _hits(true_instance: np.ndarray, pred_ids: np.ndarray, alpha: float):
     """Hit pairs (pred id, true id), plus the ids of both sides."""
     true_ids = np.unique(true_instance[true_instance != 0])
@@ -115,15 +129,7 @@ def crack_metrics(
         (NaN when their denominator is 0), ``alpha``, ``wide``, ``small_points`` and the counts
         ``n_true``, ``n_pred``, ``n_detected``, ``n_pred_hit``, ``n_wide``, ``n_small``.
     """
-    true_instance = _as_1d(true_instance, "true_instance").astype(np.int64)
-    pred_ids = _as_1d(pred_ids, "pred_ids").astype(np.int64)
-    if true_instance.shape != pred_ids.shape:
-        raise BadInputError(
-            None, f"true_instance has {true_instance.size} points but pred_ids has {pred_ids.size}"
-        )
-    alpha = float(alpha)
-    if not 0.0 < alpha <= 1.0:
-        raise BadInputError(None, f"alpha must be in (0, 1], got {alpha!r}")
+    true_instance, pred_ids, alpha = _checked(true_instance, pred_ids, alpha)
     hits, true_ids, pred_all = _hits(true_instance, pred_ids, alpha)
 
     hit_true, n_hits = np.unique(hits[:, 1], return_counts=True)
@@ -163,6 +169,41 @@ def crack_metrics(
     out["n_small"] = int(is_small.sum())
     out["cr_det_small"] = _ratio(np.count_nonzero(detected & is_small), is_small.sum())
     return out
+
+
+def real_crack_hits(
+    true_instance: np.ndarray, pred_ids: np.ndarray, alpha: float = 0.5
+) -> dict[str, np.ndarray]:
+    """Per real crack, how it was found: the crack-wise metrics one crack at a time.
+
+    Args:
+        true_instance: Real crack instance per point, (N,); 0 = no crack.
+        pred_ids: Predicted crack id per point, (N,); 0 = no crack.
+        alpha: Overlap share in (0, 1], as for :func:`crack_metrics`.
+
+    Returns:
+        Arrays over the real cracks in increasing id order: ``id``, ``n_points``,
+        ``found_points`` (its points in any predicted crack), ``n_hits`` (predicted cracks
+        hitting it under the α rule; 0 = missed) and ``detected`` (``n_hits > 0``), so that
+        ``detected.mean()`` is ``cr_det``.
+    """
+    true_instance, pred_ids, alpha = _checked(true_instance, pred_ids, alpha)
+    hits, _, _ = _hits(true_instance, pred_ids, alpha)
+    crack = true_instance != 0
+    ids, n_points = np.unique(true_instance[crack], return_counts=True)
+    found = np.unique(true_instance[crack & (pred_ids != 0)], return_counts=True)
+    found_points = np.zeros(ids.size, dtype=np.int64)
+    found_points[np.searchsorted(ids, found[0])] = found[1]
+    hit_ids, n_hits_of = np.unique(hits[:, 1], return_counts=True)
+    n_hits = np.zeros(ids.size, dtype=np.int64)
+    n_hits[np.searchsorted(ids, hit_ids)] = n_hits_of
+    return {
+        "id": ids,
+        "n_points": n_points.astype(np.int64),
+        "found_points": found_points,
+        "n_hits": n_hits,
+        "detected": n_hits > 0,
+    }
 
 
 def _plain(v: Any) -> Any:

@@ -6,8 +6,15 @@ import numpy as np
 import pytest
 
 from pointcrack3d.cloud import PointCloud
-from pointcrack3d.errors import BadInputError
-from pointcrack3d.evaluate import evaluate_detection, evaluate_many, metrics_markdown
+from pointcrack3d.errors import BadInputError, OutputExistsError
+from pointcrack3d.evaluate import (
+    REAL_CRACK_COLUMNS,
+    evaluate_clouds,
+    evaluate_detection,
+    evaluate_many,
+    metrics_markdown,
+    write_real_cracks,
+)
 
 
 def _labelled(shift: float = 0.0) -> PointCloud:
@@ -52,3 +59,25 @@ def test_needs_detect_fields_and_truth():
     bare = PointCloud(xyz=cloud.xyz, fields=dict(cloud.fields))
     with pytest.raises(BadInputError, match="truth labels"):
         evaluate_detection(bare)
+
+
+def test_real_crack_table_names_the_missed_crack(tmp_path):
+    rows, tables = evaluate_clouds([_labelled(), _labelled(shift=5.0)])
+    assert rows == evaluate_many([_labelled(), _labelled(shift=5.0)])
+    assert len(tables) == 2  # none for the pooled row
+    first = tables[0]
+    assert [r["id"] for r in first] == [1, 2]
+    assert [r["detected"] for r in first] == [1, 0] and [r["n_hits"] for r in first] == [1, 0]
+    n1 = int((_labelled().instance == 1).sum())
+    assert [r["n_points"] for r in first] == [n1, n1]
+    assert [r["found_points"] for r in first] == [n1, 0]
+    assert [r["mean_prob"] for r in first] == pytest.approx([0.9, 0.1])
+    for r in first:  # 100 points along, 1 m of trace: about 4 points per cm across 4 columns
+        assert r["length_m"] == pytest.approx(0.99, abs=0.02)
+        assert r["points_per_m"] == pytest.approx(r["n_points"] / r["length_m"])
+    path = write_real_cracks(first, tmp_path / "t.real-cracks.csv")
+    lines = path.read_text().splitlines()
+    assert lines[0] == ",".join(REAL_CRACK_COLUMNS) and len(lines) == 3
+    assert lines[2].startswith("2,") and lines[2].endswith(",0,0")
+    with pytest.raises(OutputExistsError):
+        write_real_cracks(first, path)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from pointcrack3d.errors import BadInputError, OutputExistsError
-from pointcrack3d.metrics import crack_metrics, point_metrics, write_metrics
+from pointcrack3d.metrics import crack_metrics, point_metrics, real_crack_hits, write_metrics
 
 
 def test_point_metrics_exact():
@@ -80,6 +80,38 @@ def test_cluster_touching_two_cracks_and_alpha():
     pred[[0, 1, 2, 3, 4, 10, 5, 6, 7, 8]] = 1
     assert crack_metrics(truth, pred, alpha=0.6)["n_detected"] == 1
     assert crack_metrics(truth, pred, alpha=0.7)["n_detected"] == 0
+
+
+def test_real_crack_hits_one_crack_at_a_time():
+    # Crack 1 split in two, crack 3 found by a cluster that is mostly surface (a miss, though
+    # 4 of its points are in a predicted crack), crack 7 not touched.
+    truth = instances((1, 10), (3, 4), (0, 6), (7, 5), (0, 5))
+    pred = instances((1, 5), (2, 5), (3, 10), (0, 10))
+    h = real_crack_hits(truth, pred)
+    assert h["id"].tolist() == [1, 3, 7]
+    assert h["n_points"].tolist() == [10, 4, 5]
+    assert h["found_points"].tolist() == [10, 4, 0]
+    assert h["n_hits"].tolist() == [2, 0, 0]
+    assert h["detected"].tolist() == [True, False, False]
+    m = crack_metrics(truth, pred)
+    assert h["detected"].mean() == m["cr_det"]
+    assert np.sum(1 / h["n_hits"][h["detected"]]) / h["detected"].sum() == m["cr_con"]
+    # At alpha 0.4 the surface-heavy cluster (4 of 10 in crack 3) hits crack 3.
+    assert real_crack_hits(truth, pred, alpha=0.4)["n_hits"].tolist() == [2, 1, 0]
+    with pytest.raises(BadInputError, match="alpha"):
+        real_crack_hits(truth, pred, alpha=1.5)
+
+
+def test_real_crack_hits_matches_crack_metrics_on_random_data():
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        truth = rng.integers(0, 6, 300) * (rng.random(300) < 0.5)
+        pred = rng.integers(0, 9, 300) * (rng.random(300) < 0.4)
+        for alpha in (0.3, 0.5, 0.8):
+            h = real_crack_hits(truth, pred, alpha=alpha)
+            m = crack_metrics(truth, pred, alpha=alpha)
+            assert h["detected"].sum() == m["n_detected"]
+            assert h["found_points"].sum() == point_metrics(truth, pred)["tp"]
 
 
 def test_overlap_counted_against_predicted_size_not_crack_size():

@@ -257,6 +257,14 @@ def test_detect_labels_every_point_in_order(scan, trained, tmp_path):
     assert main(["evaluate", str(out / "scan.cracks.ply"), "-o", str(out / "metrics")]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["alpha"] == 0.5 and 0 <= metrics["cr_det"] <= 1
+    with open(out / "metrics.real-cracks.csv", newline="") as fh:
+        real = list(csv.DictReader(fh))
+    assert len(real) == metrics["n_true"]
+    assert sum(int(r["detected"]) for r in real) == metrics["n_detected"]
+    # a second run stops at the first existing target and writes nothing
+    (out / "metrics.json").unlink()
+    assert main(["evaluate", str(out / "scan.cracks.ply"), "-o", str(out / "metrics")]) == 1
+    assert not (out / "metrics.json").exists()
 
 
 def test_detect_on_a_scan_without_cracks_gives_an_empty_table(trained, tmp_path):
