@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
-# Re-create the shipped default model from simulated scans (about 25 minutes on 2 CPU cores).
+# Re-create the shipped default model from simulated scans (about 35 minutes on 2 CPU cores).
 #   bash scripts/train_default_model.sh [WORKDIR]
 # 1. train: 10 epochs on the synthetic "train" preset, seeds 11, 12, 14 (cliffs, one scanner
 #    pose), 13 (tunnel), 15 (cliff merged from two poses) and 16 (tunnel, two poses), with
 #    pointcrack3d/data/default_model.yaml.
-# 2. calibrate: Δ_H, Δ_r, Δ_S and Δ_p chosen again on four whole scans of their own, seeds
-#    101-104 (cliff; cliff, two poses; tunnel; tunnel, two poses), at 2048 points per tile.
+# 2. calibrate: Δ_H, Δ_r, Δ_S and Δ_p chosen again on twelve whole scans of their own, seeds
+#    101-112 (cliffs and tunnels, one or two scanner poses; 180 cracks), at 2048 points per tile.
 # The scenes used to score the model (scripts/evaluate_default_model.sh) use other seeds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -25,7 +25,9 @@ synth() {  # synth PREFIX SEED:KIND:SCANS ...: simulate what is missing, print t
 
 mapfile -t scans < <(synth "$work/train" 11:cliff:1 12:cliff:1 13:tunnel:1 14:cliff:1 \
   15:cliff:2 16:tunnel:2)
-mapfile -t held_out < <(synth "$work/cal" 101:cliff:1 102:cliff:2 103:tunnel:1 104:tunnel:2)
+mapfile -t held_out < <(synth "$work/cal" 101:cliff:1 102:cliff:2 103:tunnel:1 104:tunnel:2 \
+  105:cliff:2 106:tunnel:1 107:tunnel:2 108:cliff:1 109:cliff:2 110:tunnel:1 111:tunnel:2 \
+  112:cliff:1)
 
 pointcrack3d train "${scans[@]}" -o "$work/run" \
   --config pointcrack3d/data/default_model.yaml --no-progress

@@ -6,9 +6,11 @@
 # kept (train.negatives = 1; paper: crack-centred set only), so that training tiles hold the
 # same surroundings as the tiles of a whole scan at detection (a third of those blocks go to
 # validation). Beyond the paper: the "local" shape descriptors computed at full resolution
-# (pointcrack3d/descriptors.py) join colour and intensity as input features.
+# (pointcrack3d/descriptors.py) join colour and intensity as input features, and each point of
+# a crack with fewer labelled points than the median weighs (n_median / n)^0.5 in the loss
+# (train.crack_balance = 0.5; paper: every point alike).
 # The detection parameters in the shipped file are then chosen by `pointcrack3d calibrate` on
-# four whole scans of their own, at 2048 points per tile (the script's second step).
+# twelve whole scans of their own, at 2048 points per tile (the script's second step).
 tile:
   size: 0.5
   n_points: 1024
@@ -38,6 +40,7 @@ train:
   edge_distance: 0.15
   negatives: 1.0
   val_fraction: 0.3333333333333333
+  crack_balance: 0.5
   min_crack_precision: 0.5
   seed: 0
   device: auto
