@@ -169,6 +169,7 @@ def write_real_cracks(
     """Write one cloud's real-crack table (:func:`evaluate_clouds`) as CSV, one row per crack."""
     from pointcrack3d.errors import OutputExistsError
     from pointcrack3d.io.atomic import atomic_path
+    from pointcrack3d.metrics import _text as cell  # the metrics tables' number format
 
     path = Path(path)
     if path.exists() and not overwrite:
@@ -178,14 +179,8 @@ def write_real_cracks(
             writer = csv.writer(fh)
             writer.writerow(REAL_CRACK_COLUMNS)
             for row in rows:
-                writer.writerow([_cell(row[k]) for k in REAL_CRACK_COLUMNS])
+                writer.writerow([cell(row[k]) for k in REAL_CRACK_COLUMNS])
     return path
-
-
-def _cell(value: Any) -> str:
-    if isinstance(value, float | np.floating):
-        return "nan" if not np.isfinite(value) else f"{float(value):.6g}"
-    return str(value)
 
 
 def _text(value: Any) -> str:
