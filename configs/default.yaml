@@ -47,7 +47,7 @@ train:
 detect:
   threshold: null
   radius: null
-  min_points: 20
+  min_points: null
   min_mean_prob: null
   seed_threshold: null
   stride: null

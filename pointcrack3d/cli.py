@@ -301,7 +301,7 @@ def _add_calibrate_parser(sub) -> None:
         "calibrate",
         help="choose a model's detection parameters on labelled scans",
         description="Run a trained model over labelled scans it was not trained on and choose "
-        "Δ_H, Δ_r, Δ_S and Δ_p that find the most cracks at the crack precision asked for; "
+        "Δ_H, Δ_r, Δ_n, Δ_S and Δ_p that find the most cracks at the crack precision asked for; "
         "write a copy of the model that detect then uses them from. The network is unchanged.",
     )
     p.add_argument("data", nargs="+", metavar="SCAN", help="labelled scans, any supported format")
@@ -321,6 +321,9 @@ def _add_calibrate_parser(sub) -> None:
     )
     p.add_argument(
         "--radius", type=float, help="Δ_r to keep fixed (default: choose among 0.04, 0.03, 0.02)"
+    )
+    p.add_argument(
+        "--min-points", type=int, help="Δ_n to keep fixed (default: choose among 20, 15, 10)"
     )
     p.add_argument(
         "--min-crack-precision",
@@ -346,6 +349,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
             "stride": "detect.stride",
             "tile_points": "detect.n_points",
             "radius": "detect.radius",
+            "min_points": "detect.min_points",
             "min_crack_precision": "train.min_crack_precision",
             "device": "detect.device",
         },
@@ -362,8 +366,9 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     stride = meta.get("stride", bundle.tile.size)
     n_points = meta.get("n_points", bundle.tile.n_points)
     print(
-        f"Δ_H {meta['threshold']:.2f}, Δ_r {meta['radius']:.2f} m, Δ_S {meta['seed_threshold']:.2f}"
-        f", Δ_p {meta['min_mean_prob']:.2f} at stride {stride:g} m, {n_points} points per tile: "
+        f"Δ_H {meta['threshold']:.2f}, Δ_r {meta['radius']:.2f} m, Δ_n {meta['min_points']}, "
+        f"Δ_S {meta['seed_threshold']:.2f}, Δ_p {meta['min_mean_prob']:.2f} at stride "
+        f"{stride:g} m, {n_points} points per tile: "
         f"cr_det {scores['cr_det']:.3f}"
         f", cr_pre {scores['cr_pre']:.3f}, point recall {scores['recall']:.3f} on "
         f"{scores['val_cracks']} cracks"
@@ -390,7 +395,11 @@ def _add_detect_parser(sub) -> None:
     p.add_argument(
         "--radius", type=float, help="Δ_r, clustering distance in metres (default: the model's)"
     )
-    p.add_argument("--min-points", type=int, help="Δ_n, smallest crack in points (20)")
+    p.add_argument(
+        "--min-points",
+        type=int,
+        help="Δ_n, smallest crack in points (default: the model's; 20 for a model without one)",
+    )
     p.add_argument(
         "--min-mean-prob",
         type=float,

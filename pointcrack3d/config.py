@@ -118,6 +118,8 @@ MAX_CRACK_WEIGHT = 10.0
 #: The paper's Δ_H and Δ_r (Table V), used for models that carry none of their own.
 PAPER_THRESHOLD = 0.59
 PAPER_RADIUS = 0.04
+#: The paper's Δ_n (Table V), likewise.
+PAPER_MIN_POINTS = 20
 
 
 @dataclass(frozen=True)
@@ -130,7 +132,9 @@ class DetectConfig:
             for a model without one).
         radius: Points closer than Δ_r metres belong to one crack; None = the model's own,
             chosen with Δ_H when it was trained (0.04, the paper's, for a model without one).
-        min_points: Clusters with fewer than Δ_n points are dropped.
+        min_points: Clusters with fewer than Δ_n points are dropped; None = the model's own,
+            chosen with Δ_H on validation scans when it was trained (20, the paper's, for a
+            model without one).
         min_mean_prob: Clusters whose points' mean probability is below Δ_p are dropped (not
             in the paper); None = the model's own, chosen with Δ_H on validation scans when it
             was trained (0 = off, for a model without one).
@@ -149,7 +153,7 @@ class DetectConfig:
 
     threshold: float | None = None
     radius: float | None = None
-    min_points: int = 20
+    min_points: int | None = None
     min_mean_prob: float | None = None
     seed_threshold: float | None = None
     stride: float | None = None

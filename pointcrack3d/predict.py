@@ -121,17 +121,18 @@ def predict_cloud(
 
 
 def resolve_detect_config(config: DetectConfig, bundle: ModelBundle) -> DetectConfig:
-    """``config`` with Δ_H, Δ_r, Δ_p and Δ_S filled in: the given ones, else the model's, else
-    the paper's Δ_H and Δ_r and neither Δ_p nor Δ_S; and the tile stride and points per tile,
-    when not given, those the model's values were chosen at (none recorded: its training
-    tiles')."""
+    """``config`` with Δ_H, Δ_r, Δ_n, Δ_p and Δ_S filled in: the given ones, else the model's,
+    else the paper's Δ_H, Δ_r and Δ_n and neither Δ_p nor Δ_S; and the tile stride and points
+    per tile, when not given, those the model's values were chosen at (none recorded: its
+    training tiles')."""
 
-    from pointcrack3d.config import PAPER_RADIUS, PAPER_THRESHOLD
+    from pointcrack3d.config import PAPER_MIN_POINTS, PAPER_RADIUS, PAPER_THRESHOLD
 
     meta = bundle.meta
     fill = {
         "threshold": float(meta.get("threshold", PAPER_THRESHOLD)),
         "radius": float(meta.get("radius", PAPER_RADIUS)),
+        "min_points": int(meta.get("min_points", PAPER_MIN_POINTS)),
         "min_mean_prob": float(meta.get("min_mean_prob", 0.0)),
         "seed_threshold": float(meta.get("seed_threshold", 0.0)),
     }
@@ -178,8 +179,8 @@ def detect_cloud(
     """Probabilities, crack instances (threshold Δ_H, radius Δ_r, size Δ_n, mean probability
     Δ_p, seed threshold Δ_S) and measurements.
 
-    A ``config.threshold``, ``radius``, ``min_mean_prob`` or ``seed_threshold`` of None takes
-    the model's own (see :func:`resolve_detect_config`).
+    A ``config.threshold``, ``radius``, ``min_points``, ``min_mean_prob`` or ``seed_threshold``
+    of None takes the model's own (see :func:`resolve_detect_config`).
     """
     from pointcrack3d.cluster import cluster_cracks
     from pointcrack3d.measure import measure_cracks, surface_near

@@ -1,16 +1,17 @@
 """Training on labelled scans (paper §IV): crack-centred tiles, focal loss, Adam, step decay.
 
 The run folder holds ``model.safetensors`` (the epoch with the best validation F1 at its own
-threshold, with the detection parameters Δ_H, Δ_r, Δ_S and Δ_p of :func:`calibrate_detection`
-recorded in it when training completes), ``last.safetensors``, ``last.ckpt`` (everything
-``--resume`` needs), ``log.csv``, TensorBoard events under ``tb/`` and the resolved
-``config.yaml``. Every random choice of epoch ``e`` is drawn from generators
+threshold, with the detection parameters Δ_H, Δ_r, Δ_n, Δ_S and Δ_p of
+:func:`calibrate_detection` recorded in it when training completes), ``last.safetensors``,
+``last.ckpt`` (everything ``--resume`` needs), ``log.csv``, TensorBoard events under ``tb/``
+and the resolved ``config.yaml``. Every random choice of epoch ``e`` is drawn from generators
 seeded with ``(seed, e)``, so a resumed run continues exactly as an uninterrupted one would.
 """
 
 from __future__ import annotations
 
 import csv
+import itertools
 import math
 import shutil
 import time
@@ -291,6 +292,8 @@ def best_threshold(truth: np.ndarray, probs: np.ndarray) -> tuple[float, float]:
 CALIBRATION_RADII = (0.04, 0.03, 0.02)
 #: Δ_S - Δ_H tried (0 = no seeded growth, tried first).
 CALIBRATION_SEED_STEPS = (0.0, 0.05, 0.1, 0.15)
+#: Δ_n tried when ``detect.min_points`` is not set: the paper's first, so it wins ties.
+CALIBRATION_MIN_POINTS = (20, 15, 10)
 
 
 def _cluster_table(truth: np.ndarray, ids: np.ndarray, means: np.ndarray) -> dict[str, Any]:
@@ -305,7 +308,7 @@ def _cluster_table(truth: np.ndarray, ids: np.ndarray, means: np.ndarray) -> dic
     return {
         "n_true": np.count_nonzero(np.bincount(truth, minlength=n_truth)[1:]),
         "means": means,
-        "present": sizes > 0,
+        "sizes": sizes,
         "cluster": cluster[real],
         "overlap": overlap[real],
         "hit_cluster": cluster[hit],
@@ -313,11 +316,12 @@ def _cluster_table(truth: np.ndarray, ids: np.ndarray, means: np.ndarray) -> dic
     }
 
 
-def _table_counts(table: dict[str, Any], min_mean_prob: float) -> np.ndarray:
-    """n_true, n_detected, n_pred, n_pred_hit and crack points kept, with clusters whose mean
-    probability is below ``min_mean_prob`` (> 0) dropped: the counts :func:`crack_metrics` and
-    :func:`point_metrics` give on the kept ids, from one table for every Δ_p."""
-    kept = table["present"].copy()
+def _table_counts(table: dict[str, Any], min_mean_prob: float, min_points: int = 1) -> np.ndarray:
+    """n_true, n_detected, n_pred, n_pred_hit and crack points kept, with clusters of fewer
+    than ``min_points`` points or whose mean probability is below ``min_mean_prob`` (> 0)
+    dropped: the counts :func:`crack_metrics` and :func:`point_metrics` give on the kept ids,
+    from one table for every Δ_n at or above the clustering's and every Δ_p."""
+    kept = table["sizes"] >= max(int(min_points), 1)
     kept[0] = False
     if min_mean_prob > 0:
         kept &= table["means"] >= min_mean_prob
@@ -339,24 +343,27 @@ def choose_detection_parameters(
     probs: Sequence[np.ndarray],
     base: float,
     radii: Sequence[float] = (0.04,),
-    min_points: int = 20,
+    min_points: int | Sequence[int] = 20,
     min_precision: float = 0.5,
     seed_steps: Sequence[float] = CALIBRATION_SEED_STEPS,
 ) -> dict[str, Any]:
-    """The Δ_H, Δ_r, Δ_S and Δ_p that find the most cracks at a crack precision of
+    """The Δ_H, Δ_r, Δ_n, Δ_S and Δ_p that find the most cracks at a crack precision of
     ``min_precision``.
 
     Tries every Δ_r in ``radii``, Δ_S = Δ_H + each of ``seed_steps`` (a step of 0: no seeded
-    growth), Δ_H within ±0.08 of ``base`` (0.01 steps) and Δ_p = 0 (off) or Δ_H + 0.01 ...
-    Δ_H + 0.12, on clouds with known crack instances (α = 0.5, pooled over the clouds). Among
-    the choices whose ``cr_pre`` reaches ``min_precision`` it keeps the highest ``cr_det``
-    (then the higher ``cr_pre``); when none does, the best harmonic mean of the two. Remaining
-    ties go to the earlier Δ_r and Δ_S step as given, then the lower Δ_H, then the lower Δ_p;
-    where no choice finds a crack, ``base`` with the first Δ_r and neither Δ_S nor Δ_p.
+    growth), Δ_H within ±0.08 of ``base`` (0.01 steps), every Δ_n in ``min_points`` (one
+    number or several) and Δ_p = 0 (off) or Δ_H + 0.01 ... Δ_H + 0.12, on clouds with known
+    crack instances (α = 0.5, pooled over the clouds). Among the choices whose ``cr_pre``
+    reaches ``min_precision`` it keeps the highest ``cr_det`` (then the higher ``cr_pre``);
+    when none does, the best harmonic mean of the two. Remaining ties go to the earlier Δ_r
+    and Δ_S step as given, then the lower Δ_H, then the earlier Δ_n as given, then the lower
+    Δ_p; where no choice finds a crack, ``base`` with the first Δ_r and Δ_n and neither Δ_S nor
+    Δ_p.
 
     Returns:
-        ``threshold``, ``radius``, ``seed_threshold`` (0 = off), ``min_mean_prob`` (0 = off)
-        and ``scores``: ``cr_det``, ``cr_pre``, ``crack_f1`` and the point ``recall``.
+        ``threshold``, ``radius``, ``min_points``, ``seed_threshold`` (0 = off),
+        ``min_mean_prob`` (0 = off) and ``scores``: ``cr_det``, ``cr_pre``, ``crack_f1`` and
+        the point ``recall``.
     """
     from pointcrack3d.cluster import cluster_cracks, mean_probabilities
 
@@ -368,11 +375,15 @@ def choose_detection_parameters(
         keep = (c.instance > 0) | (p >= lowest)
         parts.append((c.xyz[keep], p[keep], c.instance[keep].astype(np.int64)))
     n_crack_points = sum(int(np.count_nonzero(t > 0)) for _, _, t in parts)
+    sizes = [int(min_points)] if np.ndim(min_points) == 0 else [int(n) for n in min_points]
+    if not sizes or min(sizes) < 1:
+        raise ConfigError(f"min_points must be integers >= 1, got {min_points!r}")
 
     best_key = (False, 0.0, 0.0)
     best = {
         "threshold": float(base),
         "radius": float(radii[0]),
+        "min_points": sizes[0],
         "seed_threshold": 0.0,
         "min_mean_prob": 0.0,
         "scores": {"cr_det": 0.0, "cr_pre": 0.0, "crack_f1": 0.0, "recall": 0.0},
@@ -381,16 +392,19 @@ def choose_detection_parameters(
         for step in seed_steps:
             for h in thresholds:
                 seed = float(round(h + step, 2)) if step > 0 else 0.0
+                # Clusters at the smallest Δ_n; a larger one drops the small ones in the table.
                 ids = [
-                    cluster_cracks(xyz, p, h, radius, min_points, seed_threshold=seed)
+                    cluster_cracks(xyz, p, h, radius, min(sizes), seed_threshold=seed)
                     for xyz, p, _ in parts
                 ]
                 tables = [
                     _cluster_table(truth, i, mean_probabilities(i, p))
                     for (_, p, truth), i in zip(parts, ids, strict=True)
                 ]
-                for dp in [0.0, *np.round(h + np.arange(0.01, 0.121, 0.01), 2)]:
-                    counts = sum((_table_counts(t, dp) for t in tables), np.zeros(5))
+                for n, dp in itertools.product(
+                    sizes, [0.0, *np.round(h + np.arange(0.01, 0.121, 0.01), 2)]
+                ):
+                    counts = sum((_table_counts(t, dp, n) for t in tables), np.zeros(5))
                     det = counts[1] / counts[0] if counts[0] else 0.0
                     pre = counts[3] / counts[2] if counts[2] else 0.0
                     f1 = 2 * det * pre / (det + pre) if det + pre > 0 else 0.0
@@ -403,6 +417,7 @@ def choose_detection_parameters(
                         best = {
                             "threshold": float(h),
                             "radius": float(radius),
+                            "min_points": n,
                             "seed_threshold": seed,
                             "min_mean_prob": float(dp),
                             "scores": {
@@ -418,18 +433,19 @@ def choose_detection_parameters(
 def calibrate_detection(
     bundle: ModelBundle, clouds: Sequence[PointCloud], config: Config
 ) -> dict[str, Any]:
-    """Δ_H, Δ_r, Δ_S and Δ_p of a trained model, chosen on validation scans (not in the
+    """Δ_H, Δ_r, Δ_n, Δ_S and Δ_p of a trained model, chosen on validation scans (not in the
     paper).
 
     Runs detection's network over each cloud (labels and crack instances known) and keeps the
     :func:`choose_detection_parameters` around the model's threshold, with ``config.detect``'s
-    Δ_r (or, when it is None, each of :data:`CALIBRATION_RADII`) and Δ_n and
-    ``config.train.min_crack_precision``: what matters is cracks found, with few false ones,
-    which the point F1 that chose the model's threshold weighs neither.
+    Δ_r and Δ_n (where None, each of :data:`CALIBRATION_RADII` and
+    :data:`CALIBRATION_MIN_POINTS`) and ``config.train.min_crack_precision``: what matters is
+    cracks found, with few false ones, which the point F1 that chose the model's threshold
+    weighs neither.
 
     Returns:
-        ``threshold``, ``radius``, ``seed_threshold``, ``min_mean_prob``, and ``calibration``
-        (its scores).
+        ``threshold``, ``radius``, ``min_points``, ``seed_threshold``, ``min_mean_prob``, and
+        ``calibration`` (its scores).
     """
     from pointcrack3d.predict import predict_cloud, resolve_device
 
@@ -442,8 +458,9 @@ def calibrate_detection(
     kept = bundle.meta.get("threshold", 0.5)
     base = float(bundle.meta.get("calibration", {}).get("tile_threshold", kept))
     radii = CALIBRATION_RADII if dc.radius is None else (dc.radius,)
+    sizes = CALIBRATION_MIN_POINTS if dc.min_points is None else (dc.min_points,)
     chosen = choose_detection_parameters(
-        clouds, probs, base, radii, dc.min_points, config.train.min_crack_precision
+        clouds, probs, base, radii, sizes, config.train.min_crack_precision
     )
     scores = chosen.pop("scores")
     n_cracks = int(sum(np.unique(c.instance[c.instance > 0]).size for c in clouds))

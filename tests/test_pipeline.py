@@ -75,13 +75,13 @@ def test_train_writes_the_run_folder(trained):
     cal = bundle.meta["calibration"]
     assert cal["tile_threshold"] == float(best["val_threshold"]) and cal["val_cracks"] >= 1
     h, dp = bundle.meta["threshold"], bundle.meta["min_mean_prob"]
-    ds, r = bundle.meta["seed_threshold"], bundle.meta["radius"]
+    ds, r, n = bundle.meta["seed_threshold"], bundle.meta["radius"], bundle.meta["min_points"]
     if cal["crack_f1"] > 0:
         assert abs(h - cal["tile_threshold"]) <= 0.08 + 1e-9 and (dp == 0 or h < dp <= h + 0.12)
         assert ds == 0 or h < ds <= h + 0.15 + 1e-9
-        assert r in (0.04, 0.03, 0.02)
-    else:  # nothing found on validation: the tile threshold, the paper's Δ_r, no Δ_S or Δ_p
-        assert (h, dp, ds, r) == (cal["tile_threshold"], 0.0, 0.0, 0.04)
+        assert r in (0.04, 0.03, 0.02) and n in (20, 15, 10)
+    else:  # nothing found on validation: the tile threshold, the paper's Δ_r and Δ_n, no Δ_S
+        assert (h, dp, ds, r, n) == (cal["tile_threshold"], 0.0, 0.0, 0.04, 20)
 
 
 def test_calibrating_again_keeps_the_tile_threshold_as_centre(scan, trained):
@@ -121,7 +121,8 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     reference = read_cloud(held_out)
     reference.instance = crack_instances(reference)
     want = calibrate_detection(original, [reference], config)
-    for key in ("threshold", "radius", "seed_threshold", "min_mean_prob", "stride", "n_points"):
+    keys = ("threshold", "radius", "min_points", "seed_threshold", "min_mean_prob", "stride")
+    for key in (*keys, "n_points"):
         assert got.meta[key] == want[key], key
     assert got.meta["calibrated_on"] == [str(held_out)]
     assert got.meta["calibration"]["val_cracks"] == len(np.unique(reference.instance)) - 1
@@ -129,7 +130,7 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     assert _detect(scan, tmp_path / "det", out) == 0
     used = load_config(tmp_path / "det" / "detect.config.yaml").detect
     assert (used.threshold, used.radius, used.stride) == (want["threshold"], want["radius"], 0.25)
-    assert used.n_points == 384
+    assert (used.n_points, used.min_points) == (384, want["min_points"])
     # calibrating the calibrated model again keeps its tiling unless told otherwise
     again = tmp_path / "again.safetensors"
     argv_again = ["calibrate", str(held_out), "--model", str(out), "-o", str(again)]
@@ -138,6 +139,9 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     assert (load_model(again).meta["stride"], load_model(again).meta["n_points"]) == (0.25, 384)
     assert main(argv_again + ["--tile-points", "256", "--overwrite"] + _set_args(SMALL)) == 0
     assert (load_model(again).meta["stride"], load_model(again).meta["n_points"]) == (0.25, 256)
+    # --min-points keeps Δ_n fixed instead of choosing it
+    assert main(argv_again + ["--min-points", "7", "--overwrite"] + _set_args(SMALL)) == 0
+    assert "Δ_n 7," in capsys.readouterr().out and load_model(again).meta["min_points"] == 7
     # an existing output is not replaced without --overwrite; a scan without labels is an error
     assert main(argv) == 1
     assert "exists" in capsys.readouterr().err
@@ -146,6 +150,22 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     assert main(["calibrate", str(bare), "--model", str(source), "-o", str(tmp_path / "b")]) == 1
     err = capsys.readouterr().err
     assert "bare.ply" in err and "labels" in err and "Traceback" not in err
+
+
+def test_detection_values_of_a_model_without_its_own_are_the_papers(trained):
+    from pointcrack3d.config import DetectConfig
+    from pointcrack3d.predict import resolve_detect_config
+
+    bundle = load_model(trained / "model.safetensors")
+    for key in ("threshold", "radius", "min_points", "min_mean_prob", "seed_threshold"):
+        del bundle.meta[key]
+    got = resolve_detect_config(DetectConfig(), bundle)
+    assert (got.threshold, got.radius, got.min_points) == (0.59, 0.04, 20)
+    assert (got.min_mean_prob, got.seed_threshold) == (0.0, 0.0)
+    # given values win over the model's and the paper's
+    bundle.meta["min_points"] = 15
+    assert resolve_detect_config(DetectConfig(), bundle).min_points == 15
+    assert resolve_detect_config(DetectConfig(min_points=5), bundle).min_points == 5
 
 
 def test_fine_tuning_starts_from_the_model_given(scan, trained, tmp_path):
@@ -233,7 +253,10 @@ def test_detect_labels_every_point_in_order(scan, trained, tmp_path):
     resolved = load_config(out / "detect.config.yaml").detect
     assert resolved.threshold == 0.3
     meta = load_model(trained / "model.safetensors").meta
-    assert resolved.min_mean_prob == meta["min_mean_prob"]
+    assert (resolved.min_mean_prob, resolved.min_points) == (
+        meta["min_mean_prob"],
+        meta["min_points"],
+    )
     assert (resolved.radius, resolved.seed_threshold) == (meta["radius"], meta["seed_threshold"])
     # --seed-threshold and --radius reach the clustering: the ids are cluster_cracks' own
     seeded = tmp_path / "seeded"

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -203,6 +205,7 @@ def test_detection_parameters_chosen_for_the_crack_f1():
     # seeded growth (tried first) and at the one Δ_r given.
     assert _chosen(got) == (0.42, 0.52) and (got["seed_threshold"], got["radius"]) == (0, 0.04)
     assert got["scores"] == {"cr_det": 1.0, "cr_pre": 1.0, "crack_f1": 1.0, "recall": 1.0}
+    assert got["min_points"] == 20
     # A third, faint crack like the blob: keeping it (Δ_p off) finds all three cracks at crack
     # precision 3/4; dropping both finds 2/3 at precision 1.
     xyz4 = np.vstack([xyz, line + [3, 0, 0]])
@@ -221,6 +224,32 @@ def test_detection_parameters_chosen_for_the_crack_f1():
     assert got["scores"]["crack_f1"] == 0.0
 
 
+def test_detection_parameters_choose_the_smallest_crack_size():
+    from pointcrack3d.train import choose_detection_parameters
+
+    # Cracks of 30 and 12 points (prob 0.6) and a false blob of 16 points (0.6), 1 m apart.
+    line = np.column_stack([np.arange(30) * 0.01, np.zeros(30), np.zeros(30)])
+    xyz = np.vstack([line, line[:12] + [1, 0, 0], line[:16] + [2, 0, 0]])
+    instance = np.repeat([1, 2, 0], [30, 12, 16]).astype(np.int32)
+    cloud = PointCloud(xyz=xyz, labels=(instance > 0).astype(np.int32), instance=instance)
+    probs = np.full(58, 0.6)
+    # Δ_n 20 finds only the first (precision 1); 15 keeps the blob too (1/2); 10 finds both
+    # cracks at precision 2/3, the most cracks at the precision asked for.
+    got = choose_detection_parameters([cloud], [probs], 0.5, min_points=(20, 15, 10))
+    assert got["min_points"] == 10 and got["scores"]["cr_det"] == 1.0
+    assert got["scores"]["cr_pre"] == pytest.approx(2 / 3) and got["scores"]["recall"] == 1.0
+    got = choose_detection_parameters(
+        [cloud], [probs], 0.5, min_points=(20, 15, 10), min_precision=0.9
+    )
+    assert got["min_points"] == 20 and got["scores"]["cr_det"] == 0.5
+    # One Δ_n given: that one, as a number or in a sequence.
+    for n in (20, [20]):
+        got = choose_detection_parameters([cloud], [probs], 0.5, min_points=n)
+        assert got["min_points"] == 20 and got["scores"]["cr_det"] == 0.5
+    with pytest.raises(ConfigError, match="min_points"):
+        choose_detection_parameters([cloud], [probs], 0.5, min_points=(20, 0))
+
+
 def test_calibration_counts_match_the_metrics_on_random_clusterings():
     from pointcrack3d.cluster import mean_probabilities
     from pointcrack3d.metrics import crack_metrics, point_metrics
@@ -236,12 +265,14 @@ def test_calibration_counts_match_the_metrics_on_random_clusterings():
         probs = rng.random(n)
         table = _cluster_table(truth, ids, mean_probabilities(ids, probs))
         means = mean_probabilities(ids, probs)
-        for dp in (0.0, 0.3, 0.5, 0.7):
+        sizes = np.bincount(ids)
+        for dp, n in itertools.product((0.0, 0.3, 0.5, 0.7), (1, 5, 20)):
             kept = np.where(means[ids] >= dp, ids, 0) if dp > 0 else ids
+            kept = np.where(sizes[kept] >= n, kept, 0)
             m = crack_metrics(truth, kept)
             want = [m["n_true"], m["n_detected"], m["n_pred"], m["n_pred_hit"]]
             want.append(point_metrics(truth, kept)["tp"])
-            assert _table_counts(table, dp).tolist() == want, (trial, dp)
+            assert _table_counts(table, dp, n).tolist() == want, (trial, dp, n)
 
 
 def test_detection_parameters_choose_the_radius_and_seeds_that_part_two_cracks():
