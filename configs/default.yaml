@@ -7,6 +7,7 @@ tile:
   stride: 0.5
   sampling: voxel
   min_points: 2048
+  descriptor_spacing: null
 model:
   features:
   - rgb

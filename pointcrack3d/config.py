@@ -27,6 +27,11 @@ class TileConfig:
         sampling: "voxel" (Algorithm 1) or "random" (the ablation).
         min_points: Cubes with fewer occupied points are skipped when training (detection
             pads every non-empty cube instead).
+        descriptor_spacing: The "local" shape descriptors of a scan denser than this (metres)
+            are computed among its points thinned to one per cube of this side, so that they
+            see the same scale on any scanner (not in the paper; None = among all points,
+            :class:`pointcrack3d.descriptors.LocalShape`). A model keeps the value it was
+            trained with.
     """
 
     size: float = 0.5
@@ -34,6 +39,7 @@ class TileConfig:
     stride: float = 0.5
     sampling: str = "voxel"
     min_points: int = 2048
+    descriptor_spacing: float | None = None
 
 
 @dataclass(frozen=True)

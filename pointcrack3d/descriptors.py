@@ -27,7 +27,9 @@ from __future__ import annotations
 import numba
 import numpy as np
 
-__all__ = ["DESCRIPTOR_NAMES", "SCALES", "LocalShape", "local_descriptors"]
+from pointcrack3d.errors import ConfigError
+
+__all__ = ["DESCRIPTOR_NAMES", "SCALES", "LocalShape", "local_descriptors", "thin_to_spacing"]
 
 #: Neighbourhood sizes (k nearest points, the point included) of the shape columns.
 SCALES = (16, 64)
@@ -102,6 +104,37 @@ def _shape_kernel(xyz, pts, idx, ks, out):  # pragma: no cover - compiled
             out[q, c + 1] = (l2 - l1) / l2 if l2 > 0 else 0.0
 
 
+def _mix(bits: np.ndarray) -> np.ndarray:
+    """splitmix64's finaliser of uint64 ``bits`` (wrapping arithmetic)."""
+    z = bits + np.uint64(0x9E3779B97F4A7C15)
+    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    return z ^ (z >> np.uint64(31))
+
+
+def thin_to_spacing(xyz: np.ndarray, spacing: float) -> np.ndarray:
+    """Indices (sorted) of one point per occupied cube of side ``spacing``.
+
+    The point kept in each cube is the one whose coordinates hash lowest: a pseudo-random
+    choice that depends on the points, not on their order, and not on where in its cube a
+    point lies (keeping the point nearest the centre would keep the points nearest the cubes'
+    mid-planes and hide the scanner's noise). Identical points tie to the lower index.
+    """
+    xyz = np.ascontiguousarray(xyz, dtype=np.float64)
+    if len(xyz) == 0:
+        return np.zeros(0, np.int64)
+    cell = np.floor((xyz - xyz.min(axis=0)) / spacing).astype(np.int64)
+    dims = cell.max(axis=0) + 1
+    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
+    with np.errstate(over="ignore"):
+        bits = (xyz + 0.0).view(np.uint64)  # + 0.0: -0.0 hashes as 0.0
+        h = _mix(_mix(_mix(bits[:, 0]) ^ bits[:, 1]) ^ bits[:, 2])
+    order = np.lexsort((np.arange(len(xyz)), h, key))
+    first = np.ones(order.size, bool)
+    first[1:] = key[order[1:]] != key[order[:-1]]
+    return np.sort(order[first])
+
+
 class LocalShape:
     """The descriptors of any points of one cloud, computed on demand.
 
@@ -111,23 +144,37 @@ class LocalShape:
 
     Args:
         xyz: (N, 3) coordinates (float64; the cloud's minimum corner is removed first).
+        spacing: When given (metres, > 0), neighbourhoods are drawn from the cloud thinned to
+            one point per cube of that side (:func:`thin_to_spacing`), so that a scan denser
+            than that is described at the same scale as one at that spacing: k nearest points
+            of a scan at 1.6 mm span a quarter of the area they span at 3.5 mm, and the
+            scanner's noise, the same in millimetres, weighs more there. A scan sparser than
+            ``spacing`` is barely thinned. None: every point (the columns are then unchanged
+            by uniform scaling, module docstring).
     """
 
-    def __init__(self, xyz: np.ndarray) -> None:
+    def __init__(self, xyz: np.ndarray, spacing: float | None = None) -> None:
         from pykdtree.kdtree import KDTree
 
         xyz = np.asarray(xyz, dtype=np.float64)
         self.n = len(xyz)
-        self._local = np.ascontiguousarray(xyz - xyz.min(axis=0)) if self.n else xyz
-        self._tree = KDTree(self._local) if self.n >= 2 else None
-        self._log_spacing = np.full(self.n, np.nan)
+        local = np.ascontiguousarray(xyz - xyz.min(axis=0)) if self.n else xyz
+        self._query_xyz = local
+        if spacing is not None and self.n:
+            if not (np.isfinite(spacing) and spacing > 0):
+                raise ConfigError(f"tile.descriptor_spacing must be > 0 or none, got {spacing!r}")
+            local = np.ascontiguousarray(local[thin_to_spacing(local, spacing)])
+        self._local = local  # the neighbourhood pool
+        self.n_pool = len(local)
+        self._tree = KDTree(self._local) if self.n_pool >= 2 else None
+        self._log_spacing = np.full(self.n_pool, np.nan)
 
     def _spacing(self, idx: np.ndarray) -> np.ndarray:
-        """log of the distance to the 8th neighbour of points ``idx`` (any shape)."""
+        """log of the distance to the 8th neighbour of pool points ``idx`` (any shape)."""
         flat = idx.reshape(-1)
         todo = np.unique(flat[np.isnan(self._log_spacing[flat])])
         if todo.size:
-            k = min(DENSITY_K + 1, self.n)  # the first neighbour is the point itself
+            k = min(DENSITY_K + 1, self.n_pool)  # the first neighbour is the point itself
             dist, _ = _query(self._tree, self._local[todo], k)
             self._log_spacing[todo] = np.log(np.maximum(dist[:, -1], SPACING_FLOOR))
         return self._log_spacing[flat].reshape(idx.shape)
@@ -140,26 +187,30 @@ class LocalShape:
         """
         index = np.asarray(index, dtype=np.int64).reshape(-1)
         out = np.zeros((index.size, len(DESCRIPTOR_NAMES)), np.float32)
-        n = self.n
+        n = self.n_pool
         if n < 2 or index.size == 0:
             return out
         k_max = min(max(max(SCALES), DENSITY_NEIGHBOURS), n)
         k_nb = min(DENSITY_NEIGHBOURS, n)
+        k_own = min(DENSITY_K + 1, n)
         ks = np.array([min(k, n) for k in SCALES], np.int64)
         for lo in range(0, index.size, chunk):
             sel = index[lo : lo + chunk]
-            pts = self._local[sel]
-            _, idx = _query(self._tree, pts, k_max)
+            pts = self._query_xyz[sel]
+            dist, idx = _query(self._tree, pts, k_max)
             block = np.empty((len(sel), 3 * len(SCALES)))
             _shape_kernel(self._local, pts, idx, ks, block)
-            own = self._spacing(sel)
+            # The point's own spacing: the distance to its 8th neighbour besides itself, the
+            # nearest pool point standing for it where it is not in the pool.
+            own = np.log(np.maximum(dist[:, k_own - 1], SPACING_FLOOR))
             rel = own - np.median(self._spacing(idx[:, :k_nb]), axis=1)
             out[lo : lo + chunk, :-1] = block
             out[lo : lo + chunk, -1] = np.clip(rel, -DENSITY_CLIP, DENSITY_CLIP)
         return out
 
 
-def local_descriptors(xyz: np.ndarray) -> np.ndarray:
-    """The :data:`DESCRIPTOR_NAMES` columns of every point of ``xyz``, (N, C) float32."""
-    shape = LocalShape(xyz)
+def local_descriptors(xyz: np.ndarray, spacing: float | None = None) -> np.ndarray:
+    """The :data:`DESCRIPTOR_NAMES` columns of every point of ``xyz``, (N, C) float32
+    (``spacing``: see :class:`LocalShape`)."""
+    shape = LocalShape(xyz, spacing)
     return shape.at(np.arange(shape.n))

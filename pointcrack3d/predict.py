@@ -81,7 +81,9 @@ def predict_cloud(
             raise ConfigError(f"detect n_points must be a whole number >= 1, got {n_points!r}")
         tile_cfg = replace(tile_cfg, n_points=int(n_points))
     clock = time.perf_counter()
-    source = CloudFeatures(cloud, bundle.features) if bundle.features else None
+    source = None
+    if bundle.features:
+        source = CloudFeatures(cloud, bundle.features, bundle.tile.descriptor_spacing)
     normalizer = FeatureNormalizer.from_dict(bundle.normalizer) if bundle.features else None
     merger = ProbabilityMerger(len(cloud))
     tiles = iter_tiles(cloud.xyz, tile_cfg, rng=0, for_training=False, stride=stride)

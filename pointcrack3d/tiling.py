@@ -603,7 +603,9 @@ class CloudFeatures:
         BadInputError: The cloud lacks a requested attribute (names the file when known).
     """
 
-    def __init__(self, cloud: PointCloud, names: Sequence[str]) -> None:
+    def __init__(
+        self, cloud: PointCloud, names: Sequence[str], descriptor_spacing: float | None = None
+    ) -> None:
         self.names = tuple(names)
         self._columns: list[np.ndarray | None] = []
         self._shape = None
@@ -611,7 +613,7 @@ class CloudFeatures:
             if name not in FEATURE_COLUMNS:
                 raise ConfigError(f"unknown feature {name!r}; known: {sorted(FEATURE_COLUMNS)}")
             if name == "local":
-                self._shape = self._shape or LocalShape(cloud.xyz)
+                self._shape = self._shape or LocalShape(cloud.xyz, descriptor_spacing)
                 self._columns.append(None)
                 continue
             value = getattr(cloud, name)
@@ -636,9 +638,11 @@ class CloudFeatures:
         return out
 
 
-def cloud_features(cloud: PointCloud, names: Sequence[str]) -> np.ndarray:
+def cloud_features(
+    cloud: PointCloud, names: Sequence[str], descriptor_spacing: float | None = None
+) -> np.ndarray:
     """The raw features of every point, (N, C) float32 (see :class:`CloudFeatures`)."""
-    return CloudFeatures(cloud, names).take(np.arange(len(cloud)))
+    return CloudFeatures(cloud, names, descriptor_spacing).take(np.arange(len(cloud)))
 
 
 class FeatureNormalizer:

@@ -185,7 +185,9 @@ def build_tiles(
         offsets = augment_offsets(rng, copies) if copies > 0 else np.zeros((1, 3))
         raw = None
         if features:
-            raw = raw_features[ci] if raw_features is not None else cloud_features(cloud, features)
+            raw = raw_features[ci] if raw_features is not None else None
+            if raw is None:
+                raw = cloud_features(cloud, features, config.tile.descriptor_spacing)
         for k, offset in enumerate(offsets):
             xyz = cloud.xyz + offset
             for tile in iter_tiles(
@@ -563,7 +565,9 @@ def prepare_data(clouds: Sequence[PointCloud], config: Config, normalizer=None):
     for ci, (cloud, (tr, va)) in enumerate(zip(clouds, splits, strict=True)):
         # Features of the whole scan, then cut: a part's shape descriptors near its edge must
         # be those of the scan, as they are at detection.
-        raw = cloud_features(cloud, features) if features else np.zeros((len(cloud), 0))
+        raw = np.zeros((len(cloud), 0))
+        if features:
+            raw = cloud_features(cloud, features, config.tile.descriptor_spacing)
         train_parts.append(cloud.subset(tr))
         train_raw.append(raw[tr])
         if weights is not None:

@@ -14,6 +14,7 @@ from pointcrack3d.descriptors import (
     SCALES,
     LocalShape,
     local_descriptors,
+    thin_to_spacing,
 )
 from pointcrack3d.model import feature_channels
 from pointcrack3d.tiling import FEATURE_COLUMNS, CloudFeatures, cloud_features
@@ -134,4 +135,64 @@ def test_cloud_features_local_columns_and_channels() -> None:
     source = CloudFeatures(cloud, ["intensity", "local"])
     np.testing.assert_array_equal(source.take(pick), feats[pick])
     assert FEATURE_COLUMNS["local"] == len(DESCRIPTOR_NAMES) == 7
+    thinned = CloudFeatures(cloud, ["intensity", "local"], descriptor_spacing=0.05)
+    np.testing.assert_array_equal(thinned.take(pick)[:, 1:], local_descriptors(xyz, 0.05)[pick])
+    assert not np.array_equal(thinned.take(pick), feats[pick])
     assert feature_channels(("rgb", "intensity", "local")) == 11
+
+
+def test_thinning_keeps_one_point_per_occupied_cube() -> None:
+    rng = np.random.default_rng(1)
+    xyz = rng.random((4000, 3)) * [0.2, 0.1, 0.05]
+    xyz[-10:] = xyz[:10]  # repeated points
+    kept = thin_to_spacing(xyz, 0.01)
+    cubes = lambda i: {tuple(c) for c in np.floor((xyz[i] - xyz.min(0)) / 0.01).astype(int)}  # noqa: E731
+    assert len(cubes(kept)) == kept.size and cubes(kept) == cubes(np.arange(4000))
+    assert np.all(np.diff(kept) > 0)
+    perm = rng.permutation(4000)  # the same points kept in any order
+    again = perm[thin_to_spacing(xyz[perm], 0.01)]
+    np.testing.assert_array_equal(np.unique(xyz[again], axis=0), np.unique(xyz[kept], axis=0))
+    # Hand-made: two points in one 1 cm cube and one in the next; the choice is one of the two.
+    two = np.array([[0.001, 0.0, 0.0], [0.009, 0.0, 0.0], [0.015, 0.0, 0.0]])
+    got = thin_to_spacing(two, 0.01).tolist()
+    assert got in ([0, 2], [1, 2]) and thin_to_spacing(two[[1, 0, 2]], 0.01).tolist() != got
+    assert thin_to_spacing(two, 1e-4).tolist() == [0, 1, 2]  # one point per cube: all
+    assert thin_to_spacing(np.zeros((0, 3)), 0.01).size == 0
+
+
+def _rough_plane(step: float, rng: np.random.Generator) -> np.ndarray:
+    """A 0.4 m square sampled every ``step`` with 0.5 mm of scanner noise along z."""
+    xyz = _grid(int(0.4 / step), int(0.4 / step), step)
+    xyz[:, :2] += rng.uniform(-0.3, 0.3, (len(xyz), 2)) * step
+    xyz[:, 2] = rng.normal(0.0, 0.0005, len(xyz))
+    return xyz
+
+
+def test_spacing_describes_a_denser_scan_at_the_same_scale() -> None:
+    rng = np.random.default_rng(4)
+    sparse, dense = _rough_plane(0.004, rng), _rough_plane(0.0016, rng)
+    inner = lambda xyz: np.all((xyz[:, :2] > 0.05) & (xyz[:, :2] < 0.35), axis=1)  # noqa: E731
+    col = COL["curvature_16"]
+    want = np.median(local_descriptors(sparse)[inner(sparse), col])
+    full = np.median(local_descriptors(dense)[inner(dense), col])
+    pooled = np.median(local_descriptors(dense, spacing=0.004)[inner(dense), col])
+    # The same noise looks rougher among 16 points 1.6 mm apart than 4 mm apart; with
+    # neighbours drawn one per 4 mm cube the dense scan looks like the sparse one.
+    assert full > 2 * want
+    assert abs(pooled - want) < 0.25 * want
+    # A scan sparser than the spacing is left nearly as it is.
+    same = local_descriptors(sparse, spacing=0.001)
+    np.testing.assert_array_equal(same, local_descriptors(sparse))
+
+
+def test_spacing_descriptors_do_not_depend_on_point_order() -> None:
+    rng = np.random.default_rng(6)
+    xyz = rng.random((3000, 3)) * [0.5, 0.5, 0.01]
+    perm = rng.permutation(3000)
+    got = local_descriptors(xyz, spacing=0.02)
+    np.testing.assert_array_equal(local_descriptors(xyz[perm], spacing=0.02), got[perm])
+    shape = LocalShape(xyz, spacing=0.02)
+    assert shape.n == 3000 and shape.n_pool == thin_to_spacing(xyz, 0.02).size < 3000
+    np.testing.assert_array_equal(shape.at(perm[:100]), got[perm[:100]])
+    with pytest.raises(ValueError, match="spacing"):
+        LocalShape(xyz, spacing=0.0)

@@ -163,11 +163,13 @@ def test_model_file_round_trip_and_refusals(tmp_path):
     torch.manual_seed(0)
     cfg = ModelConfig(width=0.125, n_centroids=(64, 16, 8, 4))
     net = PointConvSegNet(4, cfg, pos_fraction=0.1).eval()
-    bundle = ModelBundle(net, ("rgb", "intensity"), {"low": [0] * 4, "high": [1] * 4},
-                         TileConfig(n_points=64), {"note": "test"})  # fmt: skip
+    tile = TileConfig(n_points=64, descriptor_spacing=0.004)
+    bundle = ModelBundle(net, ("rgb", "intensity"), {"low": [0] * 4, "high": [1] * 4}, tile,
+                         {"note": "test"})  # fmt: skip
     path = save_model(bundle, tmp_path / "m.safetensors")
     back = load_model(path)
     assert back.features == ("rgb", "intensity") and back.tile.n_points == 64
+    assert back.tile.descriptor_spacing == 0.004
     assert back.meta["note"] == "test"
     x, f = torch.rand(2, 64, 3), torch.rand(2, 64, 4)
     for name, tensor in net.state_dict().items():  # the weights come back bit for bit
