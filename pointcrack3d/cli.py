@@ -323,7 +323,7 @@ def _add_calibrate_parser(sub) -> None:
         "--radius", type=float, help="Δ_r to keep fixed (default: choose among 0.04, 0.03, 0.02)"
     )
     p.add_argument(
-        "--min-points", type=int, help="Δ_n to keep fixed (default: choose among 20, 15, 10)"
+        "--min-points", type=int, help="Δ_n to keep fixed (default: choose among 20, 15, 10, 5)"
     )
     p.add_argument(
         "--min-crack-precision",

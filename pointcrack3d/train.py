@@ -295,7 +295,7 @@ CALIBRATION_RADII = (0.04, 0.03, 0.02)
 #: Δ_S - Δ_H tried (0 = no seeded growth, tried first).
 CALIBRATION_SEED_STEPS = (0.0, 0.05, 0.1, 0.15)
 #: Δ_n tried when ``detect.min_points`` is not set: the paper's first, so it wins ties.
-CALIBRATION_MIN_POINTS = (20, 15, 10)
+CALIBRATION_MIN_POINTS = (20, 15, 10, 5)
 
 
 def _cluster_table(truth: np.ndarray, ids: np.ndarray, means: np.ndarray) -> dict[str, Any]:

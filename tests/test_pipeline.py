@@ -79,7 +79,7 @@ def test_train_writes_the_run_folder(trained):
     if cal["crack_f1"] > 0:
         assert abs(h - cal["tile_threshold"]) <= 0.08 + 1e-9 and (dp == 0 or h < dp <= h + 0.12)
         assert ds == 0 or h < ds <= h + 0.15 + 1e-9
-        assert r in (0.04, 0.03, 0.02) and n in (20, 15, 10)
+        assert r in (0.04, 0.03, 0.02) and n in (20, 15, 10, 5)
     else:  # nothing found on validation: the tile threshold, the paper's Δ_r and Δ_n, no Δ_S
         assert (h, dp, ds, r, n) == (cal["tile_threshold"], 0.0, 0.0, 0.04, 20)
 
