@@ -53,6 +53,7 @@ detect:
   seed_threshold: null
   stride: null
   n_points: null
+  descriptor_spacing: null
   batch_size: 8
   device: auto
 synth:

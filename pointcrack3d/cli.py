@@ -296,6 +296,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_descriptor_spacing(p, why: str) -> None:
+    p.add_argument(
+        "--descriptor-spacing",
+        type=float,
+        metavar="M",
+        help=f"compute the shape descriptors among the points thinned to one per M-metre cube, "
+        f"{why} (default: the model's; 0 = every point)",
+    )
+
+
 def _add_calibrate_parser(sub) -> None:
     p = sub.add_parser(
         "calibrate",
@@ -325,6 +335,7 @@ def _add_calibrate_parser(sub) -> None:
     p.add_argument(
         "--min-points", type=int, help="Δ_n to keep fixed (default: choose among 20, 15, 10, 5)"
     )
+    _add_descriptor_spacing(p, "the copy keeps it")
     p.add_argument(
         "--min-crack-precision",
         type=float,
@@ -350,6 +361,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
             "tile_points": "detect.n_points",
             "radius": "detect.radius",
             "min_points": "detect.min_points",
+            "descriptor_spacing": "detect.descriptor_spacing",
             "min_crack_precision": "train.min_crack_precision",
             "device": "detect.device",
         },
@@ -420,6 +432,7 @@ def _add_detect_parser(sub) -> None:
         help="points per tile seen by the network (default: the model's; more: finer cracks, "
         "slower)",
     )
+    _add_descriptor_spacing(p, "for a scan much denser than the model's training scans")
     p.add_argument("--batch-size", type=int, help="tiles per network call")
     p.add_argument("--device", help="cpu, cuda or auto")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
@@ -456,6 +469,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
             "seed_threshold": "detect.seed_threshold",
             "stride": "detect.stride",
             "tile_points": "detect.n_points",
+            "descriptor_spacing": "detect.descriptor_spacing",
             "batch_size": "detect.batch_size",
             "device": "detect.device",
         },

@@ -153,6 +153,10 @@ class DetectConfig:
         n_points: Points per tile at detection (None = the number the model's detection
             parameters were chosen at, else its training tiles'). More points show the network
             finer cracks, for more network time; its coarser levels keep their sizes.
+        descriptor_spacing: Spacing in metres the "local" shape descriptors are computed at
+            (``tile.descriptor_spacing``: for a scan much denser than the model's training
+            scans); None = the model's own, 0 = among every point. ``calibrate`` with it gives
+            a model that carries it.
         batch_size: Tiles per network call.
         device: "cpu", "cuda" or "auto".
     """
@@ -164,6 +168,7 @@ class DetectConfig:
     seed_threshold: float | None = None
     stride: float | None = None
     n_points: int | None = None
+    descriptor_spacing: float | None = None
     batch_size: int = 8
     device: str = "auto"
 

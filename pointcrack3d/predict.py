@@ -139,7 +139,19 @@ def resolve_detect_config(config: DetectConfig, bundle: ModelBundle) -> DetectCo
         "seed_threshold": float(meta.get("seed_threshold", 0.0)),
     }
     fill.update(recorded_tiling(bundle))
+    fill["descriptor_spacing"] = float(bundle.tile.descriptor_spacing or 0.0)
     return replace(config, **{k: v for k, v in fill.items() if getattr(config, k) is None})
+
+
+def with_descriptor_spacing(bundle: ModelBundle, spacing: float | None) -> ModelBundle:
+    """``bundle`` with its shape descriptors computed at ``spacing`` (None: as it is; 0: among
+    every point), the network unchanged."""
+    if spacing is None:
+        return bundle
+    if not (np.isfinite(spacing) and spacing >= 0):
+        raise ConfigError(f"detect.descriptor_spacing must be >= 0 (0 = off), got {spacing!r}")
+    tile = replace(bundle.tile, descriptor_spacing=float(spacing) if spacing > 0 else None)
+    return replace(bundle, tile=tile)
 
 
 def recorded_tiling(bundle: ModelBundle) -> dict[str, Any]:
@@ -190,6 +202,7 @@ def detect_cloud(
     if len(cloud) == 0:
         raise BadInputError(cloud.meta.get("path"), "the cloud has no points")
     config = resolve_detect_config(config, bundle)
+    bundle = with_descriptor_spacing(bundle, config.descriptor_spacing)
     timings: dict[str, float] = {}
     probs = predict_cloud(
         cloud,

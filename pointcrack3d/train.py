@@ -488,8 +488,9 @@ def calibrate_model(
     The values are chosen at ``config.detect``'s stride and points per tile or, where those
     are None, at the ones the model's values were chosen at before (as detect would tile; none
     recorded: its training tiles'), so calibrating a calibrated model again keeps its tiling.
-    The network and its tiling are unchanged; the new values replace the model's and
-    ``meta["calibrated_on"]`` names the scans.
+    The network and its tiling are unchanged (but for ``config.detect.descriptor_spacing``,
+    when given: the copy computes its shape descriptors at it); the new values replace the
+    model's and ``meta["calibrated_on"]`` names the scans.
 
     Raises:
         BadInputError: A cloud has no crack labels.
@@ -502,8 +503,9 @@ def calibrate_model(
                 "calibration needs crack labels (a label field or --labels-file)",
             )
         parts.append(with_instances(cloud))
-    from pointcrack3d.predict import recorded_tiling
+    from pointcrack3d.predict import recorded_tiling, with_descriptor_spacing
 
+    bundle = with_descriptor_spacing(bundle, config.detect.descriptor_spacing)
     tiling = {k: v for k, v in recorded_tiling(bundle).items() if getattr(config.detect, k) is None}
     config = replace(config, detect=replace(config.detect, **tiling))
     chosen = calibrate_detection(bundle, parts, config)

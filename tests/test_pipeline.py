@@ -168,6 +168,50 @@ def test_detection_values_of_a_model_without_its_own_are_the_papers(trained):
     assert resolve_detect_config(DetectConfig(min_points=5), bundle).min_points == 5
 
 
+def test_descriptor_spacing_at_detection_and_calibration(scan, trained, tmp_path, capsys):
+    from dataclasses import replace
+
+    from pointcrack3d.config import DetectConfig
+    from pointcrack3d.errors import ConfigError
+    from pointcrack3d.model_file import save_model
+    from pointcrack3d.predict import resolve_detect_config, with_descriptor_spacing
+
+    source = trained / "model.safetensors"
+    bundle = load_model(source)
+    assert bundle.tile.descriptor_spacing is None
+    assert resolve_detect_config(DetectConfig(), bundle).descriptor_spacing == 0.0
+    # --descriptor-spacing gives what a model file carrying that spacing gives
+    thinned = replace(bundle, tile=replace(bundle.tile, descriptor_spacing=0.02))
+    carried = save_model(thinned, tmp_path / "thinned.safetensors")
+    assert _detect(scan, tmp_path / "a", source, "--descriptor-spacing", "0.02") == 0
+    assert _detect(scan, tmp_path / "b", carried) == 0
+    assert _detect(scan, tmp_path / "c", carried, "--descriptor-spacing", "0") == 0
+    assert _detect(scan, tmp_path / "d", source) == 0
+    got = {k: read_cloud(tmp_path / k / "scan.cracks.ply").fields["crack_prob"] for k in "abcd"}
+    np.testing.assert_array_equal(got["a"], got["b"])
+    np.testing.assert_array_equal(got["c"], got["d"])  # 0: every point, as the model was trained
+    assert not np.array_equal(got["a"], got["d"])
+    assert load_config(tmp_path / "a" / "detect.config.yaml").detect.descriptor_spacing == 0.02
+    assert load_config(tmp_path / "b" / "detect.config.yaml").detect.descriptor_spacing == 0.02
+    # calibrate with it writes a copy that keeps it; the network is unchanged
+    out = tmp_path / "cal.safetensors"
+    argv = ["calibrate", str(scan), "--model", str(source), "-o", str(out)]
+    assert main(argv + ["--descriptor-spacing", "0.02"] + _set_args(SMALL)) == 0
+    capsys.readouterr()
+    cal = load_model(out)
+    assert (
+        cal.tile.descriptor_spacing == 0.02 and load_model(source).tile.descriptor_spacing is None
+    )
+    for key, value in bundle.model.state_dict().items():
+        assert torch.equal(cal.model.state_dict()[key], value), key
+    assert with_descriptor_spacing(thinned, 0).tile.descriptor_spacing is None
+    assert with_descriptor_spacing(thinned, None) is thinned
+    with pytest.raises(ConfigError, match="descriptor_spacing"):
+        with_descriptor_spacing(bundle, -1.0)
+    assert _detect(scan, tmp_path / "e", source, "--descriptor-spacing", "-1") == 1
+    assert "descriptor_spacing" in capsys.readouterr().err
+
+
 def test_fine_tuning_starts_from_the_model_given(scan, trained, tmp_path):
     source = trained / "model.safetensors"
     original = load_model(source)
