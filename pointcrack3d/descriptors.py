@@ -123,15 +123,14 @@ def thin_to_spacing(xyz: np.ndarray, spacing: float) -> np.ndarray:
     xyz = np.ascontiguousarray(xyz, dtype=np.float64)
     if len(xyz) == 0:
         return np.zeros(0, np.int64)
+    # Cube indices per axis, compared as rows: no combined key to overflow on a wide survey.
     cell = np.floor((xyz - xyz.min(axis=0)) / spacing).astype(np.int64)
-    dims = cell.max(axis=0) + 1
-    key = (cell[:, 0] * dims[1] + cell[:, 1]) * dims[2] + cell[:, 2]
     with np.errstate(over="ignore"):
         bits = (xyz + 0.0).view(np.uint64)  # + 0.0: -0.0 hashes as 0.0
         h = _mix(_mix(_mix(bits[:, 0]) ^ bits[:, 1]) ^ bits[:, 2])
-    order = np.lexsort((np.arange(len(xyz)), h, key))
+    order = np.lexsort((np.arange(len(xyz)), h, cell[:, 2], cell[:, 1], cell[:, 0]))
     first = np.ones(order.size, bool)
-    first[1:] = key[order[1:]] != key[order[:-1]]
+    first[1:] = np.any(cell[order[1:]] != cell[order[:-1]], axis=1)
     return np.sort(order[first])
 
 
@@ -147,7 +146,7 @@ class LocalShape:
         spacing: When given (metres, > 0), neighbourhoods are drawn from the cloud thinned to
             one point per cube of that side (:func:`thin_to_spacing`), so that a scan denser
             than that is described at the same scale as one at that spacing: k nearest points
-            of a scan at 1.6 mm span a quarter of the area they span at 3.5 mm, and the
+            of a scan at 1.6 mm span a fifth of the area they span at 3.5 mm, and the
             scanner's noise, the same in millimetres, weighs more there. A scan sparser than
             ``spacing`` is barely thinned. None: every point (the columns are then unchanged
             by uniform scaling, module docstring).

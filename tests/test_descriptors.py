@@ -158,6 +158,9 @@ def test_thinning_keeps_one_point_per_occupied_cube() -> None:
     assert got in ([0, 2], [1, 2]) and thin_to_spacing(two[[1, 0, 2]], 0.01).tolist() != got
     assert thin_to_spacing(two, 1e-4).tolist() == [0, 1, 2]  # one point per cube: all
     assert thin_to_spacing(np.zeros((0, 3)), 0.01).size == 0
+    # A survey 20 km wide at 1 mm cubes (2e7 cubes a side): cubes told apart along every axis.
+    wide = np.array([[0.0, 0.0, 0.0], [2e4, 2e4, 2e4], [2e4, 2e4, 2e4 + 2e-4], [2e4, 0.0, 2e4]])
+    assert thin_to_spacing(wide, 0.001).tolist() in ([0, 1, 3], [0, 2, 3])
 
 
 def _rough_plane(step: float, rng: np.random.Generator) -> np.ndarray:
