@@ -130,7 +130,10 @@ def thin_to_spacing(xyz: np.ndarray, spacing: float) -> np.ndarray:
         h = _mix(_mix(_mix(bits[:, 0]) ^ bits[:, 1]) ^ bits[:, 2])
     order = np.lexsort((np.arange(len(xyz)), h, cell[:, 2], cell[:, 1], cell[:, 0]))
     first = np.ones(order.size, bool)
-    first[1:] = np.any(cell[order[1:]] != cell[order[:-1]], axis=1)
+    first[1:] = False
+    for axis in range(3):  # a column at a time: no (N, 3) temporaries
+        c = cell[order, axis]
+        first[1:] |= c[1:] != c[:-1]
     return np.sort(order[first])
 
 
