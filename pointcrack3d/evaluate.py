@@ -10,7 +10,6 @@ measures on the true crack points, so no hand measurement is needed.
 
 from __future__ import annotations
 
-import csv
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -167,20 +166,11 @@ def write_real_cracks(
     rows: Sequence[Mapping[str, Any]], path: str | Path, *, overwrite: bool = False
 ) -> Path:
     """Write one cloud's real-crack table (:func:`evaluate_clouds`) as CSV, one row per crack."""
-    from pointcrack3d.errors import OutputExistsError
-    from pointcrack3d.io.atomic import atomic_path
+    from pointcrack3d.io.atomic import write_csv
     from pointcrack3d.metrics import _text as cell  # the metrics tables' number format
 
-    path = Path(path)
-    if path.exists() and not overwrite:
-        raise OutputExistsError(path)
-    with atomic_path(path, overwrite=overwrite) as tmp:
-        with open(tmp, "w", newline="") as fh:
-            writer = csv.writer(fh)
-            writer.writerow(REAL_CRACK_COLUMNS)
-            for row in rows:
-                writer.writerow([cell(row[k]) for k in REAL_CRACK_COLUMNS])
-    return path
+    cells = ([cell(row[k]) for k in REAL_CRACK_COLUMNS] for row in rows)
+    return write_csv(path, REAL_CRACK_COLUMNS, cells, overwrite=overwrite)
 
 
 def _text(value: Any) -> str:

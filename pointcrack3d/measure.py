@@ -31,7 +31,6 @@ The crack points are taken to be the points inside the crack's opening. For each
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
 import math
@@ -45,7 +44,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
 from pointcrack3d.errors import BadInputError, OutputExistsError
-from pointcrack3d.io.atomic import atomic_path
+from pointcrack3d.io.atomic import atomic_path, write_csv
 
 __all__ = ["CrackMeasure", "measure_cracks", "write_crack_table"]
 
@@ -351,12 +350,8 @@ def write_crack_table(
         for p in (csv_path, json_path):
             if Path(p).exists():
                 raise OutputExistsError(p)
-    with atomic_path(csv_path, overwrite=overwrite) as tmp:
-        with open(tmp, "w", newline="") as fh:
-            writer = csv.writer(fh)
-            writer.writerow(names)
-            for row in rows:
-                writer.writerow([repr(getattr(row, k)) for k in names])
+    cells = ([repr(getattr(row, k)) for k in names] for row in rows)
+    write_csv(csv_path, names, cells, overwrite=overwrite)
     records = []
     for row in rows:
         rec = dataclasses.asdict(row)

@@ -184,10 +184,10 @@ def build_tiles(
         rng = np.random.default_rng([seed, ci])
         offsets = augment_offsets(rng, copies) if copies > 0 else np.zeros((1, 3))
         raw = None
-        if features:
-            raw = raw_features[ci] if raw_features is not None else None
-            if raw is None:
-                raw = cloud_features(cloud, features, config.tile.descriptor_spacing)
+        if features and raw_features is not None:
+            raw = raw_features[ci]
+        elif features:
+            raw = cloud_features(cloud, features, config.tile.descriptor_spacing)
         for k, offset in enumerate(offsets):
             xyz = cloud.xyz + offset
             for tile in iter_tiles(

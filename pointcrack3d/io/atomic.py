@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import contextlib
+import csv
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
 from pointcrack3d.errors import BadInputError, OutputExistsError
@@ -42,3 +43,19 @@ def atomic_path(path: str | os.PathLike[str], overwrite: bool = False) -> Iterat
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
+
+
+def write_csv(
+    path: str | os.PathLike[str],
+    header: Sequence[str],
+    rows: Iterable[Sequence[object]],
+    *,
+    overwrite: bool = False,
+) -> Path:
+    """Write a header and rows of cells as one CSV file, through :func:`atomic_path`."""
+    with atomic_path(path, overwrite=overwrite) as tmp:
+        with open(tmp, "w", newline="") as fh:
+            writer = csv.writer(fh)
+            writer.writerow(header)
+            writer.writerows(rows)
+    return Path(path)
