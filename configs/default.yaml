@@ -42,6 +42,7 @@ train:
   negatives: 0.0
   val_fraction: 0.3333333333333333
   min_crack_precision: 0.5
+  refine: false
   seed: 0
   device: auto
   threads: 0
@@ -54,6 +55,7 @@ detect:
   stride: null
   n_points: null
   descriptor_spacing: null
+  refine: true
   batch_size: 8
   device: auto
 synth:

@@ -337,6 +337,13 @@ def _add_calibrate_parser(sub) -> None:
     )
     _add_descriptor_spacing(p, "the copy keeps it")
     p.add_argument(
+        "--refine",
+        action="store_const",
+        const=True,
+        help="also fit a point refiner, kept if it finds more cracks or as many more precisely "
+        "(train.refine; needs two or more scans)",
+    )
+    p.add_argument(
         "--min-crack-precision",
         type=float,
         help="crack precision the choice must reach (train.min_crack_precision, 0.5)",
@@ -363,6 +370,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
             "min_points": "detect.min_points",
             "descriptor_spacing": "detect.descriptor_spacing",
             "min_crack_precision": "train.min_crack_precision",
+            "refine": "train.refine",
             "device": "detect.device",
         },
     )
@@ -385,6 +393,15 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         f", cr_pre {scores['cr_pre']:.3f}, point recall {scores['recall']:.3f} on "
         f"{scores['val_cracks']} cracks"
     )
+    verdict = scores.get("refiner", "off")
+    other = scores.get("without_refiner", scores.get("with_refiner"))
+    if other is not None:
+        side = "without" if "without_refiner" in scores else "with"
+        verdict += (
+            f"; {side} it: cr_det {other['cr_det']:.3f}, cr_pre {other['cr_pre']:.3f}, "
+            f"point recall {other['recall']:.3f}"
+        )
+    print(f"point refiner {verdict}")
     print(f"calibrated model: {out}")
     return 0
 
@@ -433,6 +450,13 @@ def _add_detect_parser(sub) -> None:
         "slower)",
     )
     _add_descriptor_spacing(p, "for a scan much denser than the model's training scans")
+    p.add_argument(
+        "--no-refine",
+        dest="refine",
+        action="store_const",
+        const=False,
+        help="the network's probabilities without the model's point refiner, if it has one",
+    )
     p.add_argument("--batch-size", type=int, help="tiles per network call")
     p.add_argument("--device", help="cpu, cuda or auto")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
@@ -470,6 +494,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
             "stride": "detect.stride",
             "tile_points": "detect.n_points",
             "descriptor_spacing": "detect.descriptor_spacing",
+            "refine": "detect.refine",
             "batch_size": "detect.batch_size",
             "device": "detect.device",
         },

@@ -92,6 +92,9 @@ class TrainConfig:
             weigh 1. 0 = every point alike (the paper).
         min_crack_precision: After training, Δ_H and Δ_p are chosen on the validation scans
             to find the most cracks with at least this crack precision (not in the paper).
+        refine: Also fit a point refiner when Δ_H ... Δ_p are chosen (two or more labelled
+            scans), kept if it then finds more cracks, or as many at a higher crack precision
+            (not in the paper; :mod:`pointcrack3d.refine`).
         seed: Seed of every random choice in training.
         device: "cpu", "cuda" or "auto".
         threads: Torch threads (0 = leave torch's default).
@@ -113,6 +116,7 @@ class TrainConfig:
     val_fraction: float = 1 / 3
     crack_balance: float = 0.0
     min_crack_precision: float = 0.5
+    refine: bool = False
     seed: int = 0
     device: str = "auto"
     threads: int = 0
@@ -157,6 +161,7 @@ class DetectConfig:
             (``tile.descriptor_spacing``: for a scan much denser than the model's training
             scans); None = the model's own, 0 = among every point. ``calibrate`` with it gives
             a model that carries it.
+        refine: Run the model's point refiner, where it has one (:mod:`pointcrack3d.refine`).
         batch_size: Tiles per network call.
         device: "cpu", "cuda" or "auto".
     """
@@ -169,6 +174,7 @@ class DetectConfig:
     stride: float | None = None
     n_points: int | None = None
     descriptor_spacing: float | None = None
+    refine: bool = True
     batch_size: int = 8
     device: str = "auto"
 

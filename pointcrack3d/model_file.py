@@ -17,6 +17,7 @@ import torch
 
 from pointcrack3d.config import TileConfig, config_to_dict
 from pointcrack3d.errors import ModelFileError
+from pointcrack3d.refine import PointRefiner, refiner_from_state, refiner_state
 
 FORMAT = "pointcrack3d-model"
 FORMAT_VERSION = 1
@@ -33,6 +34,8 @@ class ModelBundle:
         normalizer: JSON-able statistics of :class:`~pointcrack3d.tiling.FeatureNormalizer`.
         tile: The tiling the network was trained with.
         meta: Training metadata (data, epochs, metrics, command, versions).
+        refiner: The point refiner fitted when the model was calibrated, or None
+            (:mod:`pointcrack3d.refine`).
     """
 
     model: torch.nn.Module
@@ -40,6 +43,7 @@ class ModelBundle:
     normalizer: dict[str, Any]
     tile: TileConfig
     meta: dict[str, Any] = field(default_factory=dict)
+    refiner: PointRefiner | None = None
 
 
 def save_model(bundle: ModelBundle, path: str | Path, *, overwrite: bool = False) -> Path:
@@ -56,8 +60,10 @@ def save_model(bundle: ModelBundle, path: str | Path, *, overwrite: bool = False
         "normalizer": bundle.normalizer,
         "tile": config_to_dict(bundle.tile),
         "meta": bundle.meta,
+        "refiner": None if bundle.refiner is None else bundle.refiner.hparams,
     }
     tensors = {k: v.detach().cpu().contiguous() for k, v in bundle.model.state_dict().items()}
+    tensors.update(refiner_state(bundle.refiner))
     path = Path(path)
     with atomic_path(path, overwrite=overwrite) as tmp:
         save_file(tensors, str(tmp), metadata={_KEY: json.dumps(header)})
@@ -103,6 +109,7 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> ModelBun
     try:
         model = PointConvSegNet.from_hparams(header["hparams"])
         state = load_file(str(path), device="cpu")
+        refiner = refiner_from_state(header.get("refiner"), state, path)
         model.load_state_dict(state, strict=True)
         tile = TileConfig(**header["tile"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
@@ -114,6 +121,7 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> ModelBun
         normalizer=header["normalizer"],
         tile=tile,
         meta=header.get("meta", {}),
+        refiner=refiner,
     )
 
 

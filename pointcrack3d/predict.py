@@ -54,17 +54,22 @@ def predict_cloud(
     device: str | torch.device = "cpu",
     progress: bool = False,
     timings: dict[str, float] | None = None,
+    refine: bool = True,
 ) -> np.ndarray:
     """Crack probability of every point of ``cloud``.
 
     Tiles the cloud with the model's tile size and ``stride`` (default: the tile size), runs
     the network on batches of tiles, and gives each input point the mean probability of the
-    samples that stand for it over every tile that holds it.
+    samples that stand for it over every tile that holds it; then, where the model has a point
+    refiner and ``refine`` is true, scores its likely crack points again
+    (:mod:`pointcrack3d.refine`).
 
     Args:
         n_points: Points per tile (default: the model's training tiles').
-        timings: If given, seconds spent tiling (with the input features), in the network and
-            merging are added to it under "tile", "network" and "merge".
+        timings: If given, seconds spent tiling (with the input features), in the network,
+            merging and refining are added to it under "tile", "network", "merge" and
+            "refine".
+        refine: Run the model's point refiner, if it has one.
 
     Returns:
         (N,) float32 in [0, 1].
@@ -115,7 +120,13 @@ def predict_cloud(
             clock = now
     bar.close()
     result = merger.result()
-    spent["merge"] += time.perf_counter() - clock
+    now = time.perf_counter()
+    spent["merge"] += now - clock
+    if refine and bundle.refiner is not None:
+        from pointcrack3d.refine import refine_probs
+
+        result = refine_probs(cloud.xyz, result, source, bundle.refiner)
+        spent["refine"] = time.perf_counter() - now
     if timings is not None:
         for key, value in spent.items():
             timings[key] = timings.get(key, 0.0) + value
@@ -174,7 +185,7 @@ class Detection:
         probs: (N,) float32 crack probability per input point.
         crack_ids: (N,) int32, 0 = no crack, 1..K = crack instance.
         cracks: One measurement per crack, in id order.
-        timings: Seconds per stage ("tile", "network", "merge", "cluster", "measure").
+        timings: Seconds per stage ("tile", "network", "merge", "refine", "cluster", "measure").
     """
 
     probs: np.ndarray
@@ -213,6 +224,7 @@ def detect_cloud(
         device=resolve_device(config.device),
         progress=progress,
         timings=timings,
+        refine=config.refine,
     )
     t1 = time.perf_counter()
     crack_ids = cluster_cracks(

@@ -432,6 +432,65 @@ def choose_detection_parameters(
     return best
 
 
+def _choice_key(scores: dict[str, float], min_precision: float) -> tuple:
+    """How :func:`choose_detection_parameters` ranks a choice by its scores."""
+    det, pre, f1 = scores["cr_det"], scores["cr_pre"], scores["crack_f1"]
+    ok = pre >= min_precision and det > 0
+    return (ok, det, pre) if ok else (False, f1, 0.0)
+
+
+def _refined_choice(
+    bundle: ModelBundle,
+    clouds: Sequence[PointCloud],
+    probs: Sequence[np.ndarray],
+    radii: Sequence[float],
+    sizes: Sequence[int],
+    config: Config,
+) -> dict[str, Any] | None:
+    """A point refiner fitted on the clouds and the detection values chosen on its
+    cross-fitted probabilities (:func:`pointcrack3d.refine.cross_fitted`); None where it
+    cannot be fitted (fewer than two clouds, no crack or no surface point to learn from)."""
+    from pointcrack3d.refine import REFINE_FLOOR, candidates, cross_fitted, refine_features
+    from pointcrack3d.tiling import CloudFeatures
+
+    sizes_of = [np.bincount(c.instance[c.instance > 0]) for c in clouds]
+    every_size = np.concatenate([n[n > 0] for n in sizes_of])
+    median = float(np.median(every_size)) if every_size.size else 1.0
+    index, rows, truth, weights = [], [], [], []
+    for cloud, p, n in zip(clouds, probs, sizes_of, strict=True):
+        idx = candidates(p, REFINE_FLOOR)
+        feats = None
+        if bundle.features:
+            feats = CloudFeatures(cloud, bundle.features, bundle.tile.descriptor_spacing)
+        index.append(idx)
+        rows.append(refine_features(cloud.xyz, p, feats, idx))
+        crack = cloud.instance[idx]
+        truth.append(crack > 0)
+        # Crack-balanced as the network's loss (train.crack_balance 0.5): a point of a crack of
+        # n points weighs (n_median / n)^0.5 within [1, MAX_CRACK_WEIGHT].
+        size = n[crack].astype(np.float64) if n.size else np.ones(crack.size)
+        w = np.clip(np.sqrt(median / np.maximum(size, 1.0)), 1.0, MAX_CRACK_WEIGHT)
+        weights.append(np.where(crack > 0, w, 1.0))
+    fitted = cross_fitted(rows, truth, weights, seed=config.train.seed)
+    if fitted is None:
+        return None
+    refiner, scored = fitted
+    refined = []
+    for p, idx, q in zip(probs, index, scored, strict=True):
+        p = np.asarray(p, dtype=np.float32).copy()
+        p[idx] = q
+        refined.append(p)
+    every = np.concatenate([c.instance > 0 for c in clouds])
+    centre, _ = best_threshold(every, np.concatenate(refined))
+    # Δ_H is searched within 0.08 of the centre: not below the floor, where points are
+    # the network's alone.
+    centre = max(centre, round(REFINE_FLOOR + 0.08, 2))
+    chosen = choose_detection_parameters(
+        clouds, refined, centre, radii, sizes, config.train.min_crack_precision
+    )
+    return {"refiner": refiner, "chosen": chosen}
+
+
 def calibrate_detection(
     bundle: ModelBundle, clouds: Sequence[PointCloud], config: Config
 ) -> dict[str, Any]:
@@ -454,17 +513,29 @@ def calibrate_detection(
     dc = config.detect
     device = resolve_device(dc.device)
     tiles = {"stride": dc.stride, "n_points": dc.n_points, "batch_size": dc.batch_size}
-    probs = [predict_cloud(c, bundle, device=device, **tiles) for c in clouds]
+    probs = [predict_cloud(c, bundle, device=device, refine=False, **tiles) for c in clouds]
     # The threshold the model was kept with: a model calibrated before (a resumed run whose
     # best epoch did not change) is calibrated again around the same centre.
     kept = bundle.meta.get("threshold", 0.5)
     base = float(bundle.meta.get("calibration", {}).get("tile_threshold", kept))
     radii = CALIBRATION_RADII if dc.radius is None else (dc.radius,)
     sizes = CALIBRATION_MIN_POINTS if dc.min_points is None else (dc.min_points,)
-    chosen = choose_detection_parameters(
-        clouds, probs, base, radii, sizes, config.train.min_crack_precision
-    )
+    min_precision = config.train.min_crack_precision
+    chosen = choose_detection_parameters(clouds, probs, base, radii, sizes, min_precision)
     scores = chosen.pop("scores")
+    refined, verdict = None, "off"
+    if config.train.refine:
+        refined = _refined_choice(bundle, clouds, probs, radii, sizes, config)
+        verdict = "not fitted (it needs two or more scans with crack and surface points)"
+    if refined is not None:
+        other = refined["chosen"]
+        other_scores = other.pop("scores")
+        if _choice_key(other_scores, min_precision) > _choice_key(scores, min_precision):
+            chosen = {**other, "refiner": refined["refiner"]}
+            scores, verdict = {**other_scores, "without_refiner": scores}, "kept"
+        else:
+            scores, verdict = {**scores, "with_refiner": other_scores}, "not kept"
+    scores["refiner"] = verdict
     n_cracks = int(sum(np.unique(c.instance[c.instance > 0]).size for c in clouds))
     # Detection then tiles as the values were chosen.
     if dc.stride is not None:
@@ -509,6 +580,7 @@ def calibrate_model(
     tiling = {k: v for k, v in recorded_tiling(bundle).items() if getattr(config.detect, k) is None}
     config = replace(config, detect=replace(config.detect, **tiling))
     chosen = calibrate_detection(bundle, parts, config)
+    refiner = chosen.pop("refiner", None)
     meta = {**bundle.meta, **chosen}  # the recorded tiling, if any, is in ``chosen`` again
     meta["calibrated_on"] = [str(c.meta.get("path", "<memory>")) for c in clouds]
     return ModelBundle(
@@ -517,6 +589,7 @@ def calibrate_model(
         normalizer=bundle.normalizer,
         tile=bundle.tile,
         meta=meta,
+        refiner=refiner,
     )
 
 
@@ -781,7 +854,9 @@ def train_model(
         from pointcrack3d.model_file import load_model
 
         best = load_model(best_path)
-        best.meta.update(calibrate_detection(best, val_clouds, config))
+        chosen = calibrate_detection(best, val_clouds, config)
+        best.refiner = chosen.pop("refiner", None)
+        best.meta.update(chosen)
         save_model(best, best_path, overwrite=True)
     return best_path
 

@@ -152,6 +152,59 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     assert "bare.ply" in err and "labels" in err and "Traceback" not in err
 
 
+def test_calibrate_tries_a_point_refiner_and_detect_runs_it(scan, trained, tmp_path, capsys):
+    from pointcrack3d.refine import refine_features
+    from pointcrack3d.synthetic import make_scene
+    from pointcrack3d.tiling import CloudFeatures
+
+    held_out = [
+        write_cloud(make_scene("tiny", seed=s).cloud, tmp_path / f"h{s}.ply") for s in (4, 5)
+    ]
+    source = trained / "model.safetensors"
+    base = ["calibrate", *map(str, held_out), "--model", str(source)] + _set_args(SMALL)
+    base_refine = base + ["--refine"]
+    out = tmp_path / "refined.safetensors"
+    assert main(base_refine + ["-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    got = load_model(out)
+    cal = got.meta["calibration"]
+    # two labelled scans: a refiner was fitted and kept only if it found more cracks (or as
+    # many at a higher crack precision) on them; the other choice's scores are recorded
+    assert ("without_refiner" in cal) == (cal["refiner"] == "kept")
+    assert ("with_refiner" in cal) == (cal["refiner"] == "not kept")
+    assert (got.refiner is not None) == (cal["refiner"] == "kept")
+    assert f"point refiner {cal['refiner']}" in printed
+    # without --refine: no refiner tried
+    plain = tmp_path / "plain.safetensors"
+    assert main(base + ["-o", str(plain)]) == 0
+    assert load_model(plain).refiner is None
+    assert load_model(plain).meta["calibration"]["refiner"] == "off"
+
+    # detect with a refiner: points below its floor keep the network's probability, the rest
+    # get the refiner's; --no-refine gives the network's alone
+    bundle = load_model(out)
+    if bundle.refiner is None:  # the refiner lost on these scans: fit one to test detection
+        from pointcrack3d.refine import fit_refiner
+
+        gen = np.random.default_rng(0)
+        bundle.refiner = fit_refiner(gen.normal(size=(60, 25)), np.arange(60) % 2 == 0)
+        from pointcrack3d.model_file import save_model
+
+        save_model(bundle, out, overwrite=True)
+    assert _detect(scan, tmp_path / "with", out) == 0
+    assert _detect(scan, tmp_path / "without", out, "--no-refine") == 0
+    with_r = read_cloud(tmp_path / "with" / "scan.cracks.ply").fields["crack_prob"]
+    net = read_cloud(tmp_path / "without" / "scan.cracks.ply").fields["crack_prob"]
+    floor = bundle.refiner.floor
+    low = net < floor
+    np.testing.assert_array_equal(with_r[low], net[low])
+    cloud = read_cloud(scan)
+    index = np.flatnonzero(~low)
+    feats = CloudFeatures(cloud, bundle.features, bundle.tile.descriptor_spacing)
+    rows = refine_features(cloud.xyz, net, feats, index, bundle.refiner.k)
+    np.testing.assert_allclose(with_r[index], bundle.refiner.predict(rows), atol=1e-6)
+
+
 def test_detection_values_of_a_model_without_its_own_are_the_papers(trained):
     from pointcrack3d.config import DetectConfig
     from pointcrack3d.predict import resolve_detect_config
