@@ -338,10 +338,11 @@ def _add_calibrate_parser(sub) -> None:
     _add_descriptor_spacing(p, "the copy keeps it")
     p.add_argument(
         "--refine",
-        action="store_const",
-        const=True,
-        help="also fit a point refiner, kept if it finds more cracks or as many more precisely "
-        "(train.refine; needs two or more scans)",
+        nargs="?",
+        const="try",
+        choices=("off", "try", "keep"),
+        help="fit a point refiner (train.refine; two or more scans): 'try' (the default with "
+        "--refine) keeps it if it finds more cracks or as many more precisely, 'keep' keeps it",
     )
     p.add_argument(
         "--min-crack-precision",

@@ -92,9 +92,10 @@ class TrainConfig:
             weigh 1. 0 = every point alike (the paper).
         min_crack_precision: After training, Δ_H and Δ_p are chosen on the validation scans
             to find the most cracks with at least this crack precision (not in the paper).
-        refine: Also fit a point refiner when Δ_H ... Δ_p are chosen (two or more labelled
-            scans), kept if it then finds more cracks, or as many at a higher crack precision
-            (not in the paper; :mod:`pointcrack3d.refine`).
+        refine: Point refiner when Δ_H ... Δ_p are chosen (two or more labelled scans; not
+            in the paper, :mod:`pointcrack3d.refine`): "off"; "try": fit one and keep it if
+            the values chosen with it find more cracks, or as many more precisely; "keep": fit
+            one and keep it (fewer false points and pieces, often a few cracks fewer).
         seed: Seed of every random choice in training.
         device: "cpu", "cuda" or "auto".
         threads: Torch threads (0 = leave torch's default).
@@ -116,7 +117,7 @@ class TrainConfig:
     val_fraction: float = 1 / 3
     crack_balance: float = 0.0
     min_crack_precision: float = 0.5
-    refine: bool = False
+    refine: str = "off"
     seed: int = 0
     device: str = "auto"
     threads: int = 0

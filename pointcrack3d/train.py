@@ -432,6 +432,11 @@ def choose_detection_parameters(
     return best
 
 
+#: ``train.refine``: no point refiner; fit one and keep it if it finds more cracks (or as many
+#: more precisely); fit one and keep it.
+REFINE_MODES = ("off", "try", "keep")
+
+
 def _choice_key(scores: dict[str, float], min_precision: float) -> tuple:
     """How :func:`choose_detection_parameters` ranks a choice by its scores."""
     det, pre, f1 = scores["cr_det"], scores["cr_pre"], scores["crack_f1"]
@@ -523,14 +528,18 @@ def calibrate_detection(
     min_precision = config.train.min_crack_precision
     chosen = choose_detection_parameters(clouds, probs, base, radii, sizes, min_precision)
     scores = chosen.pop("scores")
+    mode = config.train.refine
+    if mode not in REFINE_MODES:
+        raise ConfigError(f"train.refine must be one of {', '.join(REFINE_MODES)}, got {mode!r}")
     refined, verdict = None, "off"
-    if config.train.refine:
+    if mode != "off":
         refined = _refined_choice(bundle, clouds, probs, radii, sizes, config)
         verdict = "not fitted (it needs two or more scans with crack and surface points)"
     if refined is not None:
         other = refined["chosen"]
         other_scores = other.pop("scores")
-        if _choice_key(other_scores, min_precision) > _choice_key(scores, min_precision):
+        better = _choice_key(other_scores, min_precision) > _choice_key(scores, min_precision)
+        if mode == "keep" or better:
             chosen = {**other, "refiner": refined["refiner"]}
             scores, verdict = {**other_scores, "without_refiner": scores}, "kept"
         else:

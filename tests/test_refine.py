@@ -189,13 +189,14 @@ def test_refined_choice_on_hand_made_scans():
     assert _refined_choice(bundle, clouds[:1], probs[:1], (0.04,), (5,), Config()) is None
 
 
-@pytest.mark.parametrize("better", [True, False])
-def test_calibration_keeps_the_refiner_only_when_it_finds_more(monkeypatch, better):
+@pytest.mark.parametrize(("better", "mode"), [(True, "try"), (False, "try"), (False, "keep")])
+def test_calibration_keeps_the_refiner_only_when_it_finds_more(monkeypatch, better, mode):
     from types import SimpleNamespace
 
     import pointcrack3d.predict as predict
     import pointcrack3d.train as train
     from pointcrack3d.config import Config, apply_overrides
+    from pointcrack3d.errors import ConfigError
 
     scans = [_line_scan(s) for s in (0, 1)]
     probs = {id(c): p for c, p in scans}
@@ -221,9 +222,9 @@ def test_calibration_keeps_the_refiner_only_when_it_finds_more(monkeypatch, bett
         train, "_refined_choice", lambda *a, **k: {"refiner": sentinel, "chosen": dict(other)}
     )
     bundle = SimpleNamespace(meta={"threshold": 0.5})
-    config = apply_overrides(Config(), ["train.refine=true"])
+    config = apply_overrides(Config(), [f"train.refine={mode}"])
     got = train.calibrate_detection(bundle, [c for c, _ in scans], config)
-    if better:  # as many cracks at a higher crack precision: kept, with the values chosen on it
+    if better or mode == "keep":  # as many cracks more precisely, or told to keep it
         assert got["refiner"] is sentinel and got["threshold"] == 0.77
         assert got["calibration"]["refiner"] == "kept"
         assert got["calibration"]["without_refiner"]["cr_pre"] == plain["cr_pre"]
@@ -233,3 +234,7 @@ def test_calibration_keeps_the_refiner_only_when_it_finds_more(monkeypatch, bett
         assert got["calibration"]["with_refiner"]["cr_pre"] == plain["cr_pre"] - 0.01
     off = train.calibrate_detection(bundle, [c for c, _ in scans], Config())
     assert "refiner" not in off and off["calibration"]["refiner"] == "off"
+    with pytest.raises(ConfigError, match="train.refine"):
+        train.calibrate_detection(
+            bundle, [c for c, _ in scans], apply_overrides(Config(), ["train.refine=yes"])
+        )

@@ -42,7 +42,7 @@ train:
   val_fraction: 0.3333333333333333
   crack_balance: 0.5
   min_crack_precision: 0.5
-  refine: false
+  refine: "off"
   seed: 0
   device: auto
   threads: 2
