@@ -2,6 +2,7 @@
 
     python benchmarks/detect.py                  # the 10 M-point "benchmark" preset
     python benchmarks/detect.py --preset train   # ~0.5 M points, quicker
+    python benchmarks/detect.py --model FILE     # another model (e.g. one with a point refiner)
 
 The scan is simulated once and cached under benchmarks/.data/. Each run happens in a fresh
 process so its peak resident memory (ru_maxrss of that child) is the detection's alone.
@@ -26,13 +27,13 @@ from pointcrack3d.config import DetectConfig
 from pointcrack3d.io import read_cloud, write_cloud
 from pointcrack3d.model_file import default_model_path, load_model
 from pointcrack3d.predict import detect_cloud, detection_outputs, write_detection
-mode, scan, out = sys.argv[1:4]
+mode, scan, out, model = sys.argv[1:5]
 t0 = time.perf_counter(); cloud = read_cloud(scan); t_read = time.perf_counter() - t0
 if mode == "io":
     t0 = time.perf_counter(); write_cloud(cloud, out + "/io.ply", overwrite=True)
     timings = {"read": t_read, "write": time.perf_counter() - t0}
 else:
-    det = detect_cloud(cloud, load_model(default_model_path()), DetectConfig())
+    det = detect_cloud(cloud, load_model(model or default_model_path()), DetectConfig())
     t0 = time.perf_counter()
     write_detection(cloud, det, detection_outputs(out, "scan", ".ply"), overwrite=True)
     timings = {"read": t_read, **det.timings, "write": time.perf_counter() - t0}
@@ -42,9 +43,9 @@ print(json.dumps(timings))
 """
 
 
-def run(mode: str, scan: Path, out: Path) -> dict:
+def run(mode: str, scan: Path, out: Path, model: str = "") -> dict:
     proc = subprocess.run(
-        [sys.executable, "-c", CHILD, mode, str(scan), str(out)],
+        [sys.executable, "-c", CHILD, mode, str(scan), str(out), model],
         capture_output=True,
         text=True,
         check=False,
@@ -58,6 +59,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="benchmark", help="synthetic preset (benchmark, train)")
     ap.add_argument("--seed", type=int, default=11)
+    ap.add_argument("--model", default="", help="model file (default: the shipped model)")
     args = ap.parse_args()
     from pointcrack3d.io import write_cloud
     from pointcrack3d.synthetic import make_scene
@@ -73,12 +75,14 @@ def main() -> None:
     out = data / "out"
     out.mkdir(exist_ok=True)
     ref = run("io", scan, out)
-    det = run("detect", scan, out)
+    det = run("detect", scan, out, args.model)
     total_det = sum(v for k, v in det.items() if k not in ("peak_rss_mb", "cracks"))
     total_ref = ref["read"] + ref["write"]
     print(f"\nscan: {scan.name}; reference = read + write with no detection (same process kind)")
     print(f"{'stage':<12}{'detect s':>12}{'reference s':>14}")
-    for key in ("read", "tile", "network", "merge", "cluster", "measure", "write"):
+    for key in ("read", "tile", "network", "merge", "refine", "cluster", "measure", "write"):
+        if key == "refine" and key not in det:  # a model without a point refiner
+            continue
         print(f"{key:<12}{det.get(key, float('nan')):>12.2f}{ref.get(key, float('nan')):>14.2f}")
     print(f"{'total':<12}{total_det:>12.2f}{total_ref:>14.2f}   ratio {total_det / total_ref:.1f}x")
     print(f"{'peak RSS MB':<12}{det['peak_rss_mb']:>12.0f}{ref['peak_rss_mb']:>14.0f}")
