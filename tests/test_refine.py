@@ -148,6 +148,13 @@ def test_model_file_round_trip_with_and_without_a_refiner(tmp_path):
     )
     with pytest.raises(ModelFileError, match="bad.safetensors"):
         load_model(tmp_path / "bad.safetensors")
+    # a refiner that does not take what the model's features give: a clear error, not a
+    # failure at detection
+    wrong = fit_refiner(np.random.default_rng(0).normal(size=(50, 4)), np.arange(50) % 2 == 0)
+    odd = ModelBundle(model=net, features=(), normalizer={}, tile=tile, refiner=wrong)
+    save_model(odd, tmp_path / "odd.safetensors")
+    with pytest.raises(ModelFileError, match="odd.safetensors.*4 inputs"):
+        load_model(tmp_path / "odd.safetensors")
 
 
 def _line_scan(seed: int):
