@@ -510,11 +510,17 @@ def calibrate_detection(
     weighs neither.
 
     Returns:
-        ``threshold``, ``radius``, ``min_points``, ``seed_threshold``, ``min_mean_prob``, and
-        ``calibration`` (its scores).
+        ``threshold``, ``radius``, ``min_points``, ``seed_threshold``, ``min_mean_prob``,
+        ``calibration`` (its scores; ``refiner``: off, kept, not kept or not fitted, with the
+        other choice's scores under ``without_refiner`` or ``with_refiner``), and ``refiner``
+        (a :class:`~pointcrack3d.refine.PointRefiner`) where ``train.refine`` kept one.
     """
     from pointcrack3d.predict import predict_cloud, resolve_device
 
+    # YAML reads an unquoted off / no as false, on / yes as true.
+    mode = {"False": "off", "True": "try"}.get(str(config.train.refine), config.train.refine)
+    if mode not in REFINE_MODES:
+        raise ConfigError(f"train.refine must be one of {', '.join(REFINE_MODES)}, got {mode!r}")
     dc = config.detect
     device = resolve_device(dc.device)
     tiles = {"stride": dc.stride, "n_points": dc.n_points, "batch_size": dc.batch_size}
@@ -528,9 +534,6 @@ def calibrate_detection(
     min_precision = config.train.min_crack_precision
     chosen = choose_detection_parameters(clouds, probs, base, radii, sizes, min_precision)
     scores = chosen.pop("scores")
-    mode = config.train.refine
-    if mode not in REFINE_MODES:
-        raise ConfigError(f"train.refine must be one of {', '.join(REFINE_MODES)}, got {mode!r}")
     refined, verdict = None, "off"
     if mode != "off":
         refined = _refined_choice(bundle, clouds, probs, radii, sizes, config)
@@ -570,7 +573,8 @@ def calibrate_model(
     recorded: its training tiles'), so calibrating a calibrated model again keeps its tiling.
     The network and its tiling are unchanged (but for ``config.detect.descriptor_spacing``,
     when given: the copy computes its shape descriptors at it); the new values replace the
-    model's and ``meta["calibrated_on"]`` names the scans.
+    model's and ``meta["calibrated_on"]`` names the scans. The copy has a point refiner only
+    where this calibration kept one (``config.train.refine``), as its values were chosen so.
 
     Raises:
         BadInputError: A cloud has no crack labels.

@@ -243,5 +243,10 @@ def test_calibration_keeps_the_refiner_only_when_it_finds_more(monkeypatch, bett
     assert "refiner" not in off and off["calibration"]["refiner"] == "off"
     with pytest.raises(ConfigError, match="train.refine"):
         train.calibrate_detection(
-            bundle, [c for c, _ in scans], apply_overrides(Config(), ["train.refine=yes"])
+            bundle, [c for c, _ in scans], apply_overrides(Config(), ["train.refine=always"])
         )
+    # YAML's unquoted off reads as false: the same as "off"
+    unquoted = train.calibrate_detection(
+        bundle, [c for c, _ in scans], apply_overrides(Config(), ["train.refine=off"])
+    )
+    assert unquoted["calibration"]["refiner"] == "off"
