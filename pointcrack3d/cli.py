@@ -338,11 +338,9 @@ def _add_calibrate_parser(sub) -> None:
     _add_descriptor_spacing(p, "the copy keeps it")
     p.add_argument(
         "--refine",
-        nargs="?",
-        const="try",
         choices=("off", "try", "keep"),
-        help="fit a point refiner (train.refine; two or more scans): 'try' (the default with "
-        "--refine) keeps it if it finds more cracks or as many more precisely, 'keep' keeps it",
+        help="point refiner (train.refine, default off; two or more scans): 'try' fits one and "
+        "keeps it if it finds more cracks or as many more precisely, 'keep' keeps it anyway",
     )
     p.add_argument(
         "--min-crack-precision",

@@ -104,6 +104,7 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> ModelBun
     from safetensors.torch import load_file
 
     from pointcrack3d.model import PointConvSegNet
+    from pointcrack3d.tiling import FEATURE_COLUMNS
 
     header = read_header(path)
     try:
@@ -112,18 +113,17 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> ModelBun
         refiner = refiner_from_state(header.get("refiner"), state, path)
         model.load_state_dict(state, strict=True)
         tile = TileConfig(**header["tile"])
-        if refiner is not None:
-            from pointcrack3d.tiling import FEATURE_COLUMNS
-
-            n_columns = sum(FEATURE_COLUMNS[name] for name in header["features"])
-            if refiner.hparams["n_inputs"] != 3 + 2 * n_columns:
-                raise ModelFileError(
-                    path,
-                    f"its point refiner takes {refiner.hparams['n_inputs']} inputs, but the "
-                    f"model's features give {3 + 2 * n_columns}",
-                )
+        n_columns = sum(FEATURE_COLUMNS[name] for name in header["features"])
+    except ModelFileError:
+        raise
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise ModelFileError(path, f"model file does not match this release: {exc}") from None
+    if refiner is not None and refiner.hparams["n_inputs"] != 3 + 2 * n_columns:
+        raise ModelFileError(
+            path,
+            f"its point refiner takes {refiner.hparams['n_inputs']} inputs, but the model's "
+            f"features give {3 + 2 * n_columns}",
+        )
     model.to(device).eval()
     return ModelBundle(
         model=model,

@@ -11,9 +11,10 @@ cannot see at its own resolution: the point's input features (colour, intensity,
 descriptors) against the mean of its ``k`` nearest neighbours', and the network's log-odds at
 the point, averaged and at their highest over those neighbours. It is a small MLP
 (:class:`PointRefiner`) fitted on labelled scans when a model is calibrated with
-``train.refine`` (``calibrate --refine``; :func:`cross_fitted`), kept only if the detection
-values chosen with it find more cracks, carried in the model file, and run by detection after
-the network (:func:`refine_probs`). Points below ``floor`` keep the network's probability.
+``train.refine`` (``calibrate --refine try|keep``; :func:`cross_fitted`), kept only if the
+detection values chosen with it find more cracks, or as many more precisely (``keep``: anyway),
+carried in the model file, and run by detection after the network (:func:`refine_probs`).
+Points below ``floor`` keep the network's probability.
 """
 
 from __future__ import annotations
@@ -35,6 +36,8 @@ REFINE_K = 32
 REFINE_HIDDEN = (32, 32)
 #: Candidate points whose neighbourhoods are gathered at once (bounds the memory).
 _CHUNK = 65536
+#: Side in metres of the cubes by which candidate points are ordered into chunks.
+_CHUNK_CUBE = 0.25
 
 
 def _logit(p: np.ndarray) -> np.ndarray:
@@ -64,12 +67,17 @@ def refine_features(
     k = max(1, min(int(k), xyz.shape[0]))
     tree = KDTree(xyz)
     logit = _logit(probs)
+    # Chunks of nearby points, whatever the order of the cloud: their neighbourhoods overlap,
+    # and each chunk computes the features of its neighbours once.
+    cube = np.floor((xyz[index] - xyz[index].min(axis=0)) / _CHUNK_CUBE).astype(np.int64)
+    order = np.lexsort((cube[:, 2], cube[:, 1], cube[:, 0]))
+    del cube
     for start in range(0, index.size, _CHUNK):
-        part = index[start : start + _CHUNK]
+        rows = order[start : start + _CHUNK]
+        part = index[rows]
         _, near = tree.query(xyz[part], k=k)
         near = np.asarray(near, dtype=np.int64).reshape(part.size, k)
         around = logit[near]
-        rows = slice(start, start + part.size)
         out[rows, 0] = logit[part]
         out[rows, 1] = around.mean(axis=1)
         out[rows, 2] = around.max(axis=1)
@@ -78,7 +86,12 @@ def refine_features(
             used, where = np.unique(near, return_inverse=True)
             values = feats.take(used).astype(np.float64)
             mean = values[where.reshape(part.size, k)].mean(axis=1)
-            own = feats.take(part).astype(np.float64)
+            # A point is among its own neighbours (but for exact duplicates of it).
+            at = np.minimum(np.searchsorted(used, part), used.size - 1)
+            own = values[at]
+            missing = used[at] != part
+            if missing.any():
+                own[missing] = feats.take(part[missing])
             out[rows, 3 : 3 + n_cols] = own
             out[rows, 3 + n_cols :] = own - mean
     return out
@@ -170,8 +183,9 @@ def fit_refiner(
     if x.shape[0] > max_rows:
         keep = np.sort(gen.choice(x.shape[0], max_rows, replace=False))
         x, y, w = x[keep], y[keep], w[keep]
-    torch.manual_seed(seed)
-    refiner = PointRefiner(x.shape[1], hidden, floor, k)
+    with torch.random.fork_rng(devices=[]):  # the caller's torch random state is left alone
+        torch.manual_seed(seed)
+        refiner = PointRefiner(x.shape[1], hidden, floor, k)
     if x.shape[0] == 0:
         return refiner.eval()
     xt = torch.from_numpy(x)

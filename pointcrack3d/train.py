@@ -432,9 +432,20 @@ def choose_detection_parameters(
     return best
 
 
+#: Exponent β of the point refiner's per-crack weights (see :func:`crack_weights`).
+REFINE_CRACK_BALANCE = 0.5
 #: ``train.refine``: no point refiner; fit one and keep it if it finds more cracks (or as many
 #: more precisely); fit one and keep it.
 REFINE_MODES = ("off", "try", "keep")
+
+
+def refine_mode(config: Config) -> str:
+    """``config.train.refine``, checked (YAML reads an unquoted off / no as false and on / yes
+    as true: they stand for off and try)."""
+    mode = {"False": "off", "True": "try"}.get(str(config.train.refine), config.train.refine)
+    if mode not in REFINE_MODES:
+        raise ConfigError(f"train.refine must be one of {', '.join(REFINE_MODES)}, got {mode!r}")
+    return mode
 
 
 def _choice_key(scores: dict[str, float], min_precision: float) -> tuple:
@@ -458,24 +469,19 @@ def _refined_choice(
     from pointcrack3d.refine import REFINE_FLOOR, candidates, cross_fitted, refine_features
     from pointcrack3d.tiling import CloudFeatures
 
-    sizes_of = [np.bincount(c.instance[c.instance > 0]) for c in clouds]
-    every_size = np.concatenate([n[n > 0] for n in sizes_of])
-    median = float(np.median(every_size)) if every_size.size else 1.0
+    # Small cracks count for more, as in the default model's loss: crack_balance 0.5, whatever
+    # train.crack_balance the network was trained with.
+    point_weights = crack_weights([c.instance for c in clouds], REFINE_CRACK_BALANCE)
     index, rows, truth, weights = [], [], [], []
-    for cloud, p, n in zip(clouds, probs, sizes_of, strict=True):
+    for cloud, p, w in zip(clouds, probs, point_weights, strict=True):
         idx = candidates(p, REFINE_FLOOR)
         feats = None
         if bundle.features:
             feats = CloudFeatures(cloud, bundle.features, bundle.tile.descriptor_spacing)
         index.append(idx)
         rows.append(refine_features(cloud.xyz, p, feats, idx))
-        crack = cloud.instance[idx]
-        truth.append(crack > 0)
-        # Crack-balanced as the network's loss (train.crack_balance 0.5): a point of a crack of
-        # n points weighs (n_median / n)^0.5 within [1, MAX_CRACK_WEIGHT].
-        size = n[crack].astype(np.float64) if n.size else np.ones(crack.size)
-        w = np.clip(np.sqrt(median / np.maximum(size, 1.0)), 1.0, MAX_CRACK_WEIGHT)
-        weights.append(np.where(crack > 0, w, 1.0))
+        truth.append(cloud.instance[idx] > 0)
+        weights.append(w[idx])
     fitted = cross_fitted(rows, truth, weights, seed=config.train.seed)
     if fitted is None:
         return None
@@ -517,10 +523,7 @@ def calibrate_detection(
     """
     from pointcrack3d.predict import predict_cloud, resolve_device
 
-    # YAML reads an unquoted off / no as false, on / yes as true.
-    mode = {"False": "off", "True": "try"}.get(str(config.train.refine), config.train.refine)
-    if mode not in REFINE_MODES:
-        raise ConfigError(f"train.refine must be one of {', '.join(REFINE_MODES)}, got {mode!r}")
+    mode = refine_mode(config)
     dc = config.detect
     device = resolve_device(dc.device)
     tiles = {"stride": dc.stride, "n_points": dc.n_points, "batch_size": dc.batch_size}
@@ -579,6 +582,7 @@ def calibrate_model(
     Raises:
         BadInputError: A cloud has no crack labels.
     """
+    refine_mode(config)  # a bad value is an error before any work
     parts = []
     for cloud in clouds:
         if cloud.labels is None:
@@ -721,6 +725,7 @@ def train_model(
     from pointcrack3d.predict import resolve_device
     from pointcrack3d.tiling import FeatureNormalizer, jitter
 
+    refine_mode(config)  # checked now, not after the last epoch
     out = Path(out_dir)
     ckpt_path = out / "last.ckpt"
     if resume and not ckpt_path.is_file():

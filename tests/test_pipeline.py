@@ -162,7 +162,7 @@ def test_calibrate_tries_a_point_refiner_and_detect_runs_it(scan, trained, tmp_p
     ]
     source = trained / "model.safetensors"
     base = ["calibrate", *map(str, held_out), "--model", str(source)] + _set_args(SMALL)
-    base_refine = base + ["--refine"]
+    base_refine = base + ["--refine", "try"]
     out = tmp_path / "refined.safetensors"
     assert main(base_refine + ["-o", str(out)]) == 0
     printed = capsys.readouterr().out
@@ -187,7 +187,8 @@ def test_calibrate_tries_a_point_refiner_and_detect_runs_it(scan, trained, tmp_p
         from pointcrack3d.refine import fit_refiner
 
         gen = np.random.default_rng(0)
-        bundle.refiner = fit_refiner(gen.normal(size=(60, 25)), np.arange(60) % 2 == 0)
+        n_inputs = 3 + 2 * CloudFeatures(read_cloud(scan), bundle.features).n_columns
+        bundle.refiner = fit_refiner(gen.normal(size=(60, n_inputs)), np.arange(60) % 2 == 0)
         from pointcrack3d.model_file import save_model
 
         save_model(bundle, out, overwrite=True)

@@ -69,6 +69,19 @@ def test_features_do_not_depend_on_the_chunk(monkeypatch):
     np.testing.assert_array_equal(refine_features(xyz, probs, feats, index, k=8), whole)
 
 
+def test_features_do_not_depend_on_the_order_of_the_points():
+    gen = np.random.default_rng(6)
+    xyz = gen.random((800, 3)) * [2.0, 2.0, 0.1]
+    probs = gen.random(800)
+    values = gen.random((800, 3))
+    index = np.flatnonzero(probs > 0.5)
+    whole = refine_features(xyz, probs, Columns(values), index, k=8)
+    perm = gen.permutation(800)
+    back = np.argsort(perm)  # point i of the original is point back[i] of the permuted cloud
+    moved = refine_features(xyz[perm], probs[perm], Columns(values[perm]), back[index], k=8)
+    np.testing.assert_allclose(moved, whole, rtol=1e-6, atol=1e-6)
+
+
 def test_fit_learns_a_separable_rule_and_is_repeatable():
     gen = np.random.default_rng(1)
     x = gen.normal(size=(4000, 5)) * [1, 1, 1, 50, 1] + [0, 0, 0, 100, 0]
@@ -153,8 +166,9 @@ def test_model_file_round_trip_with_and_without_a_refiner(tmp_path):
     wrong = fit_refiner(np.random.default_rng(0).normal(size=(50, 4)), np.arange(50) % 2 == 0)
     odd = ModelBundle(model=net, features=(), normalizer={}, tile=tile, refiner=wrong)
     save_model(odd, tmp_path / "odd.safetensors")
-    with pytest.raises(ModelFileError, match="odd.safetensors.*4 inputs"):
+    with pytest.raises(ModelFileError, match="4 inputs") as caught:
         load_model(tmp_path / "odd.safetensors")
+    assert str(caught.value).count("odd.safetensors") == 1
 
 
 def _line_scan(seed: int):
