@@ -340,6 +340,13 @@ def _table_counts(table: dict[str, Any], min_mean_prob: float, min_points: int =
     )
 
 
+def _rank(det: float, pre: float, f1: float, min_precision: float) -> tuple:
+    """How a choice of detection values ranks (higher is better): those reaching
+    ``min_precision`` by cr_det, then cr_pre, above those that do not, by crack F1."""
+    ok = pre >= min_precision and det > 0
+    return (ok, det, pre) if ok else (False, f1, 0.0)
+
+
 def choose_detection_parameters(
     clouds: Sequence[PointCloud],
     probs: Sequence[np.ndarray],
@@ -410,8 +417,7 @@ def choose_detection_parameters(
                     det = counts[1] / counts[0] if counts[0] else 0.0
                     pre = counts[3] / counts[2] if counts[2] else 0.0
                     f1 = 2 * det * pre / (det + pre) if det + pre > 0 else 0.0
-                    ok = pre >= min_precision and det > 0
-                    key = (ok, det, pre) if ok else (False, f1, 0.0)
+                    key = _rank(det, pre, f1, min_precision)
                     if key > best_key:
                         best_key = key
                         recall = float(counts[4] / n_crack_points) if n_crack_points else 0.0
@@ -446,13 +452,6 @@ def refine_mode(config: Config) -> str:
     if mode not in REFINE_MODES:
         raise ConfigError(f"train.refine must be one of {', '.join(REFINE_MODES)}, got {mode!r}")
     return mode
-
-
-def _choice_key(scores: dict[str, float], min_precision: float) -> tuple:
-    """How :func:`choose_detection_parameters` ranks a choice by its scores."""
-    det, pre, f1 = scores["cr_det"], scores["cr_pre"], scores["crack_f1"]
-    ok = pre >= min_precision and det > 0
-    return (ok, det, pre) if ok else (False, f1, 0.0)
 
 
 def _refined_choice(
@@ -544,7 +543,11 @@ def calibrate_detection(
     if refined is not None:
         other = refined["chosen"]
         other_scores = other.pop("scores")
-        better = _choice_key(other_scores, min_precision) > _choice_key(scores, min_precision)
+        ranks = [
+            _rank(s["cr_det"], s["cr_pre"], s["crack_f1"], min_precision)
+            for s in (other_scores, scores)
+        ]
+        better = ranks[0] > ranks[1]
         if mode == "keep" or better:
             chosen = {**other, "refiner": refined["refiner"]}
             scores, verdict = {**other_scores, "without_refiner": scores}, "kept"
