@@ -66,7 +66,7 @@ def refine_features(
     xyz = np.ascontiguousarray(xyz, dtype=np.float64)
     k = max(1, min(int(k), xyz.shape[0]))
     tree = KDTree(xyz)
-    logit = _logit(probs)
+    probs = np.asarray(probs)
     # Chunks of nearby points, whatever the order of the cloud: their neighbourhoods overlap,
     # and each chunk computes the features of its neighbours once.
     cube = np.floor((xyz[index] - xyz[index].min(axis=0)) / _CHUNK_CUBE).astype(np.int64)
@@ -77,8 +77,8 @@ def refine_features(
         part = index[rows]
         _, near = tree.query(xyz[part], k=k)
         near = np.asarray(near, dtype=np.int64).reshape(part.size, k)
-        around = logit[near]
-        out[rows, 0] = logit[part]
+        around = _logit(probs[near])  # per chunk: no float64 copies of the whole cloud
+        out[rows, 0] = _logit(probs[part])
         out[rows, 1] = around.mean(axis=1)
         out[rows, 2] = around.max(axis=1)
         if n_cols:
