@@ -42,6 +42,7 @@ train:
   negatives: 0.0
   val_fraction: 0.3333333333333333
   min_crack_precision: 0.5
+  min_point_recall: 0.0
   refine: "off"
   seed: 0
   device: auto

@@ -347,6 +347,11 @@ def _add_calibrate_parser(sub) -> None:
         type=float,
         help="crack precision the choice must reach (train.min_crack_precision, 0.5)",
     )
+    p.add_argument(
+        "--min-point-recall",
+        type=float,
+        help="point recall the choice must reach where it can (train.min_point_recall, 0)",
+    )
     p.add_argument("--device", help="cpu, cuda or auto")
     p.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
     _add_config_arguments(p)
@@ -369,6 +374,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
             "min_points": "detect.min_points",
             "descriptor_spacing": "detect.descriptor_spacing",
             "min_crack_precision": "train.min_crack_precision",
+            "min_point_recall": "train.min_point_recall",
             "refine": "train.refine",
             "device": "detect.device",
         },
@@ -392,6 +398,12 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         f", cr_pre {scores['cr_pre']:.3f}, point recall {scores['recall']:.3f} on "
         f"{scores['val_cracks']} cracks"
     )
+    for name, key, got in (
+        ("crack precision", "min_crack_precision", scores["cr_pre"]),
+        ("point recall", "min_point_recall", scores["recall"]),
+    ):
+        if got < scores.get(key, 0.0):
+            print(f"no choice reached the {name} asked for ({scores[key]:g})")
     verdict = scores.get("refiner", "off")
     other = scores.get("without_refiner", scores.get("with_refiner"))
     if other is not None:

@@ -92,6 +92,8 @@ class TrainConfig:
             weigh 1. 0 = every point alike (the paper).
         min_crack_precision: After training, Δ_H and Δ_p are chosen on the validation scans
             to find the most cracks with at least this crack precision (not in the paper).
+        min_point_recall: ... and, where some choice reaches it as well, at least this point
+            recall (share of the crack points in a predicted crack; 0 = any).
         refine: Point refiner when Δ_H ... Δ_p are chosen (two or more labelled scans; not
             in the paper, :mod:`pointcrack3d.refine`): "off"; "try": fit one and keep it if
             the values chosen with it find more cracks, or as many more precisely; "keep": fit
@@ -117,6 +119,7 @@ class TrainConfig:
     val_fraction: float = 1 / 3
     crack_balance: float = 0.0
     min_crack_precision: float = 0.5
+    min_point_recall: float = 0.0
     refine: str = "off"
     seed: int = 0
     device: str = "auto"

@@ -14,7 +14,11 @@ the point, averaged and at their highest over those neighbours. It is a small ML
 ``train.refine`` (``calibrate --refine try|keep``; :func:`cross_fitted`), kept only if the
 detection values chosen with it find more cracks, or as many more precisely (``keep``: anyway),
 carried in the model file, and run by detection after the network (:func:`refine_probs`).
-Points below ``floor`` keep the network's probability.
+A point's refined probability is the refiner's score averaged with the network's probability,
+``network_weight`` (0.5) of the network's: the two err on different points (the network on
+the rock beside a crack, the refiner on crack points whose surroundings look like rock), and
+on the calibration scans of the default model the mean found as many cracks as either alone,
+more precisely. Points below ``floor`` keep the network's probability.
 """
 
 from __future__ import annotations
@@ -34,6 +38,8 @@ REFINE_FLOOR = 0.4
 REFINE_K = 32
 #: Hidden layer widths of the refiner.
 REFINE_HIDDEN = (32, 32)
+#: Share of the network's probability in a refined point's (the rest is the refiner's score).
+REFINE_NETWORK_WEIGHT = 0.5
 #: Candidate points whose neighbourhoods are gathered at once (bounds the memory).
 _CHUNK = 65536
 #: Side in metres of the cubes by which candidate points are ordered into chunks.
@@ -105,6 +111,9 @@ class PointRefiner(nn.Module):
         hidden: Widths of the hidden layers.
         floor: Probability from which detection scores a point again.
         k: Neighbours of each point in its features.
+        network_weight: Share of the network's probability in a refined point's
+            (:meth:`combine`); a model file without it holds a refiner made before the mean,
+            which stands alone (0).
     """
 
     def __init__(
@@ -113,13 +122,17 @@ class PointRefiner(nn.Module):
         hidden: Sequence[int] = REFINE_HIDDEN,
         floor: float = REFINE_FLOOR,
         k: int = REFINE_K,
+        network_weight: float = REFINE_NETWORK_WEIGHT,
     ) -> None:
         super().__init__()
+        if not 0.0 <= float(network_weight) <= 1.0:
+            raise ValueError(f"network_weight must be in [0, 1], got {network_weight!r}")
         self.hparams = {
             "n_inputs": int(n_inputs),
             "hidden": [int(h) for h in hidden],
             "floor": float(floor),
             "k": int(k),
+            "network_weight": float(network_weight),
         }
         self.register_buffer("mean", torch.zeros(int(n_inputs)))
         self.register_buffer("scale", torch.ones(int(n_inputs)))
@@ -133,7 +146,13 @@ class PointRefiner(nn.Module):
 
     @classmethod
     def from_hparams(cls, hparams: dict[str, Any]) -> PointRefiner:
-        return cls(hparams["n_inputs"], hparams["hidden"], hparams["floor"], hparams["k"])
+        return cls(
+            hparams["n_inputs"],
+            hparams["hidden"],
+            hparams["floor"],
+            hparams["k"],
+            hparams.get("network_weight", 0.0),
+        )
 
     @property
     def floor(self) -> float:
@@ -142,6 +161,17 @@ class PointRefiner(nn.Module):
     @property
     def k(self) -> int:
         return int(self.hparams["k"])
+
+    @property
+    def network_weight(self) -> float:
+        return float(self.hparams["network_weight"])
+
+    def combine(self, probs: np.ndarray, scores: np.ndarray) -> np.ndarray:
+        """Refined probabilities, (M,) float32: the network's ``probs`` at the points averaged
+        with the refiner's ``scores`` there, ``network_weight`` of the network's."""
+        w = self.network_weight
+        out = w * np.asarray(probs, np.float64) + (1.0 - w) * np.asarray(scores, np.float64)
+        return out.astype(np.float32)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(M, n_inputs) features → (M,) logits."""
@@ -213,13 +243,15 @@ def candidates(probs: np.ndarray, floor: float = REFINE_FLOOR) -> np.ndarray:
 
 
 def refine_probs(xyz: np.ndarray, probs: np.ndarray, feats, refiner: PointRefiner) -> np.ndarray:
-    """``probs`` with every point at or above the refiner's floor scored again, (N,) float32."""
+    """``probs`` with every point at or above the refiner's floor scored again
+    (:meth:`PointRefiner.combine`), (N,) float32."""
     out = np.asarray(probs, dtype=np.float32).copy()
     index = candidates(out, refiner.floor)
     if index.size:
         rows = refine_features(xyz, probs, feats, index, refiner.k)
         for start in range(0, index.size, _CHUNK):
-            out[index[start : start + _CHUNK]] = refiner.predict(rows[start : start + _CHUNK])
+            part = index[start : start + _CHUNK]
+            out[part] = refiner.combine(out[part], refiner.predict(rows[start : start + _CHUNK]))
     return out
 
 

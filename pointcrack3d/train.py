@@ -340,11 +340,15 @@ def _table_counts(table: dict[str, Any], min_mean_prob: float, min_points: int =
     )
 
 
-def _rank(det: float, pre: float, f1: float, min_precision: float) -> tuple:
+def _rank(
+    det: float, pre: float, f1: float, recall: float, min_precision: float, min_recall: float
+) -> tuple:
     """How a choice of detection values ranks (higher is better): those reaching
-    ``min_precision`` by cr_det, then cr_pre, above those that do not, by crack F1."""
-    ok = pre >= min_precision and det > 0
-    return (ok, det, pre) if ok else (False, f1, 0.0)
+    ``min_precision`` and a point recall of ``min_recall`` by cr_det, then cr_pre; then those
+    reaching ``min_precision`` alone, the same way; last those that do not, by crack F1."""
+    if pre >= min_precision and det > 0:
+        return (2 if recall >= min_recall else 1, det, pre)
+    return (0, f1, 0.0)
 
 
 def choose_detection_parameters(
@@ -355,6 +359,7 @@ def choose_detection_parameters(
     min_points: int | Sequence[int] = 20,
     min_precision: float = 0.5,
     seed_steps: Sequence[float] = CALIBRATION_SEED_STEPS,
+    min_recall: float = 0.0,
 ) -> dict[str, Any]:
     """The Δ_H, Δ_r, Δ_n, Δ_S and Δ_p that find the most cracks at a crack precision of
     ``min_precision``.
@@ -363,11 +368,12 @@ def choose_detection_parameters(
     growth), Δ_H within ±0.08 of ``base`` (0.01 steps), every Δ_n in ``min_points`` (one
     number or several) and Δ_p = 0 (off) or Δ_H + 0.01 ... Δ_H + 0.12, on clouds with known
     crack instances (α = 0.5, pooled over the clouds). Among the choices whose ``cr_pre``
-    reaches ``min_precision`` it keeps the highest ``cr_det`` (then the higher ``cr_pre``);
-    when none does, the best harmonic mean of the two. Remaining ties go to the earlier Δ_r
-    and Δ_S step as given, then the lower Δ_H, then the earlier Δ_n as given, then the lower
-    Δ_p; where no choice finds a crack, ``base`` with the first Δ_r and Δ_n and neither Δ_S nor
-    Δ_p.
+    reaches ``min_precision`` it keeps the highest ``cr_det`` (then the higher ``cr_pre``),
+    among those whose point recall reaches ``min_recall`` too where there are any; when none
+    reaches ``min_precision``, the best harmonic mean of the two. Remaining ties go to the
+    earlier Δ_r and Δ_S step as given, then the lower Δ_H, then the earlier Δ_n as given, then
+    the lower Δ_p; where no choice finds a crack, ``base`` with the first Δ_r and Δ_n and
+    neither Δ_S nor Δ_p.
 
     Returns:
         ``threshold``, ``radius``, ``min_points``, ``seed_threshold`` (0 = off),
@@ -388,7 +394,7 @@ def choose_detection_parameters(
     if not sizes or min(sizes) < 1:
         raise ConfigError(f"min_points must be integers >= 1, got {min_points!r}")
 
-    best_key = (False, 0.0, 0.0)
+    best_key = (0, 0.0, 0.0)
     best = {
         "threshold": float(base),
         "radius": float(radii[0]),
@@ -417,10 +423,10 @@ def choose_detection_parameters(
                     det = counts[1] / counts[0] if counts[0] else 0.0
                     pre = counts[3] / counts[2] if counts[2] else 0.0
                     f1 = 2 * det * pre / (det + pre) if det + pre > 0 else 0.0
-                    key = _rank(det, pre, f1, min_precision)
+                    recall = float(counts[4] / n_crack_points) if n_crack_points else 0.0
+                    key = _rank(det, pre, f1, recall, min_precision, min_recall)
                     if key > best_key:
                         best_key = key
-                        recall = float(counts[4] / n_crack_points) if n_crack_points else 0.0
                         det, pre, f1 = float(det), float(pre), float(f1)
                         best = {
                             "threshold": float(h),
@@ -488,7 +494,7 @@ def _refined_choice(
     refined = []
     for p, idx, q in zip(probs, index, scored, strict=True):
         p = np.asarray(p, dtype=np.float32).copy()
-        p[idx] = q
+        p[idx] = refiner.combine(p[idx], q)
         refined.append(p)
     every = np.concatenate([c.instance > 0 for c in clouds])
     centre, _ = best_threshold(every, np.concatenate(refined))
@@ -496,7 +502,13 @@ def _refined_choice(
     # the network's alone.
     centre = max(centre, round(REFINE_FLOOR + 0.08, 2))
     chosen = choose_detection_parameters(
-        clouds, refined, centre, radii, sizes, config.train.min_crack_precision
+        clouds,
+        refined,
+        centre,
+        radii,
+        sizes,
+        config.train.min_crack_precision,
+        min_recall=config.train.min_point_recall,
     )
     return {"refiner": refiner, "chosen": chosen}
 
@@ -510,14 +522,15 @@ def calibrate_detection(
     Runs detection's network over each cloud (labels and crack instances known) and keeps the
     :func:`choose_detection_parameters` around the model's threshold, with ``config.detect``'s
     Δ_r and Δ_n (where None, each of :data:`CALIBRATION_RADII` and
-    :data:`CALIBRATION_MIN_POINTS`) and ``config.train.min_crack_precision``: what matters is
-    cracks found, with few false ones, which the point F1 that chose the model's threshold
-    weighs neither.
+    :data:`CALIBRATION_MIN_POINTS`), ``config.train.min_crack_precision`` and
+    ``min_point_recall``: what matters is cracks found, with few false ones, which the point
+    F1 that chose the model's threshold weighs neither.
 
     Returns:
         ``threshold``, ``radius``, ``min_points``, ``seed_threshold``, ``min_mean_prob``,
-        ``calibration`` (its scores; ``refiner``: off, kept, not kept or not fitted, with the
-        other choice's scores under ``without_refiner`` or ``with_refiner``), and ``refiner``
+        ``calibration`` (its scores and the crack precision and point recall asked for;
+        ``refiner``: off, kept, not kept or not fitted, with the other choice's scores under
+        ``without_refiner`` or ``with_refiner``), and ``refiner``
         (a :class:`~pointcrack3d.refine.PointRefiner`) where ``train.refine`` kept one.
     """
     from pointcrack3d.predict import predict_cloud, resolve_device
@@ -533,8 +546,10 @@ def calibrate_detection(
     base = float(bundle.meta.get("calibration", {}).get("tile_threshold", kept))
     radii = CALIBRATION_RADII if dc.radius is None else (dc.radius,)
     sizes = CALIBRATION_MIN_POINTS if dc.min_points is None else (dc.min_points,)
-    min_precision = config.train.min_crack_precision
-    chosen = choose_detection_parameters(clouds, probs, base, radii, sizes, min_precision)
+    min_precision, min_recall = config.train.min_crack_precision, config.train.min_point_recall
+    chosen = choose_detection_parameters(
+        clouds, probs, base, radii, sizes, min_precision, min_recall=min_recall
+    )
     scores = chosen.pop("scores")
     refined, verdict = None, "off"
     if mode != "off":
@@ -544,7 +559,7 @@ def calibrate_detection(
         other = refined["chosen"]
         other_scores = other.pop("scores")
         ranks = [
-            _rank(s["cr_det"], s["cr_pre"], s["crack_f1"], min_precision)
+            _rank(s["cr_det"], s["cr_pre"], s["crack_f1"], s["recall"], min_precision, min_recall)
             for s in (other_scores, scores)
         ]
         better = ranks[0] > ranks[1]
@@ -562,7 +577,13 @@ def calibrate_detection(
         chosen["n_points"] = int(dc.n_points)
     return {
         **chosen,
-        "calibration": {**scores, "tile_threshold": base, "val_cracks": n_cracks},
+        "calibration": {
+            **scores,
+            "tile_threshold": base,
+            "val_cracks": n_cracks,
+            "min_crack_precision": float(min_precision),
+            "min_point_recall": float(min_recall),
+        },
     }
 
 

@@ -142,6 +142,14 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     # --min-points keeps Δ_n fixed instead of choosing it
     assert main(argv_again + ["--min-points", "7", "--overwrite"] + _set_args(SMALL)) == 0
     assert "Δ_n 7," in capsys.readouterr().out and load_model(again).meta["min_points"] == 7
+    # the crack precision and point recall asked for are recorded
+    argv_floors = ["--min-crack-precision", "0.6", "--min-point-recall", "0.9", "--overwrite"]
+    assert main(argv_again + argv_floors + _set_args(SMALL)) == 0
+    asked = load_model(again).meta["calibration"]
+    assert (asked["min_crack_precision"], asked["min_point_recall"]) == (0.6, 0.9)
+    # (the two-epoch network finds little on it): a floor not reached is said
+    printed = capsys.readouterr().out
+    assert asked["recall"] < 0.9 and "no choice reached the point recall asked for (0.9)" in printed
     # an existing output is not replaced without --overwrite; a scan without labels is an error
     assert main(argv) == 1
     assert "exists" in capsys.readouterr().err
@@ -203,7 +211,8 @@ def test_calibrate_tries_a_point_refiner_and_detect_runs_it(scan, trained, tmp_p
     index = np.flatnonzero(~low)
     feats = CloudFeatures(cloud, bundle.features, bundle.tile.descriptor_spacing)
     rows = refine_features(cloud.xyz, net, feats, index, bundle.refiner.k)
-    np.testing.assert_allclose(with_r[index], bundle.refiner.predict(rows), atol=1e-6)
+    refined = bundle.refiner.combine(net[index], bundle.refiner.predict(rows))
+    np.testing.assert_allclose(with_r[index], refined, atol=1e-6)
 
 
 def test_detection_values_of_a_model_without_its_own_are_the_papers(trained):

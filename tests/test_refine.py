@@ -105,9 +105,27 @@ def test_refine_probs_scores_again_only_from_the_floor():
     low = probs < 0.6
     np.testing.assert_array_equal(out[low], probs[low])
     index = candidates(probs, 0.6)
+    scores = refiner.predict(refine_features(xyz, probs, feats, index, 4))
+    np.testing.assert_allclose(out[index], 0.5 * probs[index] + 0.5 * scores, rtol=1e-6)
+
+
+def test_combine_weighs_the_network_by_network_weight():
+    probs = np.array([0.4, 0.8, 1.0])
+    scores = np.array([0.0, 0.2, 1.0])
+    np.testing.assert_allclose(PointRefiner(3).combine(probs, scores), [0.2, 0.5, 1.0])
     np.testing.assert_allclose(
-        out[index], refiner.predict(refine_features(xyz, probs, feats, index, 4)), rtol=1e-6
+        PointRefiner(3, network_weight=0.25).combine(probs, scores), [0.1, 0.35, 1.0]
     )
+    np.testing.assert_allclose(PointRefiner(3, network_weight=0).combine(probs, scores), scores)
+    with pytest.raises(ValueError, match="network_weight"):
+        PointRefiner(3, network_weight=1.5)
+
+
+def test_a_refiner_saved_without_network_weight_stands_alone():
+    hparams = PointRefiner(5).hparams
+    assert hparams["network_weight"] == 0.5
+    old = {k: v for k, v in hparams.items() if k != "network_weight"}
+    assert PointRefiner.from_hparams(old).network_weight == 0.0
 
 
 def test_cross_fitting_scores_each_scan_by_a_refiner_fitted_without_it():

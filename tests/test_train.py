@@ -226,6 +226,33 @@ def test_detection_parameters_chosen_for_the_crack_f1():
     assert got["scores"]["crack_f1"] == 0.0
 
 
+def test_detection_parameters_reach_the_point_recall_asked_for_where_they_can():
+    from pointcrack3d.train import choose_detection_parameters
+
+    # Along lines of points 1 cm apart, 1 m apart: crack A (30 points, 0.6); crack B, 15
+    # points at 0.6 then 15 at 0.44; a false blob of 30 points at 0.44, every third at 0.9
+    # (3 cm apart: single points above 0.44 at Δ_r 0.015, and a mean above B's). No seeded
+    # growth, which would split the blob at its single points.
+    line = np.column_stack([np.arange(30) * 0.01, np.zeros(30), np.zeros(30)])
+    xyz = np.vstack([line, line + [1, 0, 0], line + [2, 0, 0]])
+    instance = np.repeat([1, 2, 0], 30).astype(np.int32)
+    blob = np.where(np.arange(30) % 3 == 0, 0.9, 0.44)
+    probs = np.concatenate([np.full(30, 0.6), np.repeat([0.6, 0.44], 15), blob])
+    cloud = PointCloud(xyz=xyz, labels=(instance > 0).astype(np.int32), instance=instance)
+    args = ([cloud], [probs], 0.5, (0.015,), 5, 0.5, (0.0,))
+    # From Δ_H 0.45 A and half of B, no blob: both cracks at precision 1, recall 45 / 60.
+    got = choose_detection_parameters(*args)
+    assert got["threshold"] == 0.45 and got["min_mean_prob"] == 0.0
+    assert got["scores"] == {"cr_det": 1.0, "cr_pre": 1.0, "crack_f1": 1.0, "recall": 0.75}
+    # Recall 0.8 only up to Δ_H 0.44, where the blob comes too (precision 2 / 3).
+    got = choose_detection_parameters(*args, min_recall=0.8)
+    assert got["threshold"] == 0.42 and got["scores"]["recall"] == 1.0
+    assert got["scores"]["cr_det"] == 1.0 and got["scores"]["cr_pre"] == pytest.approx(2 / 3)
+    # A recall no choice reaches: as without one.
+    again = choose_detection_parameters(*args, min_recall=1.1)
+    assert again["threshold"] == 0.45 and again["scores"]["recall"] == 0.75
+
+
 def test_detection_parameters_choose_the_smallest_crack_size():
     from pointcrack3d.train import choose_detection_parameters
 
