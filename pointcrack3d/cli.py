@@ -194,6 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
     convert.set_defaults(func=_cmd_convert)
     _add_train_parser(sub)
     _add_calibrate_parser(sub)
+    _add_ensemble_parser(sub)
     _add_detect_parser(sub)
     _add_evaluate_parser(sub)
     _add_demo_parser(sub)
@@ -414,6 +415,37 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
         )
     print(f"point refiner {verdict}")
     print(f"calibrated model: {out}")
+    return 0
+
+
+def _add_ensemble_parser(sub) -> None:
+    p = sub.add_parser(
+        "ensemble",
+        help="join networks into one model that averages their probabilities",
+        description="Write one model file whose detection averages the crack probabilities of "
+        "the networks of MODEL... (same features, feature scaling and tiling, e.g. fine-tuned "
+        "from one model with train --init). The detection values are the first model's: "
+        "calibrate the ensemble before use.",
+    )
+    p.add_argument("models", nargs="+", metavar="MODEL", help="model files")
+    p.add_argument("-o", "--out", required=True, metavar="FILE", help="ensemble model file")
+    p.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
+    p.set_defaults(func=_cmd_ensemble)
+
+
+def _cmd_ensemble(args: argparse.Namespace) -> int:
+    from pointcrack3d.errors import OutputExistsError
+    from pointcrack3d.model_file import ensemble_models, save_model
+
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise OutputExistsError(out)
+    bundle = ensemble_models(args.models)
+    save_model(bundle, out, overwrite=args.overwrite)
+    print(
+        f"ensemble of {len(bundle.networks)} networks: {out} (detection values of "
+        f"{Path(args.models[0]).name}'s network alone: calibrate it before use)"
+    )
     return 0
 
 

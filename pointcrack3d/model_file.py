@@ -9,7 +9,7 @@ and the training metadata. Loading reads tensors and JSON only: nothing in the f
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +22,8 @@ from pointcrack3d.refine import PointRefiner, refiner_from_state, refiner_state
 FORMAT = "pointcrack3d-model"
 FORMAT_VERSION = 1
 _KEY = "pointcrack3d"
+#: Prefix of an ensemble member's tensors: ``member0.``, ``member1.``, ...
+_MEMBER = "member"
 
 
 @dataclass
@@ -36,6 +38,9 @@ class ModelBundle:
         meta: Training metadata (data, epochs, metrics, command, versions).
         refiner: The point refiner fitted when the model was calibrated, or None
             (:mod:`pointcrack3d.refine`).
+        members: Further networks taking the same input (features, normalisation, tiling),
+            whose probabilities detection averages with ``model``'s (an ensemble, made by
+            :func:`ensemble_models`); none for a single network.
     """
 
     model: torch.nn.Module
@@ -44,6 +49,12 @@ class ModelBundle:
     tile: TileConfig
     meta: dict[str, Any] = field(default_factory=dict)
     refiner: PointRefiner | None = None
+    members: tuple[torch.nn.Module, ...] = ()
+
+    @property
+    def networks(self) -> tuple[torch.nn.Module, ...]:
+        """``model`` and its ``members``: the networks whose probabilities are averaged."""
+        return (self.model, *self.members)
 
 
 def save_model(bundle: ModelBundle, path: str | Path, *, overwrite: bool = False) -> Path:
@@ -61,8 +72,14 @@ def save_model(bundle: ModelBundle, path: str | Path, *, overwrite: bool = False
         "tile": config_to_dict(bundle.tile),
         "meta": bundle.meta,
         "refiner": None if bundle.refiner is None else bundle.refiner.hparams,
+        "members": [m.hparams for m in bundle.members],
     }
     tensors = {k: v.detach().cpu().contiguous() for k, v in bundle.model.state_dict().items()}
+    for i, member in enumerate(bundle.members):
+        prefix = f"{_MEMBER}{i}."
+        tensors.update(
+            {prefix + k: v.detach().cpu().contiguous() for k, v in member.state_dict().items()}
+        )
     tensors.update(refiner_state(bundle.refiner))
     path = Path(path)
     with atomic_path(path, overwrite=overwrite) as tmp:
@@ -111,6 +128,13 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> ModelBun
         model = PointConvSegNet.from_hparams(header["hparams"])
         state = load_file(str(path), device="cpu")
         refiner = refiner_from_state(header.get("refiner"), state, path)
+        members = []
+        for i, hparams in enumerate(header.get("members", [])):
+            prefix = f"{_MEMBER}{i}."
+            own = {k[len(prefix) :]: state.pop(k) for k in list(state) if k.startswith(prefix)}
+            member = PointConvSegNet.from_hparams(hparams)
+            member.load_state_dict(own, strict=True)
+            members.append(member.to(device).eval())
         model.load_state_dict(state, strict=True)
         tile = TileConfig(**header["tile"])
         n_columns = sum(FEATURE_COLUMNS[name] for name in header["features"])
@@ -132,9 +156,44 @@ def load_model(path: str | Path, device: str | torch.device = "cpu") -> ModelBun
         tile=tile,
         meta=header.get("meta", {}),
         refiner=refiner,
+        members=tuple(members),
     )
 
 
 def default_model_path() -> Path:
     """The model shipped inside the package, used when no ``--model`` is given."""
     return Path(__file__).parent / "data" / "default_model.safetensors"
+
+
+def ensemble_models(paths: list[str | Path]) -> ModelBundle:
+    """One model averaging the networks of the model files at ``paths`` (not in the paper).
+
+    The networks must take the same input: the same features, feature normalisation and
+    tiling (e.g. networks fine-tuned from one model with ``train --init``, which keeps them).
+    The first file gives the metadata, detection values and point refiner, which were chosen
+    for its network alone: calibrate the ensemble (``pointcrack3d calibrate``) before use.
+    Members of ensembles given are members again.
+
+    Raises:
+        ModelFileError: Fewer than two networks, or a file whose input differs from the
+            first's (naming it and what differs).
+    """
+    if not paths:
+        raise ModelFileError(None, "an ensemble needs model files")
+    bundles = [load_model(p) for p in paths]
+    first = bundles[0]
+    for path, other in zip(paths[1:], bundles[1:], strict=True):
+        for what, a, b in (
+            ("features", tuple(first.features), tuple(other.features)),
+            ("feature normalisation", first.normalizer, other.normalizer),
+            ("tiling", first.tile, other.tile),
+        ):
+            if a != b:
+                raise ModelFileError(
+                    path, f"its {what} differ from {Path(paths[0]).name}'s: it cannot join them"
+                )
+    networks = [n for b in bundles for n in b.networks]
+    if len(networks) < 2:
+        raise ModelFileError(paths[0], "an ensemble needs two or more networks")
+    meta = {**first.meta, "ensemble_of": [str(p) for p in paths]}
+    return replace(first, meta=meta, members=tuple(networks[1:]))

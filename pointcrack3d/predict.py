@@ -59,10 +59,10 @@ def predict_cloud(
     """Crack probability of every point of ``cloud``.
 
     Tiles the cloud with the model's tile size and ``stride`` (default: the tile size), runs
-    the network on batches of tiles, and gives each input point the mean probability of the
-    samples that stand for it over every tile that holds it; then, where the model has a point
-    refiner and ``refine`` is true, scores its likely crack points again
-    (:mod:`pointcrack3d.refine`).
+    the network (an ensemble's networks, their probabilities averaged) on batches of tiles,
+    and gives each input point the mean probability of the samples that stand for it over
+    every tile that holds it; then, where the model has a point refiner and ``refine`` is
+    true, scores its likely crack points again (:mod:`pointcrack3d.refine`).
 
     Args:
         n_points: Points per tile (default: the model's training tiles').
@@ -93,7 +93,7 @@ def predict_cloud(
     merger = ProbabilityMerger(len(cloud))
     tiles = iter_tiles(cloud.xyz, tile_cfg, rng=0, for_training=False, stride=stride)
     bar = tqdm(desc="tiles", unit="tile", disable=not progress, leave=False)
-    model = bundle.model.to(device).eval()
+    networks = [net.to(device).eval() for net in bundle.networks]
     spent = {"tile": 0.0, "network": 0.0, "merge": 0.0}
     with torch.inference_mode():
         for batch in _batches(tiles, max(1, batch_size)):
@@ -108,7 +108,10 @@ def predict_cloud(
             feat_t = None if feats is None else torch.from_numpy(feats.astype(np.float32))
             if feat_t is not None:
                 feat_t = feat_t.to(device)
-            probs = torch.sigmoid(model(xyz_t, feat_t)).float().cpu().numpy()
+            probs = torch.sigmoid(networks[0](xyz_t, feat_t)).float()
+            for net in networks[1:]:  # an ensemble: the mean of its networks' probabilities
+                probs += torch.sigmoid(net(xyz_t, feat_t)).float()
+            probs = (probs / len(networks)).cpu().numpy()
             now = time.perf_counter()
             spent["network"] += now - clock
             clock = now

@@ -631,6 +631,7 @@ def calibrate_model(
         tile=bundle.tile,
         meta=meta,
         refiner=refiner,
+        members=bundle.members,
     )
 
 
@@ -910,6 +911,10 @@ def load_init(path: str | Path, config: Config) -> tuple[ModelBundle, Config]:
 
     path = Path(path)
     bundle = load_model(path)
+    if bundle.members:
+        raise BadInputError(
+            path, f"an ensemble of {len(bundle.networks)} networks: fine-tune one network"
+        )
     model_cfg = bundle.model.config
     if tuple(bundle.features) != tuple(model_cfg.features):
         raise BadInputError(path, "the model's features and its architecture disagree")

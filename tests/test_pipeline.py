@@ -423,3 +423,58 @@ def test_detect_checks_every_scan_before_starting(scan, tmp_path, capsys):
     assert main(["detect", str(scan), str(tmp_path / "missing.ply"), "-o", str(out)]) == 1
     assert "missing.ply: no such file" in capsys.readouterr().err
     assert not (out / "scan.cracks.ply").exists()
+
+
+def test_an_ensemble_averages_its_networks_and_calibrates_and_detects(
+    scan, trained, tmp_path, capsys
+):
+    import copy
+    from dataclasses import replace
+
+    from pointcrack3d.model_file import save_model
+    from pointcrack3d.predict import predict_cloud
+
+    first = trained / "model.safetensors"
+    bundle = load_model(first)
+    other = copy.deepcopy(bundle.model)
+    with torch.no_grad():
+        for p in other.parameters():
+            p.add_(0.05 * torch.randn_like(p, generator=torch.Generator().manual_seed(1)))
+    second = save_model(replace(bundle, model=other), tmp_path / "second.safetensors")
+    out = tmp_path / "ensemble.safetensors"
+    assert main(["ensemble", str(first), str(second), "-o", str(out)]) == 0
+    assert "ensemble of 2 networks" in capsys.readouterr().out
+    got = load_model(out)
+    assert len(got.networks) == 2 and got.meta["ensemble_of"] == [str(first), str(second)]
+    for key, value in other.state_dict().items():
+        assert torch.equal(got.members[0].state_dict()[key], value), key
+    cloud = read_cloud(scan)
+    one, two = (predict_cloud(cloud, load_model(p)) for p in (first, second))
+    np.testing.assert_allclose(predict_cloud(cloud, got), (one + two) / 2, atol=1e-6)
+    # an ensemble joins an ensemble's networks; calibrating and detecting keep them all
+    three = tmp_path / "three.safetensors"
+    assert main(["ensemble", str(out), str(first), "-o", str(three)]) == 0
+    assert len(load_model(three).networks) == 3
+    calibrated = tmp_path / "calibrated.safetensors"
+    argv = ["calibrate", str(scan), "--model", str(out), "-o", str(calibrated)]
+    assert main(argv + _set_args(SMALL)) == 0
+    assert len(load_model(calibrated).networks) == 2
+    assert _detect(scan, tmp_path / "det", calibrated) == 0
+    probs = read_cloud(tmp_path / "det" / "scan.cracks.ply").fields["crack_prob"]
+    np.testing.assert_allclose(probs, (one + two) / 2, atol=1e-6)
+    capsys.readouterr()
+    # networks that take another input, one network alone, an existing output, fine-tuning
+    odd = replace(
+        bundle, normalizer={**bundle.normalizer, "low": [-1.0] * len(bundle.normalizer["low"])}
+    )
+    odd_path = save_model(odd, tmp_path / "odd.safetensors")
+    assert main(["ensemble", str(first), str(odd_path), "-o", str(tmp_path / "x")]) == 1
+    err = capsys.readouterr().err
+    assert "odd.safetensors" in err and "feature normalisation" in err and "Traceback" not in err
+    assert main(["ensemble", str(first), "-o", str(tmp_path / "x")]) == 1
+    assert "two or more networks" in capsys.readouterr().err
+    assert main(["ensemble", str(first), str(second), "-o", str(out)]) == 1
+    assert "exists" in capsys.readouterr().err
+    argv = ["train", str(scan), "-o", str(tmp_path / "ft"), "--init", str(out), "--epochs", "1"]
+    assert main(argv + ["--no-progress"]) == 1
+    assert "an ensemble of 2 networks" in capsys.readouterr().err
