@@ -34,6 +34,7 @@ _VERBS = {
     "load_model": "pointcrack3d.model_file",
     "save_model": "pointcrack3d.model_file",
     "default_model_path": "pointcrack3d.model_file",
+    "ensemble_models": "pointcrack3d.model_file",
     "predict_cloud": "pointcrack3d.predict",
     "detect_cloud": "pointcrack3d.predict",
     "cluster_cracks": "pointcrack3d.cluster",
