@@ -57,6 +57,11 @@ class ModelBundle:
         return (self.model, *self.members)
 
 
+def _tensors(module: torch.nn.Module, prefix: str = "") -> dict[str, torch.Tensor]:
+    """A module's state as contiguous CPU tensors, its keys under ``prefix``."""
+    return {prefix + k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}
+
+
 def save_model(bundle: ModelBundle, path: str | Path, *, overwrite: bool = False) -> Path:
     """Write ``bundle`` as one safetensors file (atomically)."""
     from safetensors.torch import save_file
@@ -74,12 +79,9 @@ def save_model(bundle: ModelBundle, path: str | Path, *, overwrite: bool = False
         "refiner": None if bundle.refiner is None else bundle.refiner.hparams,
         "members": [m.hparams for m in bundle.members],
     }
-    tensors = {k: v.detach().cpu().contiguous() for k, v in bundle.model.state_dict().items()}
+    tensors = _tensors(bundle.model)
     for i, member in enumerate(bundle.members):
-        prefix = f"{_MEMBER}{i}."
-        tensors.update(
-            {prefix + k: v.detach().cpu().contiguous() for k, v in member.state_dict().items()}
-        )
+        tensors.update(_tensors(member, f"{_MEMBER}{i}."))
     tensors.update(refiner_state(bundle.refiner))
     path = Path(path)
     with atomic_path(path, overwrite=overwrite) as tmp:

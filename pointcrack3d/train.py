@@ -624,15 +624,7 @@ def calibrate_model(
     refiner = chosen.pop("refiner", None)
     meta = {**bundle.meta, **chosen}  # the recorded tiling, if any, is in ``chosen`` again
     meta["calibrated_on"] = [str(c.meta.get("path", "<memory>")) for c in clouds]
-    return ModelBundle(
-        model=bundle.model,
-        features=bundle.features,
-        normalizer=bundle.normalizer,
-        tile=bundle.tile,
-        meta=meta,
-        refiner=refiner,
-        members=bundle.members,
-    )
+    return replace(bundle, meta=meta, refiner=refiner)
 
 
 def split_scans(
