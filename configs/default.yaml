@@ -53,6 +53,7 @@ detect:
   min_points: null
   min_mean_prob: null
   seed_threshold: null
+  split_angle: null
   stride: null
   n_points: null
   descriptor_spacing: null

@@ -336,6 +336,13 @@ def _add_calibrate_parser(sub) -> None:
     p.add_argument(
         "--min-points", type=int, help="Δ_n to keep fixed (default: choose among 20, 15, 10, 5)"
     )
+    p.add_argument(
+        "--split-angle",
+        type=float,
+        metavar="DEG",
+        help="trace splitting angle to keep fixed, 0 = off (default: choose among off, 30, 45 "
+        "and 60 degrees)",
+    )
     _add_descriptor_spacing(p, "the copy keeps it")
     p.add_argument(
         "--refine",
@@ -360,6 +367,10 @@ def _add_calibrate_parser(sub) -> None:
     p.set_defaults(func=_cmd_calibrate)
 
 
+def _split_words(angle: float) -> str:
+    return f"traces split at {angle:g}°" if angle else "no trace splitting"
+
+
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from pointcrack3d.errors import OutputExistsError
     from pointcrack3d.model_file import default_model_path, load_model, save_model
@@ -373,6 +384,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
             "tile_points": "detect.n_points",
             "radius": "detect.radius",
             "min_points": "detect.min_points",
+            "split_angle": "detect.split_angle",
             "descriptor_spacing": "detect.descriptor_spacing",
             "min_crack_precision": "train.min_crack_precision",
             "min_point_recall": "train.min_point_recall",
@@ -393,7 +405,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     n_points = meta.get("n_points", bundle.tile.n_points)
     print(
         f"Δ_H {meta['threshold']:.2f}, Δ_r {meta['radius']:.2f} m, Δ_n {meta['min_points']}, "
-        f"Δ_S {meta['seed_threshold']:.2f}, Δ_p {meta['min_mean_prob']:.2f} at stride "
+        f"Δ_S {meta['seed_threshold']:.2f}, Δ_p {meta['min_mean_prob']:.2f}, "
+        f"{_split_words(meta.get('split_angle', 0.0))} at stride "
         f"{stride:g} m, {n_points} points per tile: "
         f"cr_det {scores['cr_det']:.3f}"
         f", cr_pre {scores['cr_pre']:.3f}, point recall {scores['recall']:.3f} on "
@@ -484,6 +497,13 @@ def _add_detect_parser(sub) -> None:
         "the nearest (default: the model's; at or below Δ_H = off)",
     )
     p.add_argument(
+        "--split-angle",
+        type=float,
+        metavar="DEG",
+        help="split cracks where traces cross or meet at more than DEG degrees (default: the "
+        "model's; 0 = off)",
+    )
+    p.add_argument(
         "--stride", type=float, help="tile stride in metres (default: the model's, else tile size)"
     )
     p.add_argument(
@@ -534,6 +554,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
             "min_points": "detect.min_points",
             "min_mean_prob": "detect.min_mean_prob",
             "seed_threshold": "detect.seed_threshold",
+            "split_angle": "detect.split_angle",
             "stride": "detect.stride",
             "tile_points": "detect.n_points",
             "descriptor_spacing": "detect.descriptor_spacing",

@@ -34,7 +34,22 @@ import numpy as np
 
 from pointcrack3d.errors import BadInputError
 
-__all__ = ["cluster_cracks", "euclidean_clusters", "grow_clusters", "mean_probabilities"]
+__all__ = [
+    "cluster_cracks",
+    "euclidean_clusters",
+    "grow_clusters",
+    "mean_probabilities",
+    "split_traces",
+]
+
+#: Trace splitting: neighbourhood radius of a point's axis, in units of Δ_r.
+SPLIT_NEIGHBOURHOOD = 1.5
+#: Trace splitting: least (λ1 − λ2) / λ1 of a linear point.
+SPLIT_LINEARITY = 0.6
+#: Trace splitting: fewest linked linear points in a piece (and at least Δ_n).
+SPLIT_MIN_POINTS = 10
+#: Trace splitting: neighbours looked at per point.
+_SPLIT_K = 16
 
 # Cells slightly larger than the radius, so rounding in (x - min) / cell never puts two points
 # that are within the radius more than one cell apart.
@@ -225,6 +240,16 @@ def _offsets(dims: np.ndarray, forward_only: bool) -> np.ndarray:
     return np.array([(dx * dims[1] + dy) * dims[2] + dz for dx, dy, dz in steps], dtype=np.int64)
 
 
+def _per_point(xyz: np.ndarray, values, name: str) -> np.ndarray:
+    """``values`` as an array, checked to hold one value per point of ``xyz``."""
+    values = np.asarray(values)
+    if values.shape != (xyz.shape[0],):
+        raise BadInputError(
+            None, f"{name} must have shape ({xyz.shape[0]},) to match xyz, got {values.shape}"
+        )
+    return values
+
+
 def _check_radius(radius: float) -> float:
     radius = float(radius)
     if not np.isfinite(radius) or radius <= 0:
@@ -286,11 +311,7 @@ def grow_clusters(xyz: np.ndarray, labels: np.ndarray, radius: float) -> np.ndar
     """
     xyz = _check_xyz(xyz)
     radius = _check_radius(radius)
-    labels = np.asarray(labels)
-    if labels.shape != (xyz.shape[0],):
-        raise BadInputError(
-            None, f"labels must have shape ({xyz.shape[0]},) to match xyz, got {labels.shape}"
-        )
+    labels = _per_point(xyz, labels, "labels")
     labels = labels.astype(np.int64)
     if (labels < -1).any():
         raise BadInputError(None, "labels must be >= 0 for seeds and -1 for points to assign")
@@ -319,6 +340,184 @@ def _lex_first(pts: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
     return first_pos
 
 
+@numba.njit(cache=True)
+def _axes(pts: np.ndarray, nb: np.ndarray, near: np.ndarray):  # pragma: no cover - compiled
+    """Main axis (M, 3) and linearity (λ1 − λ2) / λ1 (M,) of each point's neighbours ``nb``
+    (``near``: within reach and in its cluster); linearity 0 with fewer than 5 neighbours,
+    too few to tell a line from a blob."""
+    m, k = nb.shape
+    axis = np.zeros((m, 3))
+    linearity = np.zeros(m)
+    cov = np.empty((3, 3))
+    for i in range(m):
+        count = 0
+        mean = np.zeros(3)
+        for j in range(k):
+            if near[i, j]:
+                count += 1
+                for a in range(3):
+                    mean[a] += pts[nb[i, j], a]
+        if count < 5:
+            continue
+        mean /= count
+        cov[:] = 0.0
+        for j in range(k):
+            if near[i, j]:
+                for a in range(3):
+                    da = pts[nb[i, j], a] - mean[a]
+                    for b in range(a, 3):
+                        cov[a, b] += da * (pts[nb[i, j], b] - mean[b])
+        for a in range(3):
+            for b in range(a):
+                cov[a, b] = cov[b, a]
+        ev, vec = np.linalg.eigh(cov)
+        axis[i] = vec[:, 2]
+        if ev[2] > 0:
+            linearity[i] = (ev[2] - ev[1]) / ev[2]
+    return axis, linearity
+
+
+def _join_collinear(
+    pts: np.ndarray, piece: np.ndarray, cos: float, touching: np.ndarray
+) -> np.ndarray:
+    """Pieces 0..P-1 of one cluster joined where they belong to one trace: two pieces join
+    when their main axes agree to within the split angle and they touch (``touching``: pairs
+    of pieces within Δ_r of each other; the two edges of a wide crack) or the step between
+    their centroids agrees with both axes too (a trace crossed by another, or broken by a
+    wider stretch). Returns the group of each piece, 0..G-1, numbered by its first piece."""
+    n = int(piece.max()) + 1
+    centre = np.stack([pts[piece == p].mean(axis=0) for p in range(n)])
+    axis = np.stack([np.linalg.eigh(np.cov(pts[piece == p].T))[1][:, 2] for p in range(n)])
+    parent = np.arange(n)
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    touch = {(int(p), int(q)) for p, q in touching}
+    for p in range(n):
+        for q in range(p + 1, n):
+            if abs(axis[p] @ axis[q]) < cos:
+                continue
+            step = centre[q] - centre[p]
+            step /= max(float(np.linalg.norm(step)), 1e-300)
+            if (p, q) in touch or min(abs(axis[p] @ step), abs(axis[q] @ step)) >= cos:
+                parent[max(root(p), root(q))] = min(root(p), root(q))
+    roots = np.array([root(p) for p in range(n)])
+    return np.unique(roots, return_inverse=True)[1].ravel()
+
+
+def _split_labels(
+    pts: np.ndarray, labels: np.ndarray, radius: float, angle: float, min_piece: int
+) -> np.ndarray:
+    """Clusters 0..K-1 split where traces meet (module docstring), relabelled 0..K'-1."""
+    from pykdtree.kdtree import KDTree
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    m = pts.shape[0]
+    k = min(_SPLIT_K, m)
+    if k < 2:
+        return labels
+    dist, nb = KDTree(pts).query(pts, k=k, distance_upper_bound=SPLIT_NEIGHBOURHOOD * radius)
+    nb = nb.astype(np.int64)
+    found = nb < m
+    nb = np.where(found, nb, np.arange(m)[:, None])
+    axis, linearity = _axes(pts, nb, found & (labels[nb] == labels[:, None]))
+    linear = linearity >= SPLIT_LINEARITY
+    cos = np.cos(np.radians(angle))
+    order = np.argsort(labels, kind="stable")
+    bounds = np.searchsorted(labels[order], np.arange(int(labels.max()) + 2))
+    out = labels.astype(np.int64).copy()
+    next_label = int(labels.max()) + 1
+    for cluster in range(bounds.size - 1):
+        members = order[bounds[cluster] : bounds[cluster + 1]]
+        lin = members[linear[members]]
+        if lin.size < 2 * min_piece:
+            continue
+        # Linear points within Δ_r whose axes agree are one piece of a trace.
+        pairs = cKDTree(pts[lin]).query_pairs(radius, output_type="ndarray")
+        pairs = pairs[
+            np.abs(np.einsum("ij,ij->i", axis[lin[pairs[:, 0]]], axis[lin[pairs[:, 1]]])) >= cos
+        ]
+        graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(lin.size,) * 2)
+        piece = connected_components(graph, directed=False)[1]
+        size = np.bincount(piece)
+        big = size[piece] >= min_piece
+        if np.count_nonzero(size >= min_piece) < 2:
+            continue
+        sub = pts[members]
+        pos = np.empty(m, dtype=np.int64)
+        pos[members] = np.arange(members.size)
+        seed_at = pos[lin[big]]
+        # Pieces numbered by their lexicographically smallest point: ties in growth then do
+        # not depend on the order of the points.
+        own = np.unique(piece[big], return_inverse=True)[1].ravel()
+        first = _lex_first(pts[lin[big]], own, int(own.max()) + 1)
+        rank = np.empty_like(first)
+        rank[np.argsort(first)] = np.arange(first.size)
+        grown = np.full(members.size, -1, dtype=np.int64)
+        grown[seed_at] = rank[own]
+        grown = grow_clusters(sub, grown, radius)
+        lost = grown < 0
+        if lost.any():  # linked to this cluster only through another one: nearest point
+            _, nearest = KDTree(sub[~lost]).query(sub[lost], k=1)
+            grown[lost] = grown[~lost][nearest.astype(np.int64)]
+        # Pieces touching: neighbours within Δ_r that the growth gave different pieces.
+        near = (dist[members] <= radius) & (labels[nb[members]] == cluster)
+        a = np.repeat(grown, k)[near.ravel()]
+        b = grown[pos[nb[members][near]]]
+        touching = np.unique(np.stack([np.minimum(a, b), np.maximum(a, b)], 1)[a != b], axis=0)
+        grown = _join_collinear(pts[lin[big]], rank[own], cos, touching)[grown]
+        out[members] = np.where(grown == 0, cluster, next_label + grown - 1)
+        next_label += int(grown.max())
+    return np.unique(out, return_inverse=True)[1].ravel()
+
+
+def split_traces(
+    xyz: np.ndarray,
+    crack_ids: np.ndarray,
+    radius: float,
+    split_angle: float = 30.0,
+    min_points: int = 1,
+) -> np.ndarray:
+    """Crack instances split where traces cross or meet (module docstring, not in the paper).
+
+    Args:
+        xyz: Coordinates, (N, 3).
+        crack_ids: Crack id per point, (N,); 0 = no crack.
+        radius: Δ_r in metres, as the cracks were clustered at.
+        split_angle: Largest angle in degrees between the axes of linked points, in (0, 90).
+        min_points: Δ_n; pieces have at least max(Δ_n, :data:`SPLIT_MIN_POINTS`) points.
+
+    Returns:
+        Crack ids, (N,) int32, numbered as :func:`cluster_cracks` numbers them.
+    """
+    xyz = _check_xyz(xyz)
+    radius = _check_radius(radius)
+    crack_ids = _per_point(xyz, crack_ids, "crack_ids")
+    if not np.isfinite(split_angle) or not 0 < split_angle < 90:
+        raise BadInputError(None, f"split_angle must be in (0, 90) degrees, got {split_angle!r}")
+    out = np.zeros(xyz.shape[0], dtype=np.int32)
+    idx = np.flatnonzero(crack_ids > 0)
+    if idx.size == 0:
+        return out
+    pts = xyz[idx]
+    labels = np.unique(crack_ids[idx], return_inverse=True)[1].ravel()
+    labels = _split_labels(
+        pts, labels, radius, float(split_angle), max(int(min_points), SPLIT_MIN_POINTS)
+    )
+    sizes = np.bincount(labels)
+    first_pos = _lex_first(pts, labels, sizes.size)
+    order = np.lexsort((first_pos, -sizes))
+    new_id = np.zeros(sizes.size, dtype=np.int32)
+    new_id[order] = np.arange(1, sizes.size + 1, dtype=np.int32)
+    out[idx] = new_id[labels]
+    return out
+
+
 def mean_probabilities(labels: np.ndarray, probs: np.ndarray) -> np.ndarray:
     """Mean of ``probs`` over the points of each label 0..max(labels) (0 where a label has
     no point), float64: what Δ_p is compared with."""
@@ -334,6 +533,7 @@ def cluster_cracks(
     min_points: int = 20,
     min_mean_prob: float = 0.0,
     seed_threshold: float | None = None,
+    split_angle: float = 0.0,
 ) -> np.ndarray:
     """Crack instance ids from per-point crack probabilities (paper §III-C).
 
@@ -341,7 +541,8 @@ def cluster_cracks(
     ``seed_threshold`` above ``threshold``, the points at or above it are, and the others
     join them by :func:`grow_clusters` (seeded growth, module docstring). Clusters with fewer
     than ``min_points`` points, or whose points' mean probability is below ``min_mean_prob``
-    (Δ_p, not in the paper; 0 = off), become 0. Ids run 1..K by size, largest first; ties go to
+    (Δ_p, not in the paper; 0 = off), become 0; with a ``split_angle``, the clusters left are
+    split where traces meet (module docstring). Ids run 1..K by size, largest first; ties go to
     the cluster whose lexicographically smallest (x, y, z) point is smaller, so the ids do not
     depend on the order of the points.
 
@@ -354,16 +555,14 @@ def cluster_cracks(
         min_mean_prob: Δ_p; a cluster is kept only if its mean probability reaches it.
         seed_threshold: Δ_S; None, or at or below ``threshold`` (0 = off), = single linkage
             of all crack points, as in the paper.
+        split_angle: Largest angle in degrees between the axes of linked points of one trace
+            (trace splitting, module docstring); 0 = off, as in the paper.
 
     Returns:
         Crack ids, (N,) int32: 0 = no crack, 1..K = crack instance.
     """
     xyz = _check_xyz(xyz)
-    probs = np.asarray(probs)
-    if probs.shape != (xyz.shape[0],):
-        raise BadInputError(
-            None, f"probs must have shape ({xyz.shape[0]},) to match xyz, got {probs.shape}"
-        )
+    probs = _per_point(xyz, probs, "probs")
     if np.isnan(probs).any():
         raise BadInputError(None, f"probs holds {int(np.isnan(probs).sum())} NaN value(s)")
     if not np.isfinite(threshold):
@@ -374,6 +573,10 @@ def cluster_cracks(
         raise BadInputError(None, f"min_mean_prob must be finite, got {min_mean_prob!r}")
     if seed_threshold is not None and not np.isfinite(seed_threshold):
         raise BadInputError(None, f"seed_threshold must be finite, got {seed_threshold!r}")
+    if not np.isfinite(split_angle) or not 0 <= split_angle < 90:
+        raise BadInputError(
+            None, f"split_angle must be in [0, 90) degrees (0 = off), got {split_angle!r}"
+        )
 
     crack_ids = np.zeros(xyz.shape[0], dtype=np.int32)
     idx = np.flatnonzero(probs >= threshold)
@@ -397,10 +600,19 @@ def cluster_cracks(
         reached = labels >= 0
         idx, pts, labels = idx[reached], pts[reached], labels[reached]
     sizes = np.bincount(labels)
-    first_pos = _lex_first(pts, labels, sizes.size)  # tie-break key
     big = sizes >= min_points
     if min_mean_prob > 0:
         big &= mean_probabilities(labels, probs[idx]) >= min_mean_prob
+    if split_angle and big.any():
+        inside = big[labels]
+        idx, pts = idx[inside], pts[inside]
+        labels = np.unique(labels[inside], return_inverse=True)[1].ravel()
+        labels = _split_labels(
+            pts, labels, radius, float(split_angle), max(int(min_points), SPLIT_MIN_POINTS)
+        )
+        sizes = np.bincount(labels)
+        big = sizes > 0
+    first_pos = _lex_first(pts, labels, sizes.size)  # tie-break key
     keep = np.flatnonzero(big)
     if keep.size == 0:
         return crack_ids

@@ -156,6 +156,10 @@ class DetectConfig:
             cracks, and the other crack points join the nearest of those (seeded growth,
             :mod:`pointcrack3d.cluster`); at or below Δ_H = off; None = the model's own, chosen
             with Δ_H (off for a model without one).
+        split_angle: Split cracks where traces cross or meet, linking only points whose trace
+            axes differ by at most this many degrees (trace splitting, not in the paper,
+            :mod:`pointcrack3d.cluster`); 0 = off; None = the model's own, chosen with Δ_H
+            (off for a model without one).
         stride: Tile stride at detection in metres (None = the one the model's detection
             parameters were chosen at, else its tile size).
         n_points: Points per tile at detection (None = the number the model's detection
@@ -175,6 +179,7 @@ class DetectConfig:
     min_points: int | None = None
     min_mean_prob: float | None = None
     seed_threshold: float | None = None
+    split_angle: float | None = None
     stride: float | None = None
     n_points: int | None = None
     descriptor_spacing: float | None = None

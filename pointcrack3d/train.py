@@ -296,6 +296,9 @@ CALIBRATION_RADII = (0.04, 0.03, 0.02)
 CALIBRATION_SEED_STEPS = (0.0, 0.05, 0.1, 0.15)
 #: Δ_n tried when ``detect.min_points`` is not set: the paper's first, so it wins ties.
 CALIBRATION_MIN_POINTS = (20, 15, 10, 5)
+#: Trace splitting angles ``calibrate`` tries with the values it chose (0 = off; tried first,
+#: so it stays off unless splitting ranks higher).
+CALIBRATION_SPLIT_ANGLES = (0.0, 30.0, 45.0, 60.0)
 
 
 def _cluster_table(truth: np.ndarray, ids: np.ndarray, means: np.ndarray) -> dict[str, Any]:
@@ -510,7 +513,70 @@ def _refined_choice(
         config.train.min_crack_precision,
         min_recall=config.train.min_point_recall,
     )
-    return {"refiner": refiner, "chosen": chosen}
+    return {"refiner": refiner, "chosen": chosen, "probs": refined}
+
+
+def detection_scores(
+    clouds: Sequence[PointCloud],
+    probs: Sequence[np.ndarray],
+    values: dict[str, Any],
+    split_angle: float = 0.0,
+) -> dict[str, float]:
+    """``cr_det``, ``cr_pre``, ``crack_f1`` and point ``recall`` of detection values on clouds
+    with known crack instances (α = 0.5, pooled over the clouds), as
+    :func:`choose_detection_parameters` scores them, with trace splitting at ``split_angle``."""
+    from pointcrack3d.cluster import cluster_cracks
+    from pointcrack3d.metrics import crack_metrics
+
+    pred, truth, offset, true_offset = [], [], 0, 0
+    for cloud, p in zip(clouds, probs, strict=True):
+        ids = cluster_cracks(
+            cloud.xyz,
+            p,
+            values["threshold"],
+            values["radius"],
+            values["min_points"],
+            min_mean_prob=values["min_mean_prob"],
+            seed_threshold=values["seed_threshold"],
+            split_angle=split_angle,
+        ).astype(np.int64)
+        inst = cloud.instance.astype(np.int64)
+        pred.append(np.where(ids > 0, ids + offset, 0))
+        truth.append(np.where(inst > 0, inst + true_offset, 0))
+        offset, true_offset = (
+            int(pred[-1].max(initial=offset)),
+            int(truth[-1].max(initial=true_offset)),
+        )
+    pred_all, truth_all = np.concatenate(pred), np.concatenate(truth)
+    m = crack_metrics(truth_all, pred_all)
+    det, pre = float(np.nan_to_num(m["cr_det"])), float(np.nan_to_num(m["cr_pre"]))
+    crack = truth_all > 0
+    return {
+        "cr_det": det,
+        "cr_pre": pre,
+        "crack_f1": 2 * det * pre / (det + pre) if det + pre > 0 else 0.0,
+        "recall": float(np.count_nonzero(pred_all[crack])) / max(1, int(crack.sum())),
+    }
+
+
+def _split_choice(
+    clouds: Sequence[PointCloud],
+    probs: Sequence[np.ndarray],
+    values: dict[str, Any],
+    angles: Sequence[float],
+    min_precision: float,
+    min_recall: float,
+) -> tuple[float, dict[str, dict[str, float]]]:
+    """The trace splitting angle among ``angles`` that ranks highest with the chosen values
+    (ties: the earlier), and every angle's scores keyed by its angle."""
+    best, best_key, scores = float(angles[0]), None, {}
+    for angle in angles:
+        s = detection_scores(clouds, probs, values, float(angle))
+        scores[f"{float(angle):g}"] = s
+        key = _rank(s["cr_det"], s["cr_pre"], s["crack_f1"], s["recall"], min_precision, min_recall)
+        if best_key is None or key > best_key:
+            best, best_key = float(angle), key
+    return best, scores
 
 
 def calibrate_detection(
@@ -566,9 +632,17 @@ def calibrate_detection(
         if mode == "keep" or better:
             chosen = {**other, "refiner": refined["refiner"]}
             scores, verdict = {**other_scores, "without_refiner": scores}, "kept"
+            probs = refined["probs"]
         else:
             scores, verdict = {**scores, "with_refiner": other_scores}, "not kept"
     scores["refiner"] = verdict
+    angles = CALIBRATION_SPLIT_ANGLES if dc.split_angle is None else (dc.split_angle,)
+    angle, by_angle = _split_choice(clouds, probs, chosen, angles, min_precision, min_recall)
+    chosen["split_angle"] = angle
+    if angle:  # the scores split at the chosen angle
+        scores.update({k: by_angle[f"{angle:g}"][k] for k in ("cr_det", "cr_pre", "crack_f1")})
+    if len(angles) > 1:  # and every angle's beside them
+        scores["split_angles"] = by_angle
     n_cracks = int(sum(np.unique(c.instance[c.instance > 0]).size for c in clouds))
     # Detection then tiles as the values were chosen.
     if dc.stride is not None:

@@ -10,7 +10,7 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial.distance import pdist, squareform
 
-from pointcrack3d.cluster import cluster_cracks, euclidean_clusters, grow_clusters
+from pointcrack3d.cluster import cluster_cracks, euclidean_clusters, grow_clusters, split_traces
 from pointcrack3d.errors import BadInputError
 
 
@@ -253,3 +253,87 @@ def test_cluster_cracks_seeded_ids_do_not_depend_on_point_order():
     np.testing.assert_array_equal(
         cluster_cracks(xyz[perm], probs[perm], 0.5, 0.06, 3, seed_threshold=0.9), ids[perm]
     )
+
+
+def _trace(start, direction, length: float, step: float = 0.005) -> np.ndarray:
+    """A row of points ``step`` apart from ``start`` along ``direction`` (a thin crack)."""
+    direction = np.asarray(direction, dtype=np.float64)
+    direction /= np.linalg.norm(direction)
+    t = np.arange(0.0, length + 1e-9, step)
+    return np.asarray(start, dtype=np.float64) + t[:, None] * direction
+
+
+def _crossing() -> tuple[np.ndarray, np.ndarray]:
+    """Crack 1, 0.6 m along x, crossed at its middle by crack 2, 0.3 m along y."""
+    one = _trace([-0.3, 0.0, 0.0], [1, 0, 0], 0.6)
+    two = _trace([0.0025, -0.15, 0.0], [0, 1, 0], 0.3)
+    return np.vstack([one, two]), np.r_[np.ones(len(one), int), np.full(len(two), 2)]
+
+
+def test_split_traces_separates_crossing_cracks():
+    xyz, truth = _crossing()
+    probs = np.ones(len(xyz))
+    whole = cluster_cracks(xyz, probs, 0.5, 0.02, 5)
+    assert np.unique(whole).tolist() == [1]  # one cluster for both cracks
+    ids = cluster_cracks(xyz, probs, 0.5, 0.02, 5, split_angle=30.0)
+    # Away from the crossing (where either crack may take a point) each crack is one id,
+    # the two halves of crack 1 joined again across crack 2.
+    far = np.linalg.norm(xyz[:, :2], axis=1) > 0.05
+    assert np.unique(ids[far & (truth == 1)]).tolist() == [1]  # the longer crack first
+    assert np.unique(ids[far & (truth == 2)]).tolist() == [2]
+    assert np.unique(ids).tolist() == [1, 2]
+    np.testing.assert_array_equal(split_traces(xyz, whole, 0.02, 30.0, 5), ids)
+
+
+def test_split_traces_meeting_at_a_tee():
+    one = _trace([-0.3, 0.0, 0.0], [1, 0, 0], 0.6)
+    two = _trace([0.0, 0.005, 0.0], [0, 1, 0], 0.3)  # ends on crack 1
+    xyz = np.vstack([one, two])
+    ids = cluster_cracks(xyz, np.ones(len(xyz)), 0.5, 0.02, 5, split_angle=30.0)
+    far = np.linalg.norm(xyz[:, :2], axis=1) > 0.05
+    assert np.unique(ids[: len(one)][far[: len(one)]]).tolist() == [1]
+    assert np.unique(ids[len(one) :][far[len(one) :]]).tolist() == [2]
+
+
+def test_split_traces_keeps_single_cracks_whole():
+    rng = np.random.default_rng(3)
+    straight = _trace([0.0, 0.0, 0.0], [1, 1, 0], 0.8)
+    angle = np.linspace(0.0, np.pi / 2, 200)  # a quarter circle of radius 0.4 m, 3 mm apart
+    arc = np.stack([2 + 0.4 * np.cos(angle), 0.4 * np.sin(angle), np.zeros_like(angle)], axis=1)
+    g = np.arange(0.0, 0.3, 0.004)  # a wide crack: a band 6 cm across, not linear at Δ_r
+    band = np.stack(np.meshgrid(g, np.arange(0.0, 0.06, 0.004)), -1).reshape(-1, 2)
+    band = np.c_[band + [5.0, 0.0], np.zeros(len(band))]
+    for xyz in (straight, arc, band):
+        xyz = xyz + rng.normal(0, 0.0005, xyz.shape)
+        ids = cluster_cracks(xyz, np.ones(len(xyz)), 0.5, 0.02, 5, split_angle=30.0)
+        assert np.unique(ids).tolist() == [1]
+
+
+def test_split_traces_is_independent_of_point_order():
+    xyz, _ = _crossing()
+    extra = _trace([1.0, 1.0, 0.0], [1, 0.3, 0], 0.2)  # a separate crack
+    xyz = np.vstack([xyz, extra]) + np.random.default_rng(5).normal(
+        0, 0.0005, (len(xyz) + len(extra), 3)
+    )
+    probs = np.ones(len(xyz))
+    ids = cluster_cracks(xyz, probs, 0.5, 0.02, 5, split_angle=30.0)
+    assert ids.max() == 3
+    perm = np.random.default_rng(6).permutation(len(xyz))
+    np.testing.assert_array_equal(
+        cluster_cracks(xyz[perm], probs[perm], 0.5, 0.02, 5, split_angle=30.0), ids[perm]
+    )
+
+
+def test_split_traces_off_and_bad_angles():
+    xyz, _ = _crossing()
+    probs = np.ones(len(xyz))
+    np.testing.assert_array_equal(
+        cluster_cracks(xyz, probs, 0.5, 0.02, 5, split_angle=0.0),
+        cluster_cracks(xyz, probs, 0.5, 0.02, 5),
+    )
+    for bad in (-1.0, 90.0, float("nan")):
+        with pytest.raises(BadInputError, match="split_angle"):
+            cluster_cracks(xyz, probs, 0.5, 0.02, 5, split_angle=bad)
+    with pytest.raises(BadInputError, match="split_angle"):
+        split_traces(xyz, np.ones(len(xyz)), 0.02, 0.0)
+    assert not split_traces(xyz, np.zeros(len(xyz)), 0.02).any()

@@ -122,6 +122,7 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     reference.instance = crack_instances(reference)
     want = calibrate_detection(original, [reference], config)
     keys = ("threshold", "radius", "min_points", "seed_threshold", "min_mean_prob", "stride")
+    keys += ("split_angle",)
     for key in (*keys, "n_points"):
         assert got.meta[key] == want[key], key
     assert got.meta["calibrated_on"] == [str(held_out)]
@@ -131,6 +132,7 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     used = load_config(tmp_path / "det" / "detect.config.yaml").detect
     assert (used.threshold, used.radius, used.stride) == (want["threshold"], want["radius"], 0.25)
     assert (used.n_points, used.min_points) == (384, want["min_points"])
+    assert used.split_angle == want["split_angle"]
     # calibrating the calibrated model again keeps its tiling unless told otherwise
     again = tmp_path / "again.safetensors"
     argv_again = ["calibrate", str(held_out), "--model", str(out), "-o", str(again)]
@@ -142,6 +144,11 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     # --min-points keeps Δ_n fixed instead of choosing it
     assert main(argv_again + ["--min-points", "7", "--overwrite"] + _set_args(SMALL)) == 0
     assert "Δ_n 7," in capsys.readouterr().out and load_model(again).meta["min_points"] == 7
+    # --split-angle keeps the trace splitting fixed (0: off) instead of choosing it
+    assert main(argv_again + ["--split-angle", "0", "--overwrite"] + _set_args(SMALL)) == 0
+    assert "no trace splitting" in capsys.readouterr().out
+    assert load_model(again).meta["split_angle"] == 0.0
+    assert "split_angles" not in load_model(again).meta["calibration"]
     # the crack precision and point recall asked for are recorded
     argv_floors = ["--min-crack-precision", "0.6", "--min-point-recall", "0.9", "--overwrite"]
     assert main(argv_again + argv_floors + _set_args(SMALL)) == 0

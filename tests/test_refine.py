@@ -239,6 +239,7 @@ def test_calibration_keeps_the_refiner_only_when_it_finds_more(monkeypatch, bett
 
     scans = [_line_scan(s) for s in (0, 1)]
     probs = {id(c): p for c, p in scans}
+    probs_list = [p for _, p in scans]
     monkeypatch.setattr(predict, "predict_cloud", lambda cloud, *a, **k: probs[id(cloud)])
     plain = train.choose_detection_parameters(
         [c for c, _ in scans],
@@ -258,7 +259,9 @@ def test_calibration_keeps_the_refiner_only_when_it_finds_more(monkeypatch, bett
     }
     sentinel = object()
     monkeypatch.setattr(
-        train, "_refined_choice", lambda *a, **k: {"refiner": sentinel, "chosen": dict(other)}
+        train,
+        "_refined_choice",
+        lambda *a, **k: {"refiner": sentinel, "chosen": dict(other), "probs": probs_list},
     )
     bundle = SimpleNamespace(meta={"threshold": 0.5})
     config = apply_overrides(Config(), [f"train.refine={mode}"])

@@ -342,3 +342,32 @@ def test_best_threshold_on_a_hand_made_case():
     assert t == 0.31 and f1 == pytest.approx(6 / 7)
     t, f1 = best_threshold(np.array([1, 0]), np.array([0.8, 0.2]))
     assert t == 0.21 and f1 == 1.0  # ties go to the lowest threshold
+
+
+def test_calibration_splits_traces_where_that_finds_more_cracks():
+    from pointcrack3d.train import _split_choice, choose_detection_parameters, detection_scores
+
+    # Crack 1, 0.6 m along x, crossed at its middle by crack 2, 0.3 m along y, points 5 mm
+    # apart, all certain: one cluster, which hits crack 1 alone (2/3 of its points).
+    one = np.c_[np.arange(-0.3, 0.3001, 0.005), np.zeros(121), np.zeros(121)]
+    two = np.c_[np.full(61, 0.0025), np.arange(-0.15, 0.1501, 0.005), np.zeros(61)]
+    instance = np.r_[np.full(121, 1), np.full(61, 2)].astype(np.int32)
+    cloud = PointCloud(
+        xyz=np.vstack([one, two]), labels=(instance > 0).astype(np.int32), instance=instance
+    )
+    probs = np.ones(len(instance))
+    values = choose_detection_parameters([cloud], [probs], 0.5, (0.02,), 5)
+    assert values["scores"]["cr_det"] == 0.5
+    # Scored as choose_detection_parameters scores it
+    unsplit = detection_scores([cloud], [probs], values)
+    assert {k: unsplit[k] for k in ("cr_det", "cr_pre", "recall")} == {
+        k: values["scores"][k] for k in ("cr_det", "cr_pre", "recall")
+    }
+    angle, scores = _split_choice([cloud], [probs], values, (0.0, 30.0, 45.0), 0.5, 0.0)
+    assert angle == 30.0  # the first that finds both; off ranks lower
+    assert scores["0"]["cr_det"] == 0.5 and scores["30"]["cr_det"] == 1.0
+    assert scores["30"]["cr_pre"] == 1.0 and scores["30"]["recall"] == 1.0
+    # Where splitting finds nothing more, it stays off
+    lone = PointCloud(xyz=one, labels=np.ones(121, np.int32), instance=np.ones(121, np.int32))
+    angle, _ = _split_choice([lone], [np.ones(121)], values, (0.0, 30.0), 0.5, 0.0)
+    assert angle == 0.0
