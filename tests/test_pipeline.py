@@ -229,9 +229,10 @@ def test_detection_values_of_a_model_without_its_own_are_the_papers(trained):
     bundle = load_model(trained / "model.safetensors")
     for key in ("threshold", "radius", "min_points", "min_mean_prob", "seed_threshold"):
         del bundle.meta[key]
+    bundle.meta.pop("split_angle", None)  # model files from before trace splitting
     got = resolve_detect_config(DetectConfig(), bundle)
     assert (got.threshold, got.radius, got.min_points) == (0.59, 0.04, 20)
-    assert (got.min_mean_prob, got.seed_threshold) == (0.0, 0.0)
+    assert (got.min_mean_prob, got.seed_threshold, got.split_angle) == (0.0, 0.0, 0.0)
     # given values win over the model's and the paper's
     bundle.meta["min_points"] = 15
     assert resolve_detect_config(DetectConfig(), bundle).min_points == 15
@@ -375,12 +376,14 @@ def test_detect_labels_every_point_in_order(scan, trained, tmp_path):
     # --seed-threshold and --radius reach the clustering: the ids are cluster_cracks' own
     seeded = tmp_path / "seeded"
     args = ["--threshold", "0.3", "--seed-threshold", "0.6", "--radius", "0.03"]
+    args += ["--split-angle", "30"]
     assert _detect(scan, seeded, trained / "model.safetensors", *args) == 0
     used = load_config(seeded / "detect.config.yaml").detect
     assert (used.threshold, used.seed_threshold, used.radius) == (0.3, 0.6, 0.03)
+    assert used.split_angle == 30.0 and resolved.split_angle == meta.get("split_angle", 0.0)
     got = read_cloud(seeded / "scan.cracks.ply").fields
     expect = cluster_cracks(
-        cloud.xyz, got["crack_prob"], 0.3, 0.03, used.min_points, used.min_mean_prob, 0.6
+        cloud.xyz, got["crack_prob"], 0.3, 0.03, used.min_points, used.min_mean_prob, 0.6, 30.0
     )
     np.testing.assert_array_equal(got["crack_id"], expect)
     # Δ_H = 0 makes every point a crack point; Δ_p = 1 then keeps no cluster, Δ_p = 0 all
