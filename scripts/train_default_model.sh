@@ -4,8 +4,9 @@
 # 1. train: 10 epochs on the synthetic "train" preset, seeds 11, 12, 14 (cliffs, one scanner
 #    pose), 13 (tunnel), 15 (cliff merged from two poses) and 16 (tunnel, two poses), with
 #    pointcrack3d/data/default_model.yaml.
-# 2. calibrate: Δ_H, Δ_r, Δ_n, Δ_S and Δ_p chosen again on twelve whole scans of their own, seeds
-#    101-112 (cliffs and tunnels, one or two scanner poses; 180 cracks), at 2048 points per tile.
+# 2. calibrate: Δ_H, Δ_r, Δ_n, Δ_S, Δ_p and the trace splitting angle chosen again on twelve
+#    whole scans of their own, seeds 101-112 (cliffs and tunnels, one or two scanner poses; 180
+#    cracks), at 2048 points per tile.
 # The scenes used to score the model (scripts/evaluate_default_model.sh) use other seeds.
 set -euo pipefail
 cd "$(dirname "$0")/.."
