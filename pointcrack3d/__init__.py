@@ -39,6 +39,7 @@ _VERBS = {
     "detect_cloud": "pointcrack3d.predict",
     "cluster_cracks": "pointcrack3d.cluster",
     "euclidean_clusters": "pointcrack3d.cluster",
+    "split_traces": "pointcrack3d.cluster",
     "measure_cracks": "pointcrack3d.measure",
     "point_metrics": "pointcrack3d.metrics",
     "crack_metrics": "pointcrack3d.metrics",

@@ -23,6 +23,20 @@ Dijkstra search over the same grid), and is dropped when no chain reaches a seed
 clusters never merge, however many faint points lie between them; the faint points still count
 as crack points, so point recall is that of Δ_H. This is the hysteresis thresholding of edge
 detection (Canny, 1986) with the faint points shared out by geodesic distance.
+
+**Trace splitting** (``split_angle``, not in the paper): two cracks that cross or meet are one
+cluster, which again hits neither under the α rule, and one row of the crack table. Each crack
+point gets the main axis of its 16 nearest crack neighbours of its cluster within
+:data:`SPLIT_NEIGHBOURHOOD` · Δ_r (principal component analysis) and is *linear* when that axis
+carries at least :data:`SPLIT_LINEARITY` of their spread, (λ1 − λ2) / λ1. Within a cluster,
+linear points within Δ_r whose axes differ by at most ``split_angle`` degrees are linked: a
+trace bending gently stays one piece, two traces meeting at a larger angle do not (the points
+where they meet are not linear). Runs of at least max(Δ_n, :data:`SPLIT_MIN_POINTS`) linked
+points are the pieces; every other point of the cluster joins the piece nearest to it along the
+cluster (:func:`grow_clusters`). Pieces whose axes agree to within the angle join again where
+they touch (the two edges of a wide crack) or lie on one line (the two halves of a crack
+crossed by another). A cluster with fewer than two pieces (a wide crack is not linear at Δ_r)
+stays whole.
 """
 
 from __future__ import annotations
@@ -432,6 +446,7 @@ def _split_labels(
     bounds = np.searchsorted(labels[order], np.arange(int(labels.max()) + 2))
     out = labels.astype(np.int64).copy()
     next_label = int(labels.max()) + 1
+    pos = np.empty(m, dtype=np.int64)  # a point's place in its cluster
     for cluster in range(bounds.size - 1):
         members = order[bounds[cluster] : bounds[cluster + 1]]
         lin = members[linear[members]]
@@ -449,7 +464,6 @@ def _split_labels(
         if np.count_nonzero(size >= min_piece) < 2:
             continue
         sub = pts[members]
-        pos = np.empty(m, dtype=np.int64)
         pos[members] = np.arange(members.size)
         seed_at = pos[lin[big]]
         # Pieces numbered by their lexicographically smallest point: ties in growth then do
