@@ -590,13 +590,16 @@ def calibrate_detection(
     Δ_r and Δ_n (where None, each of :data:`CALIBRATION_RADII` and
     :data:`CALIBRATION_MIN_POINTS`), ``config.train.min_crack_precision`` and
     ``min_point_recall``: what matters is cracks found, with few false ones, which the point
-    F1 that chose the model's threshold weighs neither.
+    F1 that chose the model's threshold weighs neither. With those values it then keeps the
+    trace splitting angle that ranks highest (``config.detect.split_angle``, or each of
+    :data:`CALIBRATION_SPLIT_ANGLES`; off first, so it wins ties).
 
     Returns:
         ``threshold``, ``radius``, ``min_points``, ``seed_threshold``, ``min_mean_prob``,
-        ``calibration`` (its scores and the crack precision and point recall asked for;
-        ``refiner``: off, kept, not kept or not fitted, with the other choice's scores under
-        ``without_refiner`` or ``with_refiner``), and ``refiner``
+        ``split_angle``, ``calibration`` (its scores, with every angle's under
+        ``split_angles`` where several were tried, and the crack precision and point recall
+        asked for; ``refiner``: off, kept, not kept or not fitted, with the other choice's
+        scores under ``without_refiner`` or ``with_refiner``), and ``refiner``
         (a :class:`~pointcrack3d.refine.PointRefiner`) where ``train.refine`` kept one.
     """
     from pointcrack3d.predict import predict_cloud, resolve_device
@@ -636,8 +639,10 @@ def calibrate_detection(
         else:
             scores, verdict = {**scores, "with_refiner": other_scores}, "not kept"
     scores["refiner"] = verdict
-    angles = CALIBRATION_SPLIT_ANGLES if dc.split_angle is None else (dc.split_angle,)
-    angle, by_angle = _split_choice(clouds, probs, chosen, angles, min_precision, min_recall)
+    angles = CALIBRATION_SPLIT_ANGLES if dc.split_angle is None else (float(dc.split_angle),)
+    angle, by_angle = 0.0, {}
+    if angles != (0.0,):  # off, as asked: nothing to score
+        angle, by_angle = _split_choice(clouds, probs, chosen, angles, min_precision, min_recall)
     chosen["split_angle"] = angle
     if angle:  # the scores split at the chosen angle
         scores.update({k: by_angle[f"{angle:g}"][k] for k in ("cr_det", "cr_pre", "crack_f1")})
