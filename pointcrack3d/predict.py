@@ -217,6 +217,14 @@ def detect_cloud(
     if len(cloud) == 0:
         raise BadInputError(cloud.meta.get("path"), "the cloud has no points")
     config = resolve_detect_config(config, bundle)
+    own = float(bundle.tile.descriptor_spacing or 0.0)
+    if bundle.refiner is not None and config.refine and config.descriptor_spacing != own:
+        raise ConfigError(
+            f"the model's point refiner was fitted on shape descriptors at a spacing of {own:g} m "
+            f"(0 = every point) and would be given others at {config.descriptor_spacing:g} m: "
+            "calibrate the model with --descriptor-spacing and --refine, or detect with "
+            "--no-refine"
+        )
     bundle = with_descriptor_spacing(bundle, config.descriptor_spacing)
     timings: dict[str, float] = {}
     probs = predict_cloud(

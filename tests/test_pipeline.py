@@ -220,6 +220,12 @@ def test_calibrate_tries_a_point_refiner_and_detect_runs_it(scan, trained, tmp_p
     rows = refine_features(cloud.xyz, net, feats, index, bundle.refiner.k)
     refined = bundle.refiner.combine(net[index], bundle.refiner.predict(rows))
     np.testing.assert_allclose(with_r[index], refined, atol=1e-6)
+    # the refiner is not given descriptors at another spacing than it was fitted on
+    assert _detect(scan, tmp_path / "other", out, "--descriptor-spacing", "0.01") == 1
+    err = capsys.readouterr().err
+    assert "point refiner" in err and "--no-refine" in err and "Traceback" not in err
+    args = ["--descriptor-spacing", "0.01", "--no-refine"]
+    assert _detect(scan, tmp_path / "other", out, *args) == 0
 
 
 def test_detection_values_of_a_model_without_its_own_are_the_papers(trained):
