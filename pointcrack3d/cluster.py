@@ -444,7 +444,7 @@ def _split_labels(
     cos = np.cos(np.radians(angle))
     order = np.argsort(labels, kind="stable")
     bounds = np.searchsorted(labels[order], np.arange(int(labels.max()) + 2))
-    out = labels.astype(np.int64).copy()
+    out = labels.astype(np.int64)
     next_label = int(labels.max()) + 1
     pos = np.empty(m, dtype=np.int64)  # a point's place in its cluster
     for cluster in range(bounds.size - 1):
@@ -460,20 +460,20 @@ def _split_labels(
         graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(lin.size,) * 2)
         piece = connected_components(graph, directed=False)[1]
         size = np.bincount(piece)
-        big = size[piece] >= min_piece
         if np.count_nonzero(size >= min_piece) < 2:
             continue
+        big = size[piece] >= min_piece
+        seeds = lin[big]
         sub = pts[members]
         pos[members] = np.arange(members.size)
-        seed_at = pos[lin[big]]
         # Pieces numbered by their lexicographically smallest point: ties in growth then do
         # not depend on the order of the points.
         own = np.unique(piece[big], return_inverse=True)[1].ravel()
-        first = _lex_first(pts[lin[big]], own, int(own.max()) + 1)
+        first = _lex_first(pts[seeds], own, int(own.max()) + 1)
         rank = np.empty_like(first)
         rank[np.argsort(first)] = np.arange(first.size)
         grown = np.full(members.size, -1, dtype=np.int64)
-        grown[seed_at] = rank[own]
+        grown[pos[seeds]] = rank[own]
         grown = grow_clusters(sub, grown, radius)
         lost = grown < 0
         if lost.any():  # linked to this cluster only through another one: nearest point
@@ -484,7 +484,7 @@ def _split_labels(
         a = np.repeat(grown, k)[near.ravel()]
         b = grown[pos[nb[members][near]]]
         touching = np.unique(np.stack([np.minimum(a, b), np.maximum(a, b)], 1)[a != b], axis=0)
-        grown = _join_collinear(pts[lin[big]], rank[own], cos, touching)[grown]
+        grown = _join_collinear(pts[seeds], rank[own], cos, touching)[grown]
         out[members] = np.where(grown == 0, cluster, next_label + grown - 1)
         next_label += int(grown.max())
     return np.unique(out, return_inverse=True)[1].ravel()
@@ -523,13 +523,21 @@ def split_traces(
     labels = _split_labels(
         pts, labels, radius, float(split_angle), max(int(min_points), SPLIT_MIN_POINTS)
     )
-    sizes = np.bincount(labels)
-    first_pos = _lex_first(pts, labels, sizes.size)
-    order = np.lexsort((first_pos, -sizes))
-    new_id = np.zeros(sizes.size, dtype=np.int32)
-    new_id[order] = np.arange(1, sizes.size + 1, dtype=np.int32)
-    out[idx] = new_id[labels]
+    out[idx] = _ids_by_size(pts, labels, np.ones(int(labels.max()) + 1, dtype=bool))
     return out
+
+
+def _ids_by_size(pts: np.ndarray, labels: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Crack id per point of clusters ``labels`` 0..K-1, 0 where ``keep`` (K,) is false: ids
+    1.. by size, largest first, ties to the cluster with the lexicographically smaller
+    smallest point, so that they do not depend on the order of the points."""
+    sizes = np.bincount(labels, minlength=keep.size)
+    first_pos = _lex_first(pts, labels, sizes.size)  # tie-break key
+    kept = np.flatnonzero(keep)
+    kept = kept[np.lexsort((first_pos[kept], -sizes[kept]))]
+    new_id = np.zeros(sizes.size, dtype=np.int32)
+    new_id[kept] = np.arange(1, kept.size + 1, dtype=np.int32)
+    return new_id[labels]
 
 
 def mean_probabilities(labels: np.ndarray, probs: np.ndarray) -> np.ndarray:
@@ -624,14 +632,6 @@ def cluster_cracks(
         labels = _split_labels(
             pts, labels, radius, float(split_angle), max(int(min_points), SPLIT_MIN_POINTS)
         )
-        sizes = np.bincount(labels)
-        big = sizes > 0
-    first_pos = _lex_first(pts, labels, sizes.size)  # tie-break key
-    keep = np.flatnonzero(big)
-    if keep.size == 0:
-        return crack_ids
-    keep = keep[np.lexsort((first_pos[keep], -sizes[keep]))]
-    new_id = np.zeros(sizes.size, dtype=np.int32)
-    new_id[keep] = np.arange(1, keep.size + 1, dtype=np.int32)
-    crack_ids[idx] = new_id[labels]
+        big = np.ones(int(labels.max()) + 1, dtype=bool)
+    crack_ids[idx] = _ids_by_size(pts, labels, big)
     return crack_ids
