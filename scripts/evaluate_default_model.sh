@@ -1,17 +1,20 @@
 #!/usr/bin/env bash
 # Score a model on simulated scenes never used in training (other seeds, other scanner poses).
-#   bash scripts/evaluate_default_model.sh [MODEL] [WORKDIR]
-# Prints the evaluate table and writes WORKDIR/metrics-*.{md,csv,json}.
+#   bash scripts/evaluate_default_model.sh [MODEL] [WORKDIR] [FIRST_SEED]
+# Prints the evaluate table and writes WORKDIR/metrics-*.{md,csv,json}. The sixteen scenes are
+# seeds FIRST_SEED to FIRST_SEED + 15 (default 201-216, the test scans); 301 gives a second set
+# of the same kinds and poses, 301-316.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 model="${1:-pointcrack3d/data/default_model.safetensors}"
 work="${2:-runs/evaluate}"
+first="${3:-201}"
 mkdir -p "$work"
 scans=()
-for spec in 201:cliff:1 202:cliff:2 203:tunnel:1 204:cliff:1 205:cliff:2 206:tunnel:1 207:tunnel:2 \
-  208:cliff:1 209:cliff:2 210:tunnel:1 211:tunnel:2 212:cliff:1 213:cliff:2 214:tunnel:1 \
-  215:tunnel:2 216:cliff:1; do
-  IFS=: read -r seed kind nscans <<< "$spec"
+for spec in 0:cliff:1 1:cliff:2 2:tunnel:1 3:cliff:1 4:cliff:2 5:tunnel:1 6:tunnel:2 7:cliff:1 \
+  8:cliff:2 9:tunnel:1 10:tunnel:2 11:cliff:1 12:cliff:2 13:tunnel:1 14:tunnel:2 15:cliff:1; do
+  IFS=: read -r offset kind nscans <<< "$spec"
+  seed=$((first + offset))
   scan="$work/test_${seed}.ply"
   [ -f "$scan" ] || pointcrack3d synth "$scan" --preset train --seed "$seed" --kind "$kind" \
     --scans "$nscans"
