@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
-# Re-create the shipped default model from simulated scans (about 35 minutes on 2 CPU cores).
+# Re-create the shipped default model from simulated scans (about 1.5 hours on 2 CPU cores).
 #   bash scripts/train_default_model.sh [WORKDIR]
-# 1. train: 10 epochs on the synthetic "train" preset, seeds 11, 12, 14 (cliffs, one scanner
-#    pose), 13 (tunnel), 15 (cliff merged from two poses) and 16 (tunnel, two poses), with
-#    pointcrack3d/data/default_model.yaml.
+# 1. train: 10 epochs on twelve scans of the synthetic "train" preset, with
+#    pointcrack3d/data/default_model.yaml: seeds 11, 12, 14, 18 and 21 (cliffs, one scanner
+#    pose), 15 and 22 (cliffs merged from two poses), 13, 17 and 20 (tunnels, one pose), 16 and
+#    19 (tunnels, two poses).
 # 2. calibrate: Δ_H, Δ_r, Δ_n, Δ_S, Δ_p and the trace splitting angle chosen again on twelve
 #    whole scans of their own, seeds 101-112 (cliffs and tunnels, one or two scanner poses; 180
 #    cracks), at 2048 points per tile.
@@ -25,7 +26,7 @@ synth() {  # synth PREFIX SEED:KIND:SCANS ...: simulate what is missing, print t
 }
 
 mapfile -t scans < <(synth "$work/train" 11:cliff:1 12:cliff:1 13:tunnel:1 14:cliff:1 \
-  15:cliff:2 16:tunnel:2)
+  15:cliff:2 16:tunnel:2 17:tunnel:1 18:cliff:1 19:tunnel:2 20:tunnel:1 21:cliff:1 22:cliff:2)
 mapfile -t held_out < <(synth "$work/cal" 101:cliff:1 102:cliff:2 103:tunnel:1 104:tunnel:2 \
   105:cliff:2 106:tunnel:1 107:tunnel:2 108:cliff:1 109:cliff:2 110:tunnel:1 111:tunnel:2 \
   112:cliff:1)
