@@ -51,14 +51,20 @@ def main() -> None:
         f"\nradius {args.radius} m, Δ_H 0.5, Δ_S 0.75, medians of {args.repeats}; "
         "reference: cluster_cracks without Δ_S"
     )
+    print_table(rows, "seeded")
+
+
+def print_table(rows: list[tuple[int, int, int, float, float]], label: str) -> None:
+    """Rows of (points, plain cracks, LABEL cracks, plain s, LABEL s), with the time ratio."""
+    w = len(f"{label} cracks")
     head = (
         f"{'points':>9} | {'plain cracks':>12} {'plain s':>8} | "
-        f"{'seeded cracks':>13} {'seeded s':>8} | {'time ratio':>10}"
+        f"{label + ' cracks':>{w}} {label + ' s':>8} | {'time ratio':>10}"
     )
     print(head)
     print("-" * len(head))
     for n, kp, ks, pt, st in rows:
-        print(f"{n:9d} | {kp:12d} {pt:8.3f} | {ks:13d} {st:8.3f} | {st / pt:9.2f}x")
+        print(f"{n:9d} | {kp:12d} {pt:8.3f} | {ks:{w}d} {st:8.3f} | {st / pt:9.2f}x")
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ import argparse
 
 import numpy as np
 from cluster import crack_points
-from seeded import _time
+from seeded import _time, print_table
 
 from pointcrack3d.cluster import cluster_cracks
 
@@ -44,14 +44,7 @@ def main() -> None:
         f"\nradius {args.radius} m, Δ_n 5, split angle {args.angle:g}°, medians of "
         f"{args.repeats}; reference: cluster_cracks without splitting"
     )
-    head = (
-        f"{'points':>9} | {'plain cracks':>12} {'plain s':>8} | "
-        f"{'split cracks':>12} {'split s':>8} | {'time ratio':>10}"
-    )
-    print(head)
-    print("-" * len(head))
-    for n, kp, ks, pt, st in rows:
-        print(f"{n:9d} | {kp:12d} {pt:8.3f} | {ks:12d} {st:8.3f} | {st / pt:9.2f}x")
+    print_table(rows, "split")
 
 
 if __name__ == "__main__":
