@@ -139,17 +139,13 @@ def evaluate_clouds(
     ]  # fmt: skip
     tables = [_real_cracks(truth, pred, measures, alpha) for truth, pred, _, measures in parts]
     if len(parts) > 1:
-        truths, preds, probs, widths = [], [], [], {}
-        t_off = p_off = 0
-        for truth, pred, prob, measures in parts:
-            width = _widths(measures)
-            truths.append(np.where(truth > 0, truth + t_off, 0))
-            preds.append(np.where(pred > 0, pred + p_off, 0))
-            probs.append(prob)
-            widths.update({k + t_off: v for k, v in width.items()})
-            t_off += int(truth.max(initial=0))
-            p_off += int(pred.max(initial=0))
-        pooled = _scores(np.concatenate(truths), np.concatenate(preds), np.concatenate(probs),
+        from pointcrack3d.metrics import pool_instances
+
+        truths, shifts = pool_instances([truth for truth, _, _, _ in parts])
+        preds, _ = pool_instances([pred for _, pred, _, _ in parts])
+        widths = {k + shift: v for (_, _, _, measures), shift in zip(parts, shifts, strict=True)
+                  for k, v in _widths(measures).items()}  # fmt: skip
+        pooled = _scores(truths, preds, np.concatenate([prob for _, _, prob, _ in parts]),
                          widths, alpha, wide, threshold)  # fmt: skip
         rows.append({"cloud": "all", **pooled})
     return rows, tables

@@ -32,7 +32,7 @@ import numpy as np
 from pointcrack3d.errors import BadInputError
 from pointcrack3d.io.atomic import atomic_path
 
-__all__ = ["crack_metrics", "point_metrics", "real_crack_hits", "write_metrics"]
+__all__ = ["crack_metrics", "point_metrics", "pool_instances", "real_crack_hits", "write_metrics"]
 
 
 def _ratio(num: float, den: float) -> float:
@@ -44,6 +44,24 @@ def _as_1d(a: np.ndarray, name: str) -> np.ndarray:
     if a.ndim != 1:
         raise BadInputError(None, f"{name} must be one value per point, shape (N,), got {a.shape}")
     return a
+
+
+def pool_instances(parts: Sequence[np.ndarray]) -> tuple[np.ndarray, list[int]]:
+    """Instance ids of several clouds as one array, for scores pooled over the clouds.
+
+    Each part's non-zero ids are shifted past the largest id of the parts before it, so that
+    instances of different clouds never share an id; 0 (no instance) stays 0.
+
+    Returns:
+        The pooled ids (int64) and the shift given to each part.
+    """
+    pooled, shifts, shift = [], [], 0
+    for ids in parts:
+        ids = np.asarray(ids, dtype=np.int64)
+        pooled.append(np.where(ids > 0, ids + shift, 0))
+        shifts.append(shift)
+        shift += int(ids.max(initial=0))
+    return (np.concatenate(pooled) if pooled else np.zeros(0, np.int64)), shifts
 
 
 def point_metrics(truth: np.ndarray, pred: np.ndarray) -> dict[str, float]:

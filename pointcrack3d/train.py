@@ -526,28 +526,24 @@ def detection_scores(
     with known crack instances (α = 0.5, pooled over the clouds), as
     :func:`choose_detection_parameters` scores them, with trace splitting at ``split_angle``."""
     from pointcrack3d.cluster import cluster_cracks
-    from pointcrack3d.metrics import crack_metrics
+    from pointcrack3d.metrics import crack_metrics, pool_instances
 
-    pred, truth, offset, true_offset = [], [], 0, 0
-    for cloud, p in zip(clouds, probs, strict=True):
-        ids = cluster_cracks(
-            cloud.xyz,
-            p,
-            values["threshold"],
-            values["radius"],
-            values["min_points"],
-            min_mean_prob=values["min_mean_prob"],
-            seed_threshold=values["seed_threshold"],
-            split_angle=split_angle,
-        ).astype(np.int64)
-        inst = cloud.instance.astype(np.int64)
-        pred.append(np.where(ids > 0, ids + offset, 0))
-        truth.append(np.where(inst > 0, inst + true_offset, 0))
-        offset, true_offset = (
-            int(pred[-1].max(initial=offset)),
-            int(truth[-1].max(initial=true_offset)),
-        )
-    pred_all, truth_all = np.concatenate(pred), np.concatenate(truth)
+    pred_all, _ = pool_instances(
+        [
+            cluster_cracks(
+                cloud.xyz,
+                p,
+                values["threshold"],
+                values["radius"],
+                values["min_points"],
+                min_mean_prob=values["min_mean_prob"],
+                seed_threshold=values["seed_threshold"],
+                split_angle=split_angle,
+            )
+            for cloud, p in zip(clouds, probs, strict=True)
+        ]
+    )
+    truth_all, _ = pool_instances([cloud.instance for cloud in clouds])
     m = crack_metrics(truth_all, pred_all)
     det, pre = float(np.nan_to_num(m["cr_det"])), float(np.nan_to_num(m["cr_pre"]))
     crack = truth_all > 0

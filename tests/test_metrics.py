@@ -168,3 +168,14 @@ def test_write_metrics_round_trip(tmp_path):
     assert json.loads(paths[2].read_text()) == {"x": 1}
     with pytest.raises(BadInputError, match="format"):
         write_metrics(m, tmp_path / "m", formats=("xlsx",))
+
+
+def test_pool_instances_shifts_each_cloud_past_the_ones_before():
+    from pointcrack3d.metrics import pool_instances
+
+    ids, shifts = pool_instances([np.array([0, 2, 1, 2]), np.array([], int), np.array([1, 0, 3])])
+    assert ids.tolist() == [0, 2, 1, 2, 1 + 2, 0, 3 + 2]
+    assert shifts == [0, 2, 2]
+    assert ids.dtype == np.int64
+    empty, none = pool_instances([])
+    assert empty.size == 0 and none == []
