@@ -625,13 +625,7 @@ def cluster_cracks(
     big = sizes >= min_points
     if min_mean_prob > 0:
         big &= mean_probabilities(labels, probs[idx]) >= min_mean_prob
-    if split_angle and big.any():
-        inside = big[labels]
-        idx, pts = idx[inside], pts[inside]
-        labels = np.unique(labels[inside], return_inverse=True)[1].ravel()
-        labels = _split_labels(
-            pts, labels, radius, float(split_angle), max(int(min_points), SPLIT_MIN_POINTS)
-        )
-        big = np.ones(int(labels.max()) + 1, dtype=bool)
     crack_ids[idx] = _ids_by_size(pts, labels, big)
+    if split_angle and big.any():
+        return split_traces(xyz, crack_ids, radius, split_angle, min_points)
     return crack_ids
