@@ -2,8 +2,8 @@
 # Score a model on simulated scenes never used in training (other seeds, other scanner poses).
 #   bash scripts/evaluate_default_model.sh [MODEL] [WORKDIR] [FIRST_SEED]
 # Prints the evaluate table and writes WORKDIR/metrics-*.{md,csv,json}. The sixteen scenes are
-# seeds FIRST_SEED to FIRST_SEED + 15 (default 201-216, the test scans); 301 gives a second set
-# of the same kinds and poses, 301-316.
+# seeds FIRST_SEED to FIRST_SEED + 15 (default 201-216, the test scans); 301 and 401 give a
+# second and a third set of the same kinds and poses, 301-316 and 401-416.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 model="${1:-pointcrack3d/data/default_model.safetensors}"
