@@ -12,8 +12,8 @@ sees the averaged probabilities, e.g.
     python scripts/voxel_grid_passes.py calibrate runs/default_model/cal_1*.ply \
         --model pointcrack3d/data/default_model.safetensors --tile-points 2048 -o FILE
 
-Measured and not kept (README, "The default model"): the passes found as many cracks as one
-pass, more precisely, for twice the network time.
+Measured and not kept (README, "The default model"): two passes found 667 of the 720 cracks of
+the three test sets against 673 for one, more precisely, for twice the network time.
 """
 
 from __future__ import annotations
