@@ -7,7 +7,8 @@ probabilities averaged over the passes (as over overlapping tiles).
 Pass j (0 .. K-1) shifts the grid by j / K * METRES along each axis (default 2 passes, 0.012 m:
 about one cell of a 0.5 m tile brought to 2048 points, so the second pass is half a cell off).
 The tiles themselves are unchanged. Every command that runs the network (detect, calibrate)
-sees the averaged probabilities, e.g.
+sees the averaged probabilities; a model's point refiner scores the mean once, as calibrate
+fitted it on the mean. E.g.
 
     python scripts/voxel_grid_passes.py calibrate runs/default_model/cal_1*.ply \
         --model pointcrack3d/data/default_model.safetensors --tile-points 2048 -o FILE
@@ -26,6 +27,8 @@ import numpy as np
 import pointcrack3d.predict as predict
 import pointcrack3d.tiling as tiling
 from pointcrack3d.cli import main
+from pointcrack3d.refine import refine_probs
+from pointcrack3d.tiling import CloudFeatures
 
 _voxel_batch = tiling._voxel_batch
 _predict_cloud = predict.predict_cloud
@@ -38,16 +41,20 @@ def _shifted_voxel_batch(q, flat, starts, origins, size, n, seeds, samples, owne
 
 
 def _passes_predict(passes: int, metres: float):
-    def predict_cloud(cloud, bundle, **kwargs):
+    def predict_cloud(cloud, bundle, *, refine=True, **kwargs):
         global _shift
         total = np.zeros(len(cloud), np.float64)
         try:
             for j in range(passes):
                 _shift = np.full(3, j / passes * metres)
-                total += _predict_cloud(cloud, bundle, **kwargs)
+                total += _predict_cloud(cloud, bundle, refine=False, **kwargs)
         finally:
             _shift = np.zeros(3)
-        return (total / passes).astype(np.float32)
+        probs = (total / passes).astype(np.float32)
+        if refine and bundle.refiner is not None:  # once, on the mean, as calibrate fits it
+            feats = CloudFeatures(cloud, bundle.features, bundle.tile.descriptor_spacing)
+            probs = refine_probs(cloud.xyz, probs, feats, bundle.refiner)
+        return probs
 
     return predict_cloud
 
