@@ -131,7 +131,8 @@ def _cmd_synth(args: argparse.Namespace) -> int:
                 raise OutputExistsError(path)
     offset = () if args.survey_offset is None else args.survey_offset or DEFAULT_SURVEY_OFFSET
     config = SynthConfig(preset=args.preset, seed=args.seed, kind=args.kind, n_scans=args.scans,
-                         n_cracks=args.cracks, survey_offset=tuple(offset))  # fmt: skip
+                         n_cracks=args.cracks, spacing=args.spacing,
+                         survey_offset=tuple(offset))  # fmt: skip
     scene = scene_from_config(config)
     write_cloud(scene.cloud, out, overwrite=True)
     write_crack_truth(scene, tables[0], tables[1], overwrite=True)
@@ -172,6 +173,10 @@ def build_parser() -> argparse.ArgumentParser:
     synth.add_argument("--kind", choices=("cliff", "tunnel"), help="scene kind (default cliff)")
     synth.add_argument("--scans", type=int, help="scanner poses merged into one cloud")
     synth.add_argument("--cracks", type=int, help="number of cracks (default: the preset's)")
+    synth.add_argument("--spacing", type=float, metavar="M",
+                       help="point spacing at the nominal range, metres (default: the preset's, "
+                       "e.g. train 0.0035 cliff, 0.006 tunnel); larger samples the rock and its "
+                       "cracks more sparsely")  # fmt: skip
     synth.add_argument("--survey-offset", nargs="?", const=(), type=_offset, metavar="X,Y,Z",
                        help="add a survey offset (default 512000,7010000,100)")  # fmt: skip
     synth.add_argument("--overwrite", action="store_true", help="replace existing outputs")

@@ -285,7 +285,10 @@ def _check(r: _Recipe) -> None:
     if r.n_cracks < 0 or r.n_scans < 1:
         raise ConfigError(f"synth n_cracks={r.n_cracks}, n_scans={r.n_scans}: need >= 0 and >= 1")
     if not 0 < r.cell <= 0.05 or not 0 < r.spacing <= 0.2:
-        raise ConfigError(f"synth cell={r.cell}, spacing={r.spacing}: need 0 < cell <= 0.05 m")
+        raise ConfigError(
+            f"synth cell={r.cell}, spacing={r.spacing}: need 0 < cell <= 0.05 m and "
+            "0 < spacing <= 0.2 m"
+        )
     lo, hi = r.width_range
     if not 0 < lo <= hi:
         raise ConfigError(f"synth width_range {r.width_range}: need 0 < min <= max (metres)")

@@ -48,3 +48,18 @@ def test_synth_survey_offset_and_bad_values(tmp_path):
     assert main(["synth", str(tmp_path / "b.npz"), "--survey-offset", "1,2"]) == 2
     assert main(["synth", str(tmp_path / "c.npz"), "--kind", "cave"]) == 2
     assert main(["synth", str(tmp_path / "d.npz"), "--scans", "0"]) == 1
+
+
+def test_synth_spacing_samples_more_sparsely_and_is_recorded(tmp_path, capsys):
+    dense, sparse = tmp_path / "dense.npz", tmp_path / "sparse.npz"
+    assert main(["synth", str(dense), "--seed", "2"]) == 0
+    assert main(["synth", str(sparse), "--seed", "2", "--spacing", "0.012"]) == 0
+    np.testing.assert_array_equal(
+        read_cloud(sparse).xyz, make_scene("tiny", 2, spacing=0.012).cloud.xyz
+    )
+    n_dense, n_sparse = len(read_cloud(dense)), len(read_cloud(sparse))
+    assert n_sparse < 0.5 * n_dense  # twice the tiny preset's 0.006 m: about a quarter as many
+    assert yaml.safe_load((tmp_path / "sparse.synth.yaml").read_text())["spacing"] == 0.012
+    assert main(["synth", str(tmp_path / "bad.npz"), "--spacing", "-1"]) == 1
+    assert "0 < spacing <= 0.2 m" in capsys.readouterr().err
+    assert not (tmp_path / "bad.npz").exists()
