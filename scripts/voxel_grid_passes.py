@@ -13,8 +13,9 @@ fitted it on the mean. E.g.
     python scripts/voxel_grid_passes.py calibrate runs/default_model/cal_1*.ply \
         --model pointcrack3d/data/default_model.safetensors --tile-points 2048 -o FILE
 
-Measured and not kept (README, "The default model"): two passes found 667 of the 720 cracks of
-the three test sets against 673 for one, more precisely, for twice the network time.
+Measured and not kept (README, "The default model"), with the twelve-scan network that was then
+the shipped model: two passes found 667 of the 720 cracks of the three test sets against 673 for
+one, more precisely, for twice the network time.
 """
 
 from __future__ import annotations
