@@ -8,8 +8,12 @@ The crack points are taken to be the points inside the crack's opening. For each
    own points. The crack points are projected onto the plane, with in-plane axes along the
    crack's principal directions; projections closer than 0.1 mm are merged.
 2. **Opening mask.** The projected points are rasterised on a grid of pixels of side h (half the
-   point spacing δ, the median nearest-neighbour distance, coarser for very large cracks); a
-   pixel is open when its centre lies within δ of a point. Gaps wider than 2δ are bridged.
+   point spacing δ, coarser for very large cracks); a pixel is open when its centre lies within
+   δ of a point. Gaps wider than 2δ are bridged. δ is the larger of two median nearest-neighbour
+   distances: of the crack's points in 3D (the scan's spacing) and of their projections. The
+   walls of a deep, narrow crack project into lines whose points lie far closer together than
+   the scan's spacing across the crack, but not along it; a δ taken from the projections alone
+   would break the mask into pieces.
 3. **Trace.** The two ends are the ends of the mask's geodesic diameter (two Dijkstra sweeps).
    The trace is the cheapest path between them where a step costs its length / D², D being the
    distance to the mask edge, so it follows the crack's mid-line; it is then smoothed with a
@@ -18,8 +22,10 @@ The crack points are taken to be the points inside the crack's opening. For each
    rectangle of width w the trace runs into the corners, so the length is about L + 0.4 w.
 4. **Width.** At stations about δ apart along the trace, the opening width is the extent
    across the trace of the points within δ/2 of the station along it (and within 2D + 2δ
-   across it, so other parts of the crack are not counted), plus δ (each point stands for a
-   cell δ wide). Stations closer to an end than D (the end caps) are left out.
+   across it, so other parts of the crack are not counted), plus c, the projections' median
+   nearest-neighbour distance (each point stands for a cell c wide; c = δ on an open strip,
+   far less on steep walls, whose points reach the lips). A station with one point is δ wide;
+   one with none is left out, as are stations closer to an end than D (the end caps).
    ``width_mean_m`` and ``width_max_m`` are the mean and max over the stations.
 5. **Orientation** of the trace's first principal axis, taken pointing downwards (z is up):
    ``plunge_deg`` = angle below the horizontal, 0–90; ``trend_deg`` = azimuth of its horizontal
@@ -119,15 +125,17 @@ def _smooth(path: np.ndarray, half: int) -> np.ndarray:
     return (s[i + k + 1] - s[i - k]) / (2 * k + 1)[:, None]
 
 
-def _trace_2d(q: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Trace length, widths along the trace (end caps removed) and the trace polyline (m, 2)."""
+def _trace_2d(q: np.ndarray, spacing: float = 0.0) -> tuple[float, np.ndarray, np.ndarray]:
+    """Trace length, widths along the trace (end caps removed) and the trace polyline (m, 2)
+    of projected points ``q``; ``spacing``: the crack points' own spacing in 3D (0: unknown)."""
     # Points that project within 0.1 mm of each other (deep cracks) count once.
     q = q[np.unique(np.round(q / DEDUPE), axis=0, return_index=True)[1]]
     n = q.shape[0]
     if n < 2:
         return 0.0, np.zeros(1), q.copy()
     nn = cKDTree(q).query(q, k=2)[0][:, 1]
-    delta = float(np.median(nn))
+    cell = float(np.median(nn))  # what one point stands for across the crack, seen from above
+    delta = max(cell, spacing)
     h = min(delta, 0.5 * delta * math.sqrt(max(1.0, 4.0 * n / MAX_PIXELS)))
     rho = delta
 
@@ -205,14 +213,21 @@ def _trace_2d(q: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     inner = (s >= d_path) & (s[-1] - s >= d_path)
     if not inner.any():
         inner[:] = True
-    widths = _slab_widths(q - shift, trace, d_path, inner, delta, max(1, int(delta / h)))
+    widths = _slab_widths(q - shift, trace, d_path, inner, delta, max(1, int(delta / h)), cell)
     return length, widths, trace + shift
 
 
 def _slab_widths(
-    q: np.ndarray, trace: np.ndarray, d_path: np.ndarray, inner: np.ndarray, delta: float, step: int
+    q: np.ndarray,
+    trace: np.ndarray,
+    d_path: np.ndarray,
+    inner: np.ndarray,
+    delta: float,
+    step: int,
+    cell: float,
 ) -> np.ndarray:
-    """Opening width at trace stations: extent of the points across the trace, plus delta.
+    """Opening width at trace stations: extent of the points across the trace, plus ``cell``
+    (delta for a station of one point; a station with none is left out).
 
     A station's points are those within delta / 2 along the trace tangent and within twice the
     local half-width D (plus 2 delta) across it, so other parts of the crack are not counted.
@@ -231,7 +246,12 @@ def _slab_widths(
         rel = q[ball] - trace[stations[k]]
         along = rel @ tangent[k]
         off = (rel @ across[k])[np.abs(along) <= 0.5 * delta]
-        widths[k] = (off.max() - off.min() + delta) if off.size else delta
+        widths[k] = (
+            (off.max() - off.min() + cell) if off.size >= 2 else (delta if off.size else np.nan)
+        )
+    if np.isnan(widths).all():
+        return np.full(1, delta)
+    widths = widths[~np.isnan(widths)]
     return widths
 
 
@@ -307,7 +327,8 @@ def measure_cracks(
         flat = local - np.outer(local @ normal, normal)
         in_plane = _pca_axes(flat)[:, :2] if len(flat) >= 3 else axes[:, :2]
         q = flat @ in_plane
-        length, widths, trace = _trace_2d(q)
+        spacing = float(np.median(cKDTree(pts).query(pts, k=2)[0][:, 1])) if len(pts) >= 2 else 0.0
+        length, widths, trace = _trace_2d(q, spacing)
         trace3 = trace @ in_plane.T
         direction = _pca_axes(trace3)[:, 0] if len(trace3) >= 2 else in_plane[:, 0]
         trend, plunge = _trend_plunge(direction)

@@ -117,6 +117,33 @@ def test_deep_crack_needs_the_surface_plane():
     assert row.plunge_deg < 2.0
 
 
+@pytest.mark.parametrize("width", [0.02, 0.04, 0.1])
+def test_narrow_deep_walls_keep_the_scan_spacing(width):
+    # A scanner sees a deep crack as its two walls, sampled every 5 mm down their slope. Seen
+    # from above, a wall 30 cm deep and half the opening wide squeezes that spacing to under a
+    # millimetre across the crack, while it stays 5 mm along it: the opening must still be
+    # measured at the scan's own spacing. (Steep walls put points right at the lips, so the
+    # width comes out up to one spacing wide: 1 cm here measures 1.57 cm.)
+    depth = 0.3
+    s = np.arange(SPACING / 2, 1.0, SPACING)
+    slope = math.hypot(width / 2, depth)
+    t = np.arange(0.0, slope, SPACING) / slope  # 0 at the lip, 1 at the bottom
+    s, t = (a.ravel() for a in np.meshgrid(s, t))
+    walls = [np.column_stack([s, side * (width / 2) * (1 - t), -depth * t]) for side in (-1, 1)]
+    crack = np.vstack(walls)
+    g = np.arange(-0.2, 1.2, SPACING)
+    sx, sy = (a.ravel() for a in np.meshgrid(g, np.arange(-0.2, 0.2, SPACING)))
+    outside = np.abs(sy) > width / 2
+    surface = np.column_stack([sx[outside], sy[outside], np.zeros(outside.sum())])
+    xyz = np.vstack([crack, surface])
+    ids = np.r_[np.ones(len(crack), dtype=int), np.zeros(len(surface), dtype=int)]
+    (row,) = measure_cracks(xyz, ids, surface_xyz=surface)
+    tol = max(0.25 * width, 0.005)
+    assert abs(row.width_mean_m - width) <= tol
+    assert abs(row.width_max_m - width) <= tol
+    assert row.length_m == pytest.approx(1.0, rel=0.10)
+
+
 def test_several_cracks_probs_and_order():
     a = on_plane(strip_2d(1.0, 0.02, None), *VERTICAL)
     b = on_plane(strip_2d(0.5, 0.05, None, seed=1), *VERTICAL) + [0, 3.0, 0]
