@@ -348,6 +348,12 @@ def _add_calibrate_parser(sub) -> None:
         help="trace splitting angle to keep fixed, 0 = off (default: choose among off, 30, 45 "
         "and 60 degrees)",
     )
+    p.add_argument(
+        "--core-step",
+        type=float,
+        metavar="STEP",
+        help="core splitting step to keep fixed, 0 = off (default: choose between off and 0.1)",
+    )
     _add_descriptor_spacing(p, "the copy keeps it")
     p.add_argument(
         "--refine",
@@ -376,6 +382,10 @@ def _split_words(angle: float) -> str:
     return f"traces split at {angle:g}°" if angle else "no trace splitting"
 
 
+def _core_words(step: float) -> str:
+    return f"cores split every {step:g}" if step else "no core splitting"
+
+
 def _cmd_calibrate(args: argparse.Namespace) -> int:
     from pointcrack3d.errors import OutputExistsError
     from pointcrack3d.model_file import default_model_path, load_model, save_model
@@ -390,6 +400,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
             "radius": "detect.radius",
             "min_points": "detect.min_points",
             "split_angle": "detect.split_angle",
+            "core_step": "detect.core_step",
             "descriptor_spacing": "detect.descriptor_spacing",
             "min_crack_precision": "train.min_crack_precision",
             "min_point_recall": "train.min_point_recall",
@@ -411,7 +422,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     print(
         f"Δ_H {meta['threshold']:.2f}, Δ_r {meta['radius']:.2f} m, Δ_n {meta['min_points']}, "
         f"Δ_S {meta['seed_threshold']:.2f}, Δ_p {meta['min_mean_prob']:.2f}, "
-        f"{_split_words(meta.get('split_angle', 0.0))} at stride "
+        f"{_split_words(meta.get('split_angle', 0.0))}, "
+        f"{_core_words(meta.get('core_step', 0.0))} at stride "
         f"{stride:g} m, {n_points} points per tile: "
         f"cr_det {scores['cr_det']:.3f}"
         f", cr_pre {scores['cr_pre']:.3f}, point recall {scores['recall']:.3f} on "
@@ -509,6 +521,13 @@ def _add_detect_parser(sub) -> None:
         "model's; 0 = off)",
     )
     p.add_argument(
+        "--core-step",
+        type=float,
+        metavar="STEP",
+        help="split cracks at their cores of higher crack probability, searched every STEP "
+        "above Δ_S (default: the model's; 0 = off)",
+    )
+    p.add_argument(
         "--stride", type=float, help="tile stride in metres (default: the model's, else tile size)"
     )
     p.add_argument(
@@ -560,6 +579,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
             "min_mean_prob": "detect.min_mean_prob",
             "seed_threshold": "detect.seed_threshold",
             "split_angle": "detect.split_angle",
+            "core_step": "detect.core_step",
             "stride": "detect.stride",
             "tile_points": "detect.n_points",
             "descriptor_spacing": "detect.descriptor_spacing",

@@ -160,6 +160,10 @@ class DetectConfig:
             axes differ by at most this many degrees (trace splitting, not in the paper,
             :mod:`pointcrack3d.cluster`); 0 = off; None = the model's own, chosen with Δ_H
             (off for a model without one).
+        core_step: Split each crack at its cores of higher crack probability, searched at
+            levels this far apart above Δ_S (core splitting, not in the paper,
+            :mod:`pointcrack3d.cluster`); 0 = off; None = the model's own, chosen with Δ_H
+            (off for a model without one).
         stride: Tile stride at detection in metres (None = the one the model's detection
             parameters were chosen at, else its tile size).
         n_points: Points per tile at detection (None = the number the model's detection
@@ -180,6 +184,7 @@ class DetectConfig:
     min_mean_prob: float | None = None
     seed_threshold: float | None = None
     split_angle: float | None = None
+    core_step: float | None = None
     stride: float | None = None
     n_points: int | None = None
     descriptor_spacing: float | None = None

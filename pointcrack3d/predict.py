@@ -137,8 +137,9 @@ def predict_cloud(
 
 
 def resolve_detect_config(config: DetectConfig, bundle: ModelBundle) -> DetectConfig:
-    """``config`` with Δ_H, Δ_r, Δ_n, Δ_p, Δ_S and the split angle filled in: the given ones,
-    else the model's, else the paper's Δ_H, Δ_r and Δ_n and neither Δ_p, Δ_S nor splitting;
+    """``config`` with Δ_H, Δ_r, Δ_n, Δ_p, Δ_S, the split angle and the core step filled in:
+    the given ones, else the model's, else the paper's Δ_H, Δ_r and Δ_n and neither Δ_p, Δ_S
+    nor splitting;
     and the tile stride and points per tile, when not given, those the model's values were
     chosen at (none recorded: its training tiles')."""
 
@@ -152,6 +153,7 @@ def resolve_detect_config(config: DetectConfig, bundle: ModelBundle) -> DetectCo
         "min_mean_prob": float(meta.get("min_mean_prob", 0.0)),
         "seed_threshold": float(meta.get("seed_threshold", 0.0)),
         "split_angle": float(meta.get("split_angle", 0.0)),
+        "core_step": float(meta.get("core_step", 0.0)),
     }
     fill.update(recorded_tiling(bundle))
     fill["descriptor_spacing"] = float(bundle.tile.descriptor_spacing or 0.0)
@@ -206,10 +208,11 @@ def detect_cloud(
     progress: bool = False,
 ) -> Detection:
     """Probabilities, crack instances (threshold Δ_H, radius Δ_r, size Δ_n, mean probability
-    Δ_p, seed threshold Δ_S, split angle) and measurements.
+    Δ_p, seed threshold Δ_S, split angle, core step) and measurements.
 
-    A ``config.threshold``, ``radius``, ``min_points``, ``min_mean_prob``, ``seed_threshold``
-    or ``split_angle`` of None takes the model's own (see :func:`resolve_detect_config`).
+    A ``config.threshold``, ``radius``, ``min_points``, ``min_mean_prob``, ``seed_threshold``,
+    ``split_angle`` or ``core_step`` of None takes the model's own (see
+    :func:`resolve_detect_config`).
     """
     from pointcrack3d.cluster import cluster_cracks
     from pointcrack3d.measure import measure_cracks, surface_near
@@ -248,6 +251,7 @@ def detect_cloud(
         min_mean_prob=config.min_mean_prob,
         seed_threshold=config.seed_threshold,
         split_angle=config.split_angle,
+        core_step=config.core_step,
     )
     t2 = time.perf_counter()
     surface = surface_near(cloud.xyz, crack_ids > 0)

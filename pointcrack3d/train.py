@@ -299,6 +299,10 @@ CALIBRATION_MIN_POINTS = (20, 15, 10, 5)
 #: Trace splitting angles ``calibrate`` tries with the values it chose (0 = off; tried first,
 #: so it stays off unless splitting ranks higher).
 CALIBRATION_SPLIT_ANGLES = (0.0, 30.0, 45.0, 60.0)
+#: Core splitting steps ``calibrate`` tries with each angle (0 = off; tried first). Finer steps
+#: split more cracks into more pieces; on the default model's calibration scans they found no
+#: more cracks than 0.1.
+CALIBRATION_CORE_STEPS = (0.0, 0.1)
 
 
 def _cluster_table(truth: np.ndarray, ids: np.ndarray, means: np.ndarray) -> dict[str, Any]:
@@ -521,10 +525,12 @@ def detection_scores(
     probs: Sequence[np.ndarray],
     values: dict[str, Any],
     split_angle: float = 0.0,
+    core_step: float = 0.0,
 ) -> dict[str, float]:
     """``cr_det``, ``cr_pre``, ``crack_f1`` and point ``recall`` of detection values on clouds
     with known crack instances (α = 0.5, pooled over the clouds), as
-    :func:`choose_detection_parameters` scores them, with trace splitting at ``split_angle``."""
+    :func:`choose_detection_parameters` scores them, with trace splitting at ``split_angle``
+    and core splitting at ``core_step``."""
     from pointcrack3d.cluster import cluster_cracks
     from pointcrack3d.metrics import crack_metrics, pool_instances
 
@@ -539,6 +545,7 @@ def detection_scores(
                 min_mean_prob=values["min_mean_prob"],
                 seed_threshold=values["seed_threshold"],
                 split_angle=split_angle,
+                core_step=core_step,
             )
             for cloud, p in zip(clouds, probs, strict=True)
         ]
@@ -562,17 +569,23 @@ def _split_choice(
     angles: Sequence[float],
     min_precision: float,
     min_recall: float,
-) -> tuple[float, dict[str, dict[str, float]]]:
-    """The trace splitting angle among ``angles`` that ranks highest with the chosen values
-    (ties: the earlier), and every angle's scores keyed by its angle."""
-    best, best_key, scores = float(angles[0]), None, {}
-    for angle in angles:
-        s = detection_scores(clouds, probs, values, float(angle))
-        scores[f"{float(angle):g}"] = s
-        key = _rank(s["cr_det"], s["cr_pre"], s["crack_f1"], s["recall"], min_precision, min_recall)
-        if best_key is None or key > best_key:
-            best, best_key = float(angle), key
-    return best, scores
+    steps: Sequence[float] = (0.0,),
+) -> tuple[float, float, dict[str, dict[str, float]]]:
+    """The trace splitting angle among ``angles`` and core step among ``steps`` that rank
+    highest with the chosen values (ties: the earlier step, then the earlier angle), and every
+    pair's scores keyed by its angle (with ``/core STEP`` after it where the step is not 0)."""
+    best, best_key, scores = (float(angles[0]), float(steps[0])), None, {}
+    for step in steps:
+        for angle in angles:
+            s = detection_scores(clouds, probs, values, float(angle), float(step))
+            name = f"{float(angle):g}" + (f"/core {float(step):g}" if step else "")
+            scores[name] = s
+            key = _rank(
+                s["cr_det"], s["cr_pre"], s["crack_f1"], s["recall"], min_precision, min_recall
+            )
+            if best_key is None or key > best_key:
+                best, best_key = (float(angle), float(step)), key
+    return best[0], best[1], scores
 
 
 def calibrate_detection(
@@ -587,12 +600,14 @@ def calibrate_detection(
     :data:`CALIBRATION_MIN_POINTS`), ``config.train.min_crack_precision`` and
     ``min_point_recall``: what matters is cracks found, with few false ones, which the point
     F1 that chose the model's threshold weighs neither. With those values it then keeps the
-    trace splitting angle that ranks highest (``config.detect.split_angle``, or each of
-    :data:`CALIBRATION_SPLIT_ANGLES`; off first, so it wins ties).
+    trace splitting angle and core splitting step that rank highest
+    (``config.detect.split_angle``, or each of :data:`CALIBRATION_SPLIT_ANGLES`, with
+    ``config.detect.core_step``, or each of :data:`CALIBRATION_CORE_STEPS`; off first, so it
+    wins ties).
 
     Returns:
         ``threshold``, ``radius``, ``min_points``, ``seed_threshold``, ``min_mean_prob``,
-        ``split_angle``, ``calibration`` (its scores, with every angle's under
+        ``split_angle``, ``core_step``, ``calibration`` (its scores, with every pair's under
         ``split_angles`` where several were tried, and the crack precision and point recall
         asked for; ``refiner``: off, kept, not kept or not fitted, with the other choice's
         scores under ``without_refiner`` or ``with_refiner``), and ``refiner``
@@ -636,13 +651,18 @@ def calibrate_detection(
             scores, verdict = {**scores, "with_refiner": other_scores}, "not kept"
     scores["refiner"] = verdict
     angles = CALIBRATION_SPLIT_ANGLES if dc.split_angle is None else (float(dc.split_angle),)
-    angle, by_angle = 0.0, {}
-    if angles != (0.0,):  # off, as asked: nothing to score
-        angle, by_angle = _split_choice(clouds, probs, chosen, angles, min_precision, min_recall)
+    steps = CALIBRATION_CORE_STEPS if dc.core_step is None else (float(dc.core_step),)
+    angle, step, by_angle = 0.0, 0.0, {}
+    if angles != (0.0,) or steps != (0.0,):  # both off, as asked: nothing to score
+        angle, step, by_angle = _split_choice(
+            clouds, probs, chosen, angles, min_precision, min_recall, steps
+        )
     chosen["split_angle"] = angle
-    if angle:  # the scores split at the chosen angle
-        scores.update({k: by_angle[f"{angle:g}"][k] for k in ("cr_det", "cr_pre", "crack_f1")})
-    if len(angles) > 1:  # and every angle's beside them
+    chosen["core_step"] = step
+    if angle or step:  # the scores split at the chosen angle and step
+        name = f"{angle:g}" + (f"/core {step:g}" if step else "")
+        scores.update({k: by_angle[name][k] for k in ("cr_det", "cr_pre", "crack_f1", "recall")})
+    if len(angles) * len(steps) > 1:  # and every pair's beside them
         scores["split_angles"] = by_angle
     n_cracks = int(sum(np.unique(c.instance[c.instance > 0]).size for c in clouds))
     # Detection then tiles as the values were chosen.

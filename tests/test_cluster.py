@@ -10,7 +10,14 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial.distance import pdist, squareform
 
-from pointcrack3d.cluster import cluster_cracks, euclidean_clusters, grow_clusters, split_traces
+from pointcrack3d.cluster import (
+    CORE_MIN_POINTS,
+    cluster_cracks,
+    euclidean_clusters,
+    grow_clusters,
+    split_cores,
+    split_traces,
+)
 from pointcrack3d.errors import BadInputError
 
 
@@ -322,6 +329,63 @@ def test_split_traces_is_independent_of_point_order():
     np.testing.assert_array_equal(
         cluster_cracks(xyz[perm], probs[perm], 0.5, 0.02, 5, split_angle=30.0), ids[perm]
     )
+
+
+def _bridged() -> tuple[np.ndarray, np.ndarray]:
+    """Two cracks in line along x, 5 mm apart, certain (0.9), joined by a bridge of eight
+    points at 0.55 (x = 0.005 ... 0.04)."""
+    x = np.round(np.arange(-0.3, 0.3001, 0.005), 4)
+    probs = np.where((x > 0) & (x < 0.045), 0.55, 0.9)
+    return np.c_[x, np.zeros_like(x), np.zeros_like(x)], probs
+
+
+def test_split_cores_parts_cracks_joined_by_a_faint_bridge():
+    xyz, probs = _bridged()
+    x = xyz[:, 0]
+    # Seeds at 0.5 take the bridge in: one cluster
+    assert np.unique(cluster_cracks(xyz, probs, 0.45, 0.02, 5, seed_threshold=0.5)).tolist() == [1]
+    # The level 0.6 leaves two cores; each bridge point joins the nearer along the cluster
+    ids = cluster_cracks(xyz, probs, 0.45, 0.02, 5, seed_threshold=0.5, core_step=0.1)
+    np.testing.assert_array_equal(ids, np.where(x <= 0.02, 1, 2))  # 66 points, then 55
+    # Without seeded growth the levels start at Δ_H: the same two cracks
+    np.testing.assert_array_equal(cluster_cracks(xyz, probs, 0.5, 0.02, 5, core_step=0.1), ids)
+    # split_cores alone, on cluster labels
+    labels = split_cores(xyz, probs, np.zeros(len(xyz), int), 0.5, 0.1, 0.02)
+    np.testing.assert_array_equal(labels, np.where(x <= 0.02, 0, 1))
+    # A core of fewer than CORE_MIN_POINTS points is no core: a bridge to a short crack stays
+    short = x <= 0.04 + CORE_MIN_POINTS * 0.005 - 0.001  # 9 certain points past the bridge
+    ids = cluster_cracks(xyz[short], probs[short], 0.45, 0.02, 5, seed_threshold=0.5, core_step=0.1)
+    assert np.unique(ids).tolist() == [1]
+
+
+def test_split_cores_keeps_a_crack_whose_dips_are_narrower_than_the_radius():
+    # Probabilities alternating 0.95 / 0.65 along one crack: at every level above 0.65 the
+    # points left are 1 cm apart, within Δ_r, so one core.
+    x = np.arange(0.0, 0.5, 0.005)
+    xyz = np.c_[x, np.zeros_like(x), np.zeros_like(x)]
+    probs = np.where(np.arange(len(x)) % 2 == 0, 0.95, 0.65)
+    ids = cluster_cracks(xyz, probs, 0.45, 0.02, 5, seed_threshold=0.5, core_step=0.05)
+    assert np.unique(ids).tolist() == [1]
+
+
+def test_split_cores_is_independent_of_point_order():
+    xyz, probs = _bridged()
+    rng = np.random.default_rng(8)
+    xyz = xyz + rng.normal(0, 0.0003, xyz.shape)
+    ids = cluster_cracks(xyz, probs, 0.45, 0.02, 5, seed_threshold=0.5, core_step=0.1)
+    assert ids.max() == 2
+    perm = rng.permutation(len(xyz))
+    got = cluster_cracks(xyz[perm], probs[perm], 0.45, 0.02, 5, seed_threshold=0.5, core_step=0.1)
+    np.testing.assert_array_equal(got, ids[perm])
+
+
+def test_split_cores_bad_steps():
+    xyz, probs = _bridged()
+    for bad in (-0.1, 1.0, float("nan")):
+        with pytest.raises(BadInputError, match="core_step"):
+            cluster_cracks(xyz, probs, 0.45, 0.02, 5, core_step=bad)
+    with pytest.raises(BadInputError, match="core step"):
+        split_cores(xyz, probs, np.zeros(len(xyz), int), 0.5, 0.0, 0.02)
 
 
 def test_split_traces_off_and_bad_angles():

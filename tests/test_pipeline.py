@@ -122,7 +122,7 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     reference.instance = crack_instances(reference)
     want = calibrate_detection(original, [reference], config)
     keys = ("threshold", "radius", "min_points", "seed_threshold", "min_mean_prob", "stride")
-    keys += ("split_angle",)
+    keys += ("split_angle", "core_step")
     for key in (*keys, "n_points"):
         assert got.meta[key] == want[key], key
     assert got.meta["calibrated_on"] == [str(held_out)]
@@ -132,7 +132,7 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     used = load_config(tmp_path / "det" / "detect.config.yaml").detect
     assert (used.threshold, used.radius, used.stride) == (want["threshold"], want["radius"], 0.25)
     assert (used.n_points, used.min_points) == (384, want["min_points"])
-    assert used.split_angle == want["split_angle"]
+    assert (used.split_angle, used.core_step) == (want["split_angle"], want["core_step"])
     # calibrating the calibrated model again keeps its tiling unless told otherwise
     again = tmp_path / "again.safetensors"
     argv_again = ["calibrate", str(held_out), "--model", str(out), "-o", str(again)]
@@ -148,6 +148,12 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     assert main(argv_again + ["--split-angle", "0", "--overwrite"] + _set_args(SMALL)) == 0
     assert "no trace splitting" in capsys.readouterr().out
     assert load_model(again).meta["split_angle"] == 0.0
+    assert "split_angles" in load_model(again).meta["calibration"]  # core steps still chosen
+    # and with --core-step as well, nothing is left to choose
+    argv_fixed = ["--split-angle", "0", "--core-step", "0", "--overwrite"]
+    assert main(argv_again + argv_fixed + _set_args(SMALL)) == 0
+    assert "no trace splitting, no core splitting" in capsys.readouterr().out
+    assert load_model(again).meta["core_step"] == 0.0
     assert "split_angles" not in load_model(again).meta["calibration"]
     # the crack precision and point recall asked for are recorded
     argv_floors = ["--min-crack-precision", "0.6", "--min-point-recall", "0.9", "--overwrite"]
@@ -236,9 +242,11 @@ def test_detection_values_of_a_model_without_its_own_are_the_papers(trained):
     for key in ("threshold", "radius", "min_points", "min_mean_prob", "seed_threshold"):
         del bundle.meta[key]
     bundle.meta.pop("split_angle", None)  # model files from before trace splitting
+    bundle.meta.pop("core_step", None)  # and before core splitting
     got = resolve_detect_config(DetectConfig(), bundle)
     assert (got.threshold, got.radius, got.min_points) == (0.59, 0.04, 20)
     assert (got.min_mean_prob, got.seed_threshold, got.split_angle) == (0.0, 0.0, 0.0)
+    assert got.core_step == 0.0
     # given values win over the model's and the paper's
     bundle.meta["min_points"] = 15
     assert resolve_detect_config(DetectConfig(), bundle).min_points == 15
@@ -382,14 +390,23 @@ def test_detect_labels_every_point_in_order(scan, trained, tmp_path):
     # --seed-threshold and --radius reach the clustering: the ids are cluster_cracks' own
     seeded = tmp_path / "seeded"
     args = ["--threshold", "0.3", "--seed-threshold", "0.6", "--radius", "0.03"]
-    args += ["--split-angle", "30"]
+    args += ["--split-angle", "30", "--core-step", "0.1"]
     assert _detect(scan, seeded, trained / "model.safetensors", *args) == 0
     used = load_config(seeded / "detect.config.yaml").detect
     assert (used.threshold, used.seed_threshold, used.radius) == (0.3, 0.6, 0.03)
     assert used.split_angle == 30.0 and resolved.split_angle == meta.get("split_angle", 0.0)
+    assert used.core_step == 0.1 and resolved.core_step == meta.get("core_step", 0.0)
     got = read_cloud(seeded / "scan.cracks.ply").fields
     expect = cluster_cracks(
-        cloud.xyz, got["crack_prob"], 0.3, 0.03, used.min_points, used.min_mean_prob, 0.6, 30.0
+        cloud.xyz,
+        got["crack_prob"],
+        0.3,
+        0.03,
+        used.min_points,
+        used.min_mean_prob,
+        0.6,
+        30.0,
+        core_step=0.1,
     )
     np.testing.assert_array_equal(got["crack_id"], expect)
     # Δ_H = 0 makes every point a crack point; Δ_p = 1 then keeps no cluster, Δ_p = 0 all

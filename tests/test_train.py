@@ -363,11 +363,32 @@ def test_calibration_splits_traces_where_that_finds_more_cracks():
     assert {k: unsplit[k] for k in ("cr_det", "cr_pre", "recall")} == {
         k: values["scores"][k] for k in ("cr_det", "cr_pre", "recall")
     }
-    angle, scores = _split_choice([cloud], [probs], values, (0.0, 30.0, 45.0), 0.5, 0.0)
-    assert angle == 30.0  # the first that finds both; off ranks lower
+    angle, step, scores = _split_choice([cloud], [probs], values, (0.0, 30.0, 45.0), 0.5, 0.0)
+    assert (angle, step) == (30.0, 0.0)  # the first that finds both; off ranks lower
     assert scores["0"]["cr_det"] == 0.5 and scores["30"]["cr_det"] == 1.0
     assert scores["30"]["cr_pre"] == 1.0 and scores["30"]["recall"] == 1.0
     # Where splitting finds nothing more, it stays off
     lone = PointCloud(xyz=one, labels=np.ones(121, np.int32), instance=np.ones(121, np.int32))
-    angle, _ = _split_choice([lone], [np.ones(121)], values, (0.0, 30.0), 0.5, 0.0)
-    assert angle == 0.0
+    angle, step, _ = _split_choice([lone], [np.ones(121)], values, (0.0, 30.0), 0.5, 0.0)
+    assert (angle, step) == (0.0, 0.0)
+
+
+def test_calibration_splits_cores_where_that_finds_more_cracks():
+    from pointcrack3d.train import _split_choice
+
+    # Two cracks in line, certain (0.9), joined by a bridge of eight points at 0.55: above
+    # Δ_S = 0.5, so one cluster, which hits crack 1 alone (66 of its 120 points).
+    x = np.round(np.arange(-0.3, 0.3001, 0.005), 4)
+    probs = np.where((x > 0) & (x < 0.045), 0.55, 0.9)
+    instance = np.where(x <= 0.02, 1, 2).astype(np.int32)
+    cloud = PointCloud(
+        xyz=np.c_[x, np.zeros_like(x), np.zeros_like(x)],
+        labels=np.ones(len(x), np.int32),
+        instance=instance,
+    )
+    values = {"threshold": 0.45, "radius": 0.02, "min_points": 5, "min_mean_prob": 0.0}
+    values["seed_threshold"] = 0.5
+    angle, step, scores = _split_choice([cloud], [probs], values, (0.0, 30.0), 0.5, 0.0, (0.0, 0.1))
+    assert (angle, step) == (0.0, 0.1)  # the first pair that finds both
+    assert scores["0"]["cr_det"] == 0.5 and scores["30"]["cr_det"] == 0.5
+    assert scores["0/core 0.1"]["cr_det"] == 1.0 and scores["0/core 0.1"]["cr_pre"] == 1.0
