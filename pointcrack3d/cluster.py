@@ -63,9 +63,9 @@ from pointcrack3d.errors import BadInputError
 __all__ = [
     "cluster_cracks",
     "euclidean_clusters",
-    "split_cores",
     "grow_clusters",
     "mean_probabilities",
+    "split_cores",
     "split_traces",
 ]
 
@@ -505,19 +505,20 @@ def _split_labels(
     return np.unique(out, return_inverse=True)[1].ravel()
 
 
-def _cores(pts, probs, members, level, step, radius, out) -> None:
-    """Append to ``out`` the cores (index arrays) of one component, searched from ``level``."""
-    while level < 1.0:
-        sub = members[probs[members] >= level]
+def _cores(pts, probs, members, base, step, k, radius, out) -> None:
+    """Append to ``out`` the cores (index arrays) of one component, searched from the level
+    ``base + k * step`` up."""
+    while base + k * step < 1.0:
+        sub = members[probs[members] >= base + k * step]
         if sub.size < CORE_MIN_POINTS:
             break
         lab = euclidean_clusters(pts[sub], radius)
         big = np.flatnonzero(np.bincount(lab) >= CORE_MIN_POINTS)
         if big.size >= 2:
             for b in big:
-                _cores(pts, probs, sub[lab == b], level + step, step, radius, out)
+                _cores(pts, probs, sub[lab == b], base, step, k + 1, radius, out)
             return
-        level += step
+        k += 1
     out.append(members)
 
 
@@ -582,7 +583,7 @@ def split_cores(
         members = order[bounds[cluster] : bounds[cluster + 1]]
         sub = xyz[members]
         cores: list[np.ndarray] = []
-        _cores(sub, probs[members], np.arange(members.size), base + step, step, radius, cores)
+        _cores(sub, probs[members], np.arange(members.size), base, step, 1, radius, cores)
         if len(cores) < 2:
             continue
         grown = _share_out(sub, cores, radius)
