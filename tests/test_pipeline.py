@@ -451,6 +451,21 @@ def test_bad_model_file_is_a_clear_error(scan, tmp_path, capsys):
     assert _detect(scan, tmp_path / "o", tmp_path / "missing.safetensors") == 1
 
 
+def test_detect_checks_its_detection_values_before_starting(scan, trained, tmp_path, capsys):
+    model = trained / "model.safetensors"
+    for flag, value, name in (
+        ("--core-step", "1.5", "core_step"),
+        ("--split-angle", "100", "split_angle"),
+        ("--radius", "0", "radius"),
+        ("--min-points", "0", "min_points"),
+    ):
+        out = tmp_path / name
+        assert _detect(scan, out, model, flag, value) == 1
+        err = capsys.readouterr().err
+        assert name in err and "Traceback" not in err
+        assert not out.exists()  # no network time spent, no file written
+
+
 def test_detect_checks_every_scan_before_starting(scan, tmp_path, capsys):
     out = tmp_path / "out"
     assert main(["detect", str(scan), str(tmp_path / "missing.ply"), "-o", str(out)]) == 1
