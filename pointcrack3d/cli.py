@@ -553,30 +553,11 @@ def _add_detect_parser(sub) -> None:
     p.set_defaults(func=_cmd_detect)
 
 
-def _check_detection_values(dc) -> None:
-    """Raise the clustering's own error for a bad Δ_H, Δ_r, Δ_n, Δ_p, Δ_S, split angle or core
-    step, by clustering one certain point with them."""
-    import numpy as np
-
-    from pointcrack3d.cluster import cluster_cracks
-
-    cluster_cracks(
-        np.zeros((1, 3)),
-        np.ones(1),
-        dc.threshold,
-        dc.radius,
-        dc.min_points,
-        min_mean_prob=dc.min_mean_prob,
-        seed_threshold=dc.seed_threshold,
-        split_angle=dc.split_angle,
-        core_step=dc.core_step,
-    )
-
-
 def _cmd_detect(args: argparse.Namespace) -> int:
     import time
     from dataclasses import replace
 
+    from pointcrack3d.cluster import check_cluster_values
     from pointcrack3d.config import save_config
     from pointcrack3d.errors import OutputExistsError
     from pointcrack3d.io import format_of
@@ -625,7 +606,16 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     model_path = Path(args.model) if args.model else default_model_path()
     bundle = load_model(model_path, device=resolve_device(config.detect.device))
     config = replace(config, detect=resolve_detect_config(config.detect, bundle))
-    _check_detection_values(config.detect)  # before any network time or file
+    dc = config.detect  # refused before any network time or file
+    check_cluster_values(
+        dc.threshold,
+        dc.min_points,
+        dc.min_mean_prob,
+        dc.seed_threshold,
+        dc.split_angle,
+        dc.core_step,
+        radius=dc.radius,
+    )
     out.mkdir(parents=True, exist_ok=True)
     resolved = out / "detect.config.yaml"
     save_config(config, resolved)

@@ -61,6 +61,7 @@ import numpy as np
 from pointcrack3d.errors import BadInputError
 
 __all__ = [
+    "check_cluster_values",
     "cluster_cracks",
     "euclidean_clusters",
     "grow_clusters",
@@ -649,6 +650,36 @@ def mean_probabilities(labels: np.ndarray, probs: np.ndarray) -> np.ndarray:
     return np.bincount(labels, weights=probs.astype(np.float64)) / np.maximum(counts, 1)
 
 
+def check_cluster_values(
+    threshold: float,
+    min_points: int,
+    min_mean_prob: float = 0.0,
+    seed_threshold: float | None = None,
+    split_angle: float = 0.0,
+    core_step: float = 0.0,
+    radius: float | None = None,
+) -> None:
+    """Raise :class:`BadInputError` for a value :func:`cluster_cracks` would refuse, before any
+    clustering work; ``radius`` is checked when given (:func:`cluster_cracks` leaves it to the
+    clustering, which meets it only where there are crack points)."""
+    if not np.isfinite(threshold):
+        raise BadInputError(None, f"threshold must be finite, got {threshold!r}")
+    if int(min_points) != min_points or min_points < 1:
+        raise BadInputError(None, f"min_points must be an integer >= 1, got {min_points!r}")
+    if not np.isfinite(min_mean_prob):
+        raise BadInputError(None, f"min_mean_prob must be finite, got {min_mean_prob!r}")
+    if seed_threshold is not None and not np.isfinite(seed_threshold):
+        raise BadInputError(None, f"seed_threshold must be finite, got {seed_threshold!r}")
+    if not np.isfinite(core_step) or not 0 <= core_step < 1:
+        raise BadInputError(None, f"core_step must be in [0, 1) (0 = off), got {core_step!r}")
+    if not np.isfinite(split_angle) or not 0 <= split_angle < 90:
+        raise BadInputError(
+            None, f"split_angle must be in [0, 90) degrees (0 = off), got {split_angle!r}"
+        )
+    if radius is not None:
+        _check_radius(radius)
+
+
 def cluster_cracks(
     xyz: np.ndarray,
     probs: np.ndarray,
@@ -693,20 +724,9 @@ def cluster_cracks(
     probs = _per_point(xyz, probs, "probs")
     if np.isnan(probs).any():
         raise BadInputError(None, f"probs holds {int(np.isnan(probs).sum())} NaN value(s)")
-    if not np.isfinite(threshold):
-        raise BadInputError(None, f"threshold must be finite, got {threshold!r}")
-    if int(min_points) != min_points or min_points < 1:
-        raise BadInputError(None, f"min_points must be an integer >= 1, got {min_points!r}")
-    if not np.isfinite(min_mean_prob):
-        raise BadInputError(None, f"min_mean_prob must be finite, got {min_mean_prob!r}")
-    if seed_threshold is not None and not np.isfinite(seed_threshold):
-        raise BadInputError(None, f"seed_threshold must be finite, got {seed_threshold!r}")
-    if not np.isfinite(core_step) or not 0 <= core_step < 1:
-        raise BadInputError(None, f"core_step must be in [0, 1) (0 = off), got {core_step!r}")
-    if not np.isfinite(split_angle) or not 0 <= split_angle < 90:
-        raise BadInputError(
-            None, f"split_angle must be in [0, 90) degrees (0 = off), got {split_angle!r}"
-        )
+    check_cluster_values(
+        threshold, min_points, min_mean_prob, seed_threshold, split_angle, core_step
+    )
 
     crack_ids = np.zeros(xyz.shape[0], dtype=np.int32)
     idx = np.flatnonzero(probs >= threshold)

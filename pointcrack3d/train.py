@@ -562,6 +562,12 @@ def detection_scores(
     }
 
 
+def _split_key(angle: float, step: float) -> str:
+    """Key of a (split angle, core step) pair's scores: the angle, then ``/core STEP`` where
+    the step is not 0."""
+    return f"{float(angle):g}" + (f"/core {float(step):g}" if step else "")
+
+
 def _split_choice(
     clouds: Sequence[PointCloud],
     probs: Sequence[np.ndarray],
@@ -578,8 +584,7 @@ def _split_choice(
     for step in steps:
         for angle in angles:
             s = detection_scores(clouds, probs, values, float(angle), float(step))
-            name = f"{float(angle):g}" + (f"/core {float(step):g}" if step else "")
-            scores[name] = s
+            scores[_split_key(angle, step)] = s
             key = _rank(
                 s["cr_det"], s["cr_pre"], s["crack_f1"], s["recall"], min_precision, min_recall
             )
@@ -660,8 +665,8 @@ def calibrate_detection(
     chosen["split_angle"] = angle
     chosen["core_step"] = step
     if angle or step:  # the scores split at the chosen angle and step
-        name = f"{angle:g}" + (f"/core {step:g}" if step else "")
-        scores.update({k: by_angle[name][k] for k in ("cr_det", "cr_pre", "crack_f1", "recall")})
+        chosen_scores = by_angle[_split_key(angle, step)]
+        scores.update({k: chosen_scores[k] for k in ("cr_det", "cr_pre", "crack_f1", "recall")})
     if len(angles) * len(steps) > 1:  # and every pair's beside them
         scores["split_angles"] = by_angle
     n_cracks = int(sum(np.unique(c.instance[c.instance > 0]).size for c in clouds))
