@@ -38,6 +38,7 @@ The crack points are taken to be the points inside the crack's opening. For each
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import math
 from collections.abc import Sequence
@@ -45,7 +46,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.sparse import coo_matrix
+from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
@@ -64,6 +65,14 @@ PLANE_PROBES = 64
 MAX_PIXELS = 400_000
 #: Projected points closer than this (metres) are merged before measuring.
 DEDUPE = 1e-4
+#: Trace stations whose neighbourhoods are gathered at once (bounds memory on huge cracks).
+STATION_BLOCK = 256
+#: Tree queries of at least this many points run on every core (smaller ones are not worth it).
+PARALLEL_QUERY = 20_000
+
+
+def _workers(n: int) -> int:
+    return -1 if n >= PARALLEL_QUERY else 1
 
 
 @dataclass(frozen=True)
@@ -129,7 +138,10 @@ def _trace_2d(q: np.ndarray, spacing: float = 0.0) -> tuple[float, np.ndarray, n
     """Trace length, widths along the trace (end caps removed) and the trace polyline (m, 2)
     of projected points ``q``; ``spacing``: the crack points' own spacing in 3D (0: unknown)."""
     # Points that project within 0.1 mm of each other (deep cracks) count once.
-    q = q[np.unique(np.round(q / DEDUPE), axis=0, return_index=True)[1]]
+    grid = np.round(q / DEDUPE).astype(np.int64)
+    grid -= grid.min(axis=0) if len(grid) else 0
+    key = grid[:, 0] * (int(grid[:, 1].max(initial=0)) + 1) + grid[:, 1]  # row order kept
+    q = q[np.unique(key, return_index=True)[1]]
     n = q.shape[0]
     if n < 2:
         return 0.0, np.zeros(1), q.copy()
@@ -139,18 +151,23 @@ def _trace_2d(q: np.ndarray, spacing: float = 0.0) -> tuple[float, np.ndarray, n
     h = min(delta, 0.5 * delta * math.sqrt(max(1.0, 4.0 * n / MAX_PIXELS)))
     rho = delta
 
-    # Candidate pixels around each point, kept when their centre is within rho of a point.
+    # Candidate pixels around each point's pixel, kept when their centre is within rho of a
+    # point. Only offsets whose centre can come within rho of some point of the home pixel.
     k = int(math.ceil(rho / h)) + 1
     ij = np.floor(q / h).astype(np.int64)
     lo = ij.min(axis=0) - k - 2
     ij -= lo
     width = int(ij[:, 1].max()) + k + 3
     di, dj = np.meshgrid(np.arange(-k, k + 1), np.arange(-k, k + 1), indexing="ij")
-    base = ij[:, 0] * width + ij[:, 1]
-    cand = np.unique((base[:, None] + (di * width + dj).ravel()[None, :]).ravel())
+    gap = np.maximum(np.abs(di) - 0.5, 0.0) ** 2 + np.maximum(np.abs(dj) - 0.5, 0.0) ** 2
+    offsets = (di * width + dj)[gap * h * h <= (rho * (1 + 1e-6)) ** 2]
+    base = np.unique(ij[:, 0] * width + ij[:, 1])
+    cand = np.unique((base[:, None] + offsets[None, :]).ravel())
     centres = np.column_stack(((cand // width + 0.5) * h, (cand % width + 0.5) * h))
     shift = lo * h
-    near = cKDTree(q - shift).query(centres, distance_upper_bound=rho * (1 + 1e-9))[0]
+    near = cKDTree(q - shift).query(
+        centres, distance_upper_bound=rho * (1 + 1e-9), workers=_workers(cand.size)
+    )[0]
     keep = np.isfinite(near)
     keys = cand[keep]  # sorted
     xy = centres[keep]
@@ -165,7 +182,7 @@ def _trace_2d(q: np.ndarray, spacing: float = 0.0) -> tuple[float, np.ndarray, n
     ring = (keys[:, None] + four[None, :]).ravel()
     ring = np.unique(ring[lookup(ring) < 0])
     ring_xy = np.column_stack(((ring // width + 0.5) * h, (ring % width + 0.5) * h))
-    dist = cKDTree(ring_xy).query(xy)[0] - 0.5 * h
+    dist = cKDTree(ring_xy).query(xy, workers=_workers(m))[0] - 0.5 * h
 
     # 8-neighbour grid graph, plus bridges from every other component to the largest one.
     rows, cols, lens = [], [], []
@@ -176,27 +193,28 @@ def _trace_2d(q: np.ndarray, spacing: float = 0.0) -> tuple[float, np.ndarray, n
         cols.append(nb[ok])
         lens.append(np.full(int(ok.sum()), length))
     r, c, ln = np.concatenate(rows), np.concatenate(cols), np.concatenate(lens)
-    n_comp, comp = connected_components(coo_matrix((ln, (r, c)), shape=(m, m)), directed=False)
+    graph = csr_matrix((ln, (r, c)), shape=(m, m))
+    n_comp, comp = connected_components(graph, directed=False)
     if n_comp > 1:
         main = np.argmax(np.bincount(comp))
         in_main = np.flatnonzero(comp == main)
         others = np.flatnonzero(comp != main)
         d_o, j_o = cKDTree(xy[in_main]).query(xy[others])
-        best = {}
-        for idx, cc in enumerate(comp[others]):
-            if cc not in best or d_o[idx] < d_o[best[cc]]:
-                best[cc] = idx
-        sel = np.array(list(best.values()))
+        # Per other component, its pixel nearest to the largest one (the first of equals).
+        by = np.lexsort((d_o, comp[others]))
+        sel = by[np.r_[True, np.diff(comp[others][by]) != 0]]
         r = np.concatenate([r, others[sel]])
         c = np.concatenate([c, in_main[j_o[sel]]])
         ln = np.concatenate([ln, d_o[sel]])
-    graph = coo_matrix((ln, (r, c)), shape=(m, m)).tocsr()
+        graph = csr_matrix((ln, (r, c)), shape=(m, m))
     d0 = dijkstra(graph, directed=False, indices=0)
     a = int(np.argmax(d0))
     da = dijkstra(graph, directed=False, indices=a)
     b = int(np.argmax(da))
-    mean_d = 0.5 * (dist[r] + dist[c])
-    cost = coo_matrix((ln / mean_d**2, (r, c)), shape=(m, m)).tocsr()
+    # The same edges, each costing its length / D^2 (D: mean distance to the edge at its ends).
+    cost = graph.copy()
+    ends = np.repeat(np.arange(m), np.diff(graph.indptr))
+    cost.data = graph.data / (0.5 * (dist[ends] + dist[graph.indices])) ** 2
     _, pred = dijkstra(cost, directed=False, indices=a, return_predecessors=True)
     path = [b]
     while path[-1] != a:
@@ -237,22 +255,46 @@ def _slab_widths(
     tangent = trace[np.minimum(stations + 1, n - 1)] - trace[np.maximum(stations - 1, 0)]
     norm = np.linalg.norm(tangent, axis=1)
     tangent = tangent / np.where(norm > 0, norm, 1.0)[:, None]
-    across = np.column_stack([-tangent[:, 1], tangent[:, 0]])
     reach = 2.0 * d_path[stations] + 2.0 * delta
     tree = cKDTree(q)
-    balls = tree.query_ball_point(trace[stations], reach)
-    widths = np.zeros(stations.size)
-    for k, ball in enumerate(balls):
-        rel = q[ball] - trace[stations[k]]
-        along = rel @ tangent[k]
-        off = (rel @ across[k])[np.abs(along) <= 0.5 * delta]
-        widths[k] = (
-            (off.max() - off.min() + cell) if off.size >= 2 else (delta if off.size else np.nan)
-        )
-    if np.isnan(widths).all():
-        return np.full(1, delta)
-    widths = widths[~np.isnan(widths)]
-    return widths
+    blocks = [slice(i, i + STATION_BLOCK) for i in range(0, stations.size, STATION_BLOCK)]
+    widths = [
+        _station_widths(q, tree, trace[stations[b]], reach[b], tangent[b], delta, cell)
+        for b in blocks
+    ]
+    widths = np.concatenate(widths) if widths else np.zeros(0)
+    return widths if widths.size else np.full(1, delta)
+
+
+def _station_widths(
+    q: np.ndarray,
+    tree: cKDTree,
+    centre: np.ndarray,
+    reach: np.ndarray,
+    tangent: np.ndarray,
+    delta: float,
+    cell: float,
+) -> np.ndarray:
+    """Widths of a block of stations (see :func:`_slab_widths`), those with no point left out."""
+    balls = tree.query_ball_point(centre, reach, return_sorted=False)
+    sizes = np.fromiter((len(b) for b in balls), dtype=np.int64, count=len(balls))
+    if sizes.sum() == 0:
+        return np.zeros(0)
+    station = np.repeat(np.arange(len(balls)), sizes)
+    members = np.fromiter(itertools.chain.from_iterable(balls), np.int64, int(sizes.sum()))
+    rel = q[members] - centre[station]
+    along = rel[:, 0] * tangent[station, 0] + rel[:, 1] * tangent[station, 1]
+    inside = np.abs(along) <= 0.5 * delta
+    station = station[inside]
+    # Across the trace: the tangent turned a quarter turn anticlockwise.
+    off = rel[inside, 1] * tangent[station, 0] - rel[inside, 0] * tangent[station, 1]
+    count = np.bincount(station, minlength=len(balls))
+    count = count[count > 0]
+    if count.size == 0:
+        return np.zeros(0)
+    first = np.concatenate([[0], np.cumsum(count)[:-1]])  # off is in station order
+    extent = np.maximum.reduceat(off, first) - np.minimum.reduceat(off, first)
+    return np.where(count >= 2, extent + cell, delta)
 
 
 def measure_cracks(
@@ -385,7 +427,9 @@ def write_crack_table(
 def surface_near(
     xyz: np.ndarray, crack_mask: np.ndarray, radius: float = SURFACE_RADIUS
 ) -> np.ndarray:
-    """Non-crack points in the grid cells (side ``radius``) at or next to a crack point.
+    """Non-crack points in the grid cells at or next to a crack point's (26-neighbourhood).
+
+    The cells have side ``radius`` and a corner at the crack points' lowest corner.
 
     A cheap superset of the surface within ``radius`` of any crack, to pass as
     ``surface_xyz`` to :func:`measure_cracks` without building a tree over a whole scan.
@@ -405,9 +449,12 @@ def surface_near(
         c = np.clip(c + 1, 0, span)
         return (c[:, 0] * (span[1] + 1) + c[:, 1]) * (span[2] + 1) + c[:, 2]
 
-    crack_cells = np.unique(cells[crack_mask], axis=0)
-    offsets = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    dilated = np.unique(key((crack_cells[:, None, :] + offsets[None]).reshape(-1, 3)))
+    # Crack cells lie at least one cell inside the clipped range, so their neighbours' keys are
+    # their own plus a fixed offset.
+    crack_keys = np.unique(key(cells[crack_mask]))
+    d = np.arange(-1, 2)
+    offsets = ((d[:, None, None] * (span[1] + 1) + d[None, :, None]) * (span[2] + 1)) + d
+    dilated = np.unique((crack_keys[:, None] + offsets.ravel()[None]).ravel())
     surface = ~crack_mask
     near = np.zeros(len(xyz), dtype=bool)
     near[surface] = np.isin(key(cells[surface]), dilated)

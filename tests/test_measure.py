@@ -219,3 +219,47 @@ def test_surface_near_is_a_tight_superset_of_the_surface_within_radius():
     assert far.max() <= 2 * np.sqrt(3) * 0.15
     assert len(near) < (~crack).sum() / 2
     assert surface_near(xyz, np.zeros(len(xyz), bool)).shape == (0, 3)
+
+
+def test_surface_near_matches_a_cell_by_cell_reference():
+    from pointcrack3d.measure import surface_near
+
+    rng = np.random.default_rng(7)
+    for trial in range(20):
+        r = rng.uniform(0.05, 0.3)
+        xyz = rng.normal(0, rng.uniform(0.1, 1.5), (rng.integers(2, 400), 3)) + [300.0, -40.0, 9.0]
+        crack = rng.random(len(xyz)) < rng.uniform(0.02, 0.5)
+        crack[0] = True
+        # The documented grid, with its corner two whole cells lower as surface_near puts it
+        # (points on a cell boundary then fall in the same cell).
+        cells = np.floor((xyz - (xyz[crack].min(axis=0) - 2 * r)) / r).astype(int)
+        near = [
+            i
+            for i in np.flatnonzero(~crack)
+            if (np.abs(cells[crack] - cells[i]).max(axis=1) <= 1).any()
+        ]
+        np.testing.assert_array_equal(surface_near(xyz, crack, radius=r), xyz[near], str(trial))
+
+
+def test_slab_widths_match_a_station_by_station_reference():
+    from pointcrack3d.measure import STATION_BLOCK, _slab_widths
+
+    rng = np.random.default_rng(3)
+    for trial in range(10):
+        q = rng.uniform(0, 1, (rng.integers(50, 3000), 2)) * [2.0, 0.1]
+        n = int(rng.integers(3, 2 * STATION_BLOCK + 50))
+        trace = np.column_stack([np.linspace(0, 2, n), 0.05 + 0.02 * np.sin(np.linspace(0, 6, n))])
+        d_path = rng.uniform(0.0, 0.05, n)
+        inner = rng.random(n) < 0.9
+        delta, cell = 0.01, 0.004
+        got = _slab_widths(q, trace, d_path, inner, delta, 1, cell)
+        want = []
+        for k in np.flatnonzero(inner):
+            t = trace[min(k + 1, n - 1)] - trace[max(k - 1, 0)]
+            t = t / np.linalg.norm(t)
+            rel = q - trace[k]
+            ball = np.linalg.norm(rel, axis=1) <= 2 * d_path[k] + 2 * delta
+            off = (rel[:, 1] * t[0] - rel[:, 0] * t[1])[ball & (np.abs(rel @ t) <= delta / 2)]
+            if off.size:
+                want.append(off.max() - off.min() + cell if off.size >= 2 else delta)
+        np.testing.assert_allclose(got, want or [delta], rtol=0, atol=1e-12, err_msg=str(trial))
