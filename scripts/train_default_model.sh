@@ -6,8 +6,8 @@
 #    pose), 15 and 22 (cliffs merged from two poses), 13, 17 and 20 (tunnels, one pose), 16 and
 #    19 (tunnels, two poses).
 # 2. calibrate: Δ_H, Δ_r, Δ_n, Δ_S, Δ_p, the trace splitting angle and the core step chosen on
-#    twelve whole scans of their own, seeds 101-112 (cliffs and tunnels, one or two scanner
-#    poses; 180 cracks), at 2048 points per tile.
+#    24 whole scans of their own, seeds 101-124 (cliffs and tunnels, one or two scanner poses,
+#    113-124 repeating the kinds and poses of 101-112; 360 cracks), at 2048 points per tile.
 # 3. fine-tune: one more epoch from that model at a quarter of the learning rate, on the twelve
 #    scans and six more simulated at 1.6 times the preset's point spacing (seeds 61-66), which
 #    sample more of their cracks sparsely.
@@ -33,7 +33,8 @@ mapfile -t scans < <(synth "$work/train" 11:cliff:1 12:cliff:1 13:tunnel:1 14:cl
   15:cliff:2 16:tunnel:2 17:tunnel:1 18:cliff:1 19:tunnel:2 20:tunnel:1 21:cliff:1 22:cliff:2)
 mapfile -t held_out < <(synth "$work/cal" 101:cliff:1 102:cliff:2 103:tunnel:1 104:tunnel:2 \
   105:cliff:2 106:tunnel:1 107:tunnel:2 108:cliff:1 109:cliff:2 110:tunnel:1 111:tunnel:2 \
-  112:cliff:1)
+  112:cliff:1 113:cliff:1 114:cliff:2 115:tunnel:1 116:tunnel:2 117:cliff:2 118:tunnel:1 \
+  119:tunnel:2 120:cliff:1 121:cliff:2 122:tunnel:1 123:tunnel:2 124:cliff:1)
 
 mapfile -t sparse < <(synth "$work/sparse" 61:cliff:1:0.0056 62:tunnel:1:0.0096 \
   63:cliff:2:0.0056 64:cliff:1:0.0056 65:tunnel:2:0.0096 66:cliff:1:0.0056)

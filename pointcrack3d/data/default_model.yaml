@@ -9,7 +9,7 @@
 # (pointcrack3d/descriptors.py) join colour and intensity as input features, and each point of
 # a crack with fewer labelled points than the median weighs (n_median / n)^0.5 in the loss
 # (train.crack_balance = 0.5; paper: every point alike).
-# The detection parameters are then chosen by `pointcrack3d calibrate` on twelve whole scans of
+# The detection parameters are then chosen by `pointcrack3d calibrate` on 24 whole scans of
 # their own, at 2048 points per tile (the script's second step). The shipped network is that one
 # trained on for one more epoch (the script's third step: this configuration with train.lr 0.0025,
 # train.lr_step 10, seed 1, on the twelve scans and six simulated at 1.6 times the preset's point
