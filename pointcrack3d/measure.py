@@ -427,7 +427,7 @@ def write_crack_table(
 def surface_near(
     xyz: np.ndarray, crack_mask: np.ndarray, radius: float = SURFACE_RADIUS
 ) -> np.ndarray:
-    """Non-crack points in the grid cells at or next to a crack point's (26-neighbourhood).
+    """Non-crack points in the grid cell of a crack point or in one of its 26 neighbours.
 
     The cells have side ``radius`` and a corner at the crack points' lowest corner.
 

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Re-create the shipped default model from simulated scans (about 2 hours on 2 CPU cores).
+# Re-create the shipped default model from simulated scans (about 3 hours on 2 CPU cores).
 #   bash scripts/train_default_model.sh [WORKDIR]
 # 1. train: 10 epochs on twelve scans of the synthetic "train" preset, with
 #    pointcrack3d/data/default_model.yaml: seeds 11, 12, 14, 18 and 21 (cliffs, one scanner
