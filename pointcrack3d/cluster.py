@@ -177,10 +177,18 @@ def _grow_cells(
     """
     m = xyz.shape[0]
     n_cells = cell_keys.shape[0]
+    n_off = offsets.shape[0]
     cell_of = np.empty(m, dtype=np.int64)
     for c in range(n_cells):
         for i in range(cell_start[c], cell_start[c + 1]):
             cell_of[i] = c
+    # Each cell's neighbour cells, looked up once rather than at every point taken off the heap.
+    neighbours = np.empty((n_cells, n_off), dtype=np.int32)
+    for c in range(n_cells):
+        for k in range(n_off):
+            target = cell_keys[c] + offsets[k]
+            nb = np.searchsorted(cell_keys, target)
+            neighbours[c, k] = nb if nb < n_cells and cell_keys[nb] == target else -1
     is_seed = label >= 0
     dist = np.full(m, np.inf)
     heap = [(0.0, np.int64(0), np.int64(0))]
@@ -197,10 +205,9 @@ def _grow_cells(
         xi = xyz[i, 0]
         yi = xyz[i, 1]
         zi = xyz[i, 2]
-        for k in range(offsets.shape[0]):
-            target = cell_keys[cell_of[i]] + offsets[k]
-            nb = np.searchsorted(cell_keys, target)
-            if nb >= n_cells or cell_keys[nb] != target:
+        for k in range(n_off):
+            nb = neighbours[cell_of[i], k]
+            if nb < 0:
                 continue
             for j in range(cell_start[nb], cell_start[nb + 1]):
                 if is_seed[j]:
