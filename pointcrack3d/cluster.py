@@ -377,6 +377,33 @@ def _lex_first(pts: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
     return first_pos
 
 
+def _grow_ranked(
+    pts: np.ndarray, seed_at: np.ndarray, seed_labels: np.ndarray, radius: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`grow_clusters` over ``pts`` from the seeds at ``seed_at`` with labels 0..C-1,
+    renumbered by each label's lexicographically smallest seed point, so that equal-length
+    ties do not depend on the order of the points. Returns the grown labels (-1 where no
+    chain reaches) and the renumbering (C,)."""
+    first = _lex_first(pts[seed_at], seed_labels, int(seed_labels.max()) + 1)
+    rank = np.empty_like(first)
+    rank[np.argsort(first)] = np.arange(first.size)
+    grown = np.full(pts.shape[0], -1, dtype=np.int64)
+    grown[seed_at] = rank[seed_labels]
+    return grow_clusters(pts, grown, radius), rank
+
+
+def _nearest_fill(pts: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """``labels`` with each -1 replaced by the label of its nearest labelled point."""
+    from pykdtree.kdtree import KDTree
+
+    lost = labels < 0
+    if lost.any():
+        _, nearest = KDTree(pts[~lost]).query(pts[lost], k=1)
+        labels = labels.copy()
+        labels[lost] = labels[~lost][nearest.astype(np.int64)]
+    return labels
+
+
 @numba.njit(cache=True)
 def _axes(pts: np.ndarray, nb: np.ndarray, near: np.ndarray):  # pragma: no cover - compiled
     """Main axis (M, 3) and linearity (λ1 − λ2) / λ1 (M,) of each point's neighbours ``nb``
@@ -489,19 +516,10 @@ def _split_labels(
         seeds = lin[big]
         sub = pts[members]
         pos[members] = np.arange(members.size)
-        # Pieces numbered by their lexicographically smallest point: ties in growth then do
-        # not depend on the order of the points.
         own = np.unique(piece[big], return_inverse=True)[1].ravel()
-        first = _lex_first(pts[seeds], own, int(own.max()) + 1)
-        rank = np.empty_like(first)
-        rank[np.argsort(first)] = np.arange(first.size)
-        grown = np.full(members.size, -1, dtype=np.int64)
-        grown[pos[seeds]] = rank[own]
-        grown = grow_clusters(sub, grown, radius)
-        lost = grown < 0
-        if lost.any():  # linked to this cluster only through another one: nearest point
-            _, nearest = KDTree(sub[~lost]).query(sub[lost], k=1)
-            grown[lost] = grown[~lost][nearest.astype(np.int64)]
+        grown, rank = _grow_ranked(sub, pos[seeds], own, radius)
+        # A point linked to this cluster only through another one: its nearest point's piece.
+        grown = _nearest_fill(sub, grown)
         # Pieces touching: neighbours within Δ_r that the growth gave different pieces.
         near = (dist[members] <= radius) & (labels[nb[members]] == cluster)
         a = np.repeat(grown, k)[near.ravel()]
@@ -535,21 +553,8 @@ def _share_out(sub: np.ndarray, cores: list[np.ndarray], radius: float) -> np.nd
     nearest along the cluster; a point no chain within the cluster reaches takes the label of
     its nearest labelled point. Cores are numbered by their lexicographically smallest point,
     so that ties do not depend on the order of the points."""
-    from pykdtree.kdtree import KDTree
-
     own = np.concatenate([np.full(c.size, j) for j, c in enumerate(cores)])
-    at = np.concatenate(cores)
-    first = _lex_first(sub[at], own, len(cores))
-    rank = np.empty_like(first)
-    rank[np.argsort(first)] = np.arange(first.size)
-    grown = np.full(sub.shape[0], -1, dtype=np.int64)
-    grown[at] = rank[own]
-    grown = grow_clusters(sub, grown, radius)
-    lost = grown < 0
-    if lost.any():
-        _, nearest = KDTree(sub[~lost]).query(sub[lost], k=1)
-        grown[lost] = grown[~lost][nearest.astype(np.int64)]
-    return grown
+    return _nearest_fill(sub, _grow_ranked(sub, np.concatenate(cores), own, radius)[0])
 
 
 def split_cores(
@@ -748,13 +753,7 @@ def cluster_cracks(
         if not seed.any():
             return crack_ids
         seed_labels = euclidean_clusters(pts[seed], radius)
-        # Seed labels by smallest point, so equal-length ties do not depend on point order.
-        first = _lex_first(pts[seed], seed_labels, int(seed_labels.max()) + 1)
-        rank = np.empty_like(first)
-        rank[np.argsort(first)] = np.arange(first.size)
-        labels = np.full(idx.size, -1, dtype=np.int64)
-        labels[seed] = rank[seed_labels]
-        labels = grow_clusters(pts, labels, radius)
+        labels = _grow_ranked(pts, np.flatnonzero(seed), seed_labels, radius)[0]
         reached = labels >= 0
         idx, pts, labels = idx[reached], pts[reached], labels[reached]
     if core_step > 0:
