@@ -139,9 +139,8 @@ def predict_cloud(
 def resolve_detect_config(config: DetectConfig, bundle: ModelBundle) -> DetectConfig:
     """``config`` with Δ_H, Δ_r, Δ_n, Δ_p, Δ_S, the split angle and the core step filled in:
     the given ones, else the model's, else the paper's Δ_H, Δ_r and Δ_n and neither Δ_p, Δ_S
-    nor splitting;
-    and the tile stride and points per tile, when not given, those the model's values were
-    chosen at (none recorded: its training tiles')."""
+    nor splitting; and the tile stride and points per tile, when not given, those the model's
+    values were chosen at (none recorded: its training tiles')."""
 
     from pointcrack3d.config import PAPER_MIN_POINTS, PAPER_RADIUS, PAPER_THRESHOLD
 
