@@ -165,7 +165,8 @@ def _trace_2d(q: np.ndarray, spacing: float = 0.0) -> tuple[float, np.ndarray, n
     cand = np.unique((base[:, None] + offsets[None, :]).ravel())
     centres = np.column_stack(((cand // width + 0.5) * h, (cand % width + 0.5) * h))
     shift = lo * h
-    near = cKDTree(q - shift).query(
+    tree = cKDTree(q - shift)  # also gathers the width stations' points
+    near = tree.query(
         centres, distance_upper_bound=rho * (1 + 1e-9), workers=_workers(cand.size)
     )[0]
     keep = np.isfinite(near)
@@ -231,12 +232,12 @@ def _trace_2d(q: np.ndarray, spacing: float = 0.0) -> tuple[float, np.ndarray, n
     inner = (s >= d_path) & (s[-1] - s >= d_path)
     if not inner.any():
         inner[:] = True
-    widths = _slab_widths(q - shift, trace, d_path, inner, delta, max(1, int(delta / h)), cell)
+    widths = _slab_widths(tree, trace, d_path, inner, delta, max(1, int(delta / h)), cell)
     return length, widths, trace + shift
 
 
 def _slab_widths(
-    q: np.ndarray,
+    tree: cKDTree,
     trace: np.ndarray,
     d_path: np.ndarray,
     inner: np.ndarray,
@@ -244,8 +245,9 @@ def _slab_widths(
     step: int,
     cell: float,
 ) -> np.ndarray:
-    """Opening width at trace stations: extent of the points across the trace, plus ``cell``
-    (delta for a station of one point; a station with none is left out).
+    """Opening width at trace stations: extent of the projected points (those of ``tree``)
+    across the trace, plus ``cell`` (delta for a station of one point; a station with none is
+    left out).
 
     A station's points are those within delta / 2 along the trace tangent and within twice the
     local half-width D (plus 2 delta) across it, so other parts of the crack are not counted.
@@ -256,7 +258,7 @@ def _slab_widths(
     norm = np.linalg.norm(tangent, axis=1)
     tangent = tangent / np.where(norm > 0, norm, 1.0)[:, None]
     reach = 2.0 * d_path[stations] + 2.0 * delta
-    tree = cKDTree(q)
+    q = tree.data
     blocks = [slice(i, i + STATION_BLOCK) for i in range(0, stations.size, STATION_BLOCK)]
     widths = [
         _station_widths(q, tree, trace[stations[b]], reach[b], tangent[b], delta, cell)

@@ -242,6 +242,8 @@ def test_surface_near_matches_a_cell_by_cell_reference():
 
 
 def test_slab_widths_match_a_station_by_station_reference():
+    from scipy.spatial import cKDTree
+
     from pointcrack3d.measure import STATION_BLOCK, _slab_widths
 
     rng = np.random.default_rng(3)
@@ -252,7 +254,7 @@ def test_slab_widths_match_a_station_by_station_reference():
         d_path = rng.uniform(0.0, 0.05, n)
         inner = rng.random(n) < 0.9
         delta, cell = 0.01, 0.004
-        got = _slab_widths(q, trace, d_path, inner, delta, 1, cell)
+        got = _slab_widths(cKDTree(q), trace, d_path, inner, delta, 1, cell)
         want = []
         for k in np.flatnonzero(inner):
             t = trace[min(k + 1, n - 1)] - trace[max(k - 1, 0)]
