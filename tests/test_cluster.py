@@ -331,16 +331,8 @@ def test_split_traces_is_independent_of_point_order():
     )
 
 
-def _bridged() -> tuple[np.ndarray, np.ndarray]:
-    """Two cracks in line along x, 5 mm apart, certain (0.9), joined by a bridge of eight
-    points at 0.55 (x = 0.005 ... 0.04)."""
-    x = np.round(np.arange(-0.3, 0.3001, 0.005), 4)
-    probs = np.where((x > 0) & (x < 0.045), 0.55, 0.9)
-    return np.c_[x, np.zeros_like(x), np.zeros_like(x)], probs
-
-
-def test_split_cores_parts_cracks_joined_by_a_faint_bridge():
-    xyz, probs = _bridged()
+def test_split_cores_parts_cracks_joined_by_a_faint_bridge(bridged):
+    xyz, probs = bridged
     x = xyz[:, 0]
     # Seeds at 0.5 take the bridge in: one cluster
     assert np.unique(cluster_cracks(xyz, probs, 0.45, 0.02, 5, seed_threshold=0.5)).tolist() == [1]
@@ -368,8 +360,8 @@ def test_split_cores_keeps_a_crack_whose_dips_are_narrower_than_the_radius():
     assert np.unique(ids).tolist() == [1]
 
 
-def test_split_cores_is_independent_of_point_order():
-    xyz, probs = _bridged()
+def test_split_cores_is_independent_of_point_order(bridged):
+    xyz, probs = bridged
     rng = np.random.default_rng(8)
     xyz = xyz + rng.normal(0, 0.0003, xyz.shape)
     ids = cluster_cracks(xyz, probs, 0.45, 0.02, 5, seed_threshold=0.5, core_step=0.1)
@@ -379,8 +371,8 @@ def test_split_cores_is_independent_of_point_order():
     np.testing.assert_array_equal(got, ids[perm])
 
 
-def test_split_cores_bad_steps():
-    xyz, probs = _bridged()
+def test_split_cores_bad_steps(bridged):
+    xyz, probs = bridged
     for bad in (-0.1, 1.0, float("nan")):
         with pytest.raises(BadInputError, match="core_step"):
             cluster_cracks(xyz, probs, 0.45, 0.02, 5, core_step=bad)

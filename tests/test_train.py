@@ -373,19 +373,14 @@ def test_calibration_splits_traces_where_that_finds_more_cracks():
     assert (angle, step) == (0.0, 0.0)
 
 
-def test_calibration_splits_cores_where_that_finds_more_cracks():
+def test_calibration_splits_cores_where_that_finds_more_cracks(bridged):
     from pointcrack3d.train import _split_choice
 
-    # Two cracks in line, certain (0.9), joined by a bridge of eight points at 0.55: above
-    # Δ_S = 0.5, so one cluster, which hits crack 1 alone (66 of its 120 points).
-    x = np.round(np.arange(-0.3, 0.3001, 0.005), 4)
-    probs = np.where((x > 0) & (x < 0.045), 0.55, 0.9)
-    instance = np.where(x <= 0.02, 1, 2).astype(np.int32)
-    cloud = PointCloud(
-        xyz=np.c_[x, np.zeros_like(x), np.zeros_like(x)],
-        labels=np.ones(len(x), np.int32),
-        instance=instance,
-    )
+    # Two cracks in line joined by a faint bridge: above Δ_S = 0.5, so one cluster, which hits
+    # crack 1 alone (66 of its 120 points).
+    xyz, probs = bridged
+    instance = np.where(xyz[:, 0] <= 0.02, 1, 2).astype(np.int32)
+    cloud = PointCloud(xyz=xyz, labels=np.ones(len(xyz), np.int32), instance=instance)
     values = {"threshold": 0.45, "radius": 0.02, "min_points": 5, "min_mean_prob": 0.0}
     values["seed_threshold"] = 0.5
     angle, step, scores = _split_choice([cloud], [probs], values, (0.0, 30.0), 0.5, 0.0, (0.0, 0.1))
