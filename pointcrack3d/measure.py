@@ -166,9 +166,8 @@ def _trace_2d(q: np.ndarray, spacing: float = 0.0) -> tuple[float, np.ndarray, n
     centres = np.column_stack(((cand // width + 0.5) * h, (cand % width + 0.5) * h))
     shift = lo * h
     tree = cKDTree(q - shift)  # also gathers the width stations' points
-    near = tree.query(
-        centres, distance_upper_bound=rho * (1 + 1e-9), workers=_workers(cand.size)
-    )[0]
+    bound = rho * (1 + 1e-9)
+    near = tree.query(centres, distance_upper_bound=bound, workers=_workers(cand.size))[0]
     keep = np.isfinite(near)
     keys = cand[keep]  # sorted
     xy = centres[keep]
