@@ -132,7 +132,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     offset = () if args.survey_offset is None else args.survey_offset or DEFAULT_SURVEY_OFFSET
     config = SynthConfig(preset=args.preset, seed=args.seed, kind=args.kind, n_scans=args.scans,
                          n_cracks=args.cracks, spacing=args.spacing,
-                         survey_offset=tuple(offset))  # fmt: skip
+                         survey_offset=tuple(offset), width_range=args.widths)  # fmt: skip
     scene = scene_from_config(config)
     write_cloud(scene.cloud, out, overwrite=True)
     write_crack_truth(scene, tables[0], tables[1], overwrite=True)
@@ -141,6 +141,16 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     print(f"wrote {len(scene.cloud)} points ({n_crack} crack points, {len(scene.cracks)} cracks) "
           f"to {out}; crack table {tables[0]}")  # fmt: skip
     return 0
+
+
+def _widths(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 2 or not 0 < values[0] <= values[1]:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected MIN,MAX metres, 0 < MIN <= MAX")
+    return values
 
 
 def _offset(text: str) -> tuple[float, ...]:
@@ -177,6 +187,10 @@ def build_parser() -> argparse.ArgumentParser:
                        help="point spacing at the nominal range, metres (default: the preset's, "
                        "e.g. train 0.0035 cliff, 0.006 tunnel); larger samples the rock and its "
                        "cracks more sparsely")  # fmt: skip
+    synth.add_argument("--widths", type=_widths, default=(), metavar="MIN,MAX",
+                       help="range of the cracks' largest openings, metres (default: the "
+                       "preset's, 0.005,0.35 for train; a crack is at most a sixth as wide as "
+                       "long)")  # fmt: skip
     synth.add_argument("--survey-offset", nargs="?", const=(), type=_offset, metavar="X,Y,Z",
                        help="add a survey offset (default 512000,7010000,100)")  # fmt: skip
     synth.add_argument("--overwrite", action="store_true", help="replace existing outputs")

@@ -63,3 +63,19 @@ def test_synth_spacing_samples_more_sparsely_and_is_recorded(tmp_path, capsys):
     assert main(["synth", str(tmp_path / "bad.npz"), "--spacing", "-1"]) == 1
     assert "0 < spacing <= 0.2 m" in capsys.readouterr().err
     assert not (tmp_path / "bad.npz").exists()
+
+
+def test_synth_widths_bound_every_crack_and_are_recorded(tmp_path, capsys):
+    out = tmp_path / "wide.npz"
+    assert main(["synth", str(out), "--seed", "4", "--cracks", "6", "--widths", "0.04,0.08"]) == 0
+    with open(tmp_path / "wide.truth.cracks.csv", newline="") as fh:
+        widths = [float(r["width_max_m"]) for r in csv.DictReader(fh)]
+    assert widths and all(0.04 - 1e-9 <= w <= 0.08 + 1e-9 for w in widths)
+    np.testing.assert_array_equal(
+        read_cloud(out).xyz, make_scene("tiny", 4, n_cracks=6, width_range=(0.04, 0.08)).cloud.xyz
+    )
+    assert yaml.safe_load((tmp_path / "wide.synth.yaml").read_text())["width_range"] == [0.04, 0.08]
+    for bad in ("0.08,0.04", "0,0.1", "0.05", "a,b"):
+        assert main(["synth", str(tmp_path / "bad.npz"), "--widths", bad]) == 2
+        assert "expected MIN,MAX metres" in capsys.readouterr().err
+    assert not (tmp_path / "bad.npz").exists()
