@@ -143,21 +143,23 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     return 0
 
 
-def _widths(text: str) -> tuple[float, ...]:
+def _floats(text: str) -> tuple[float, ...]:
+    """Comma-separated numbers, or () when any is not a number."""
     try:
-        values = tuple(float(v) for v in text.split(","))
+        return tuple(float(v) for v in text.split(","))
     except ValueError:
-        values = ()
+        return ()
+
+
+def _widths(text: str) -> tuple[float, ...]:
+    values = _floats(text)
     if len(values) != 2 or not 0 < values[0] <= values[1]:
         raise argparse.ArgumentTypeError(f"{text!r}: expected MIN,MAX metres, 0 < MIN <= MAX")
     return values
 
 
 def _offset(text: str) -> tuple[float, ...]:
-    try:
-        values = tuple(float(v) for v in text.split(","))
-    except ValueError:
-        values = ()
+    values = _floats(text)
     if len(values) != 3:
         raise argparse.ArgumentTypeError(f"{text!r}: expected X,Y,Z, e.g. 512000,7010000,100")
     return values
@@ -189,8 +191,8 @@ def build_parser() -> argparse.ArgumentParser:
                        "cracks more sparsely")  # fmt: skip
     synth.add_argument("--widths", type=_widths, default=(), metavar="MIN,MAX",
                        help="range of the cracks' largest openings, metres (default: the "
-                       "preset's, 0.005,0.35 for train; a crack is at most a sixth as wide as "
-                       "long)")  # fmt: skip
+                       "preset's, 0.005,0.35 for train); none is drawn wider than MIN or a sixth "
+                       "of its crack's length, whichever is larger")  # fmt: skip
     synth.add_argument("--survey-offset", nargs="?", const=(), type=_offset, metavar="X,Y,Z",
                        help="add a survey offset (default 512000,7010000,100)")  # fmt: skip
     synth.add_argument("--overwrite", action="store_true", help="replace existing outputs")
