@@ -279,8 +279,6 @@ def _station_widths(
     """Widths of a block of stations (see :func:`_slab_widths`), those with no point left out."""
     balls = tree.query_ball_point(centre, reach, return_sorted=False)
     sizes = np.fromiter((len(b) for b in balls), dtype=np.int64, count=len(balls))
-    if sizes.sum() == 0:
-        return np.zeros(0)
     station = np.repeat(np.arange(len(balls)), sizes)
     members = np.fromiter(itertools.chain.from_iterable(balls), np.int64, int(sizes.sum()))
     rel = q[members] - centre[station]
