@@ -27,6 +27,17 @@ The crack points are taken to be the points inside the crack's opening. For each
    far less on steep walls, whose points reach the lips). A station with one point is δ wide;
    one with none is left out, as are stations closer to an end than D (the end caps).
    ``width_mean_m`` and ``width_max_m`` are the mean and max over the stations.
+   **Unseen opening.** A scanner looking into a wide crack at a slant sees its far wall but not
+   the ground just inside the near lip: there the opening holds no point at all, and the crack
+   points span only part of it. So, as the paper measured widths by hand (between the points on
+   the opposite edges of the crack), each station also looks past either edge of its points,
+   along the line across the trace, for the first point of the surface (``surface_xyz``) or of
+   another crack, up to ``min(LIP_REACH, half the crack's extent)`` away. When that point is on
+   the surface, more than 2 s past the edge (s: the larger of δ and the surface's own point
+   spacing), the stretch less s is unseen opening and is added to the station's width, but
+   only where the UNSEEN_RUN stations on either side see an unseen stretch too (the least of
+   them is added): a lone gap between surface points is not an opening. Without
+   ``surface_xyz`` widths are those of the crack points alone.
 5. **Orientation** of the trace's first principal axis, taken pointing downwards (z is up):
    ``plunge_deg`` = angle below the horizontal, 0–90; ``trend_deg`` = azimuth of its horizontal
    part, clockwise from north (+y), 0–360 (0–180 for an exactly horizontal trace, 0 for a
@@ -44,8 +55,10 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
+from scipy.ndimage import minimum_filter1d
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
@@ -69,6 +82,16 @@ DEDUPE = 1e-4
 STATION_BLOCK = 256
 #: Tree queries of at least this many points run on every core (smaller ones are not worth it).
 PARALLEL_QUERY = 20_000
+#: Farthest in metres past the crack points' edge that a station looks for the opposite lip.
+LIP_REACH = 0.2
+#: Default radius of :func:`surface_near`: every surface point within LIP_REACH of a crack
+#: point across the trace and LIP_REACH off its plane is within it.
+SURFACE_REACH = 0.3
+#: An unseen stretch counts at a station only where the UNSEEN_RUN stations on either side
+#: (about a point spacing apart) see one as well.
+UNSEEN_RUN = 4
+#: Side in metres of the cells that gather the points around a crack for its lips.
+LIP_CELL = 0.05
 
 
 def _workers(n: int) -> int:
@@ -134,9 +157,24 @@ def _smooth(path: np.ndarray, half: int) -> np.ndarray:
     return (s[i + k + 1] - s[i - k]) / (2 * k + 1)[:, None]
 
 
-def _trace_2d(q: np.ndarray, spacing: float = 0.0) -> tuple[float, np.ndarray, np.ndarray]:
+class _Lips(NamedTuple):
+    """What a station looks through for the crack's lips (module docstring, step 4)."""
+
+    tree: cKDTree  # the crack's projected points, then those of the points around it
+    is_lip: np.ndarray  # per point of the tree: True for the surface's, False for a crack's
+    spacing: float  # s: the larger of delta and the surface's own point spacing
+    reach: float  # farthest past a station's edge that it looks
+
+
+def _trace_2d(
+    q: np.ndarray,
+    spacing: float = 0.0,
+    around: tuple[np.ndarray, np.ndarray, float] | None = None,
+) -> tuple[float, np.ndarray, np.ndarray]:
     """Trace length, widths along the trace (end caps removed) and the trace polyline (m, 2)
-    of projected points ``q``; ``spacing``: the crack points' own spacing in 3D (0: unknown)."""
+    of projected points ``q``; ``spacing``: the crack points' own spacing in 3D (0: unknown);
+    ``around``: the projections of the points around the crack, which of them are the
+    surface's, and how far to look for a lip (module docstring, step 4), or None."""
     # Points that project within 0.1 mm of each other (deep cracks) count once.
     grid = np.round(q / DEDUPE).astype(np.int64)
     grid -= grid.min(axis=0) if len(grid) else 0
@@ -231,7 +269,20 @@ def _trace_2d(q: np.ndarray, spacing: float = 0.0) -> tuple[float, np.ndarray, n
     inner = (s >= d_path) & (s[-1] - s >= d_path)
     if not inner.any():
         inner[:] = True
-    widths = _slab_widths(tree, trace, d_path, inner, delta, max(1, int(delta / h)), cell)
+    lips = None
+    if around is not None and len(around[0]) >= 2:
+        xy, surface, reach = around
+        # Only the points a station's look can reach: in the crack's box widened by the reach.
+        box = np.all((xy >= q.min(axis=0) - reach - delta)
+                     & (xy <= q.max(axis=0) + reach + delta), axis=1)  # fmt: skip
+        is_lip = np.concatenate([np.zeros(len(q), dtype=bool), surface[box]])
+        both = cKDTree(np.vstack([q, xy[box]]) - shift)
+        # The surface's own spacing (from up to 2000 of its points): a look must not slip
+        # between surface points sparser than delta.
+        probe = np.flatnonzero(is_lip)[:: max(1, int(is_lip.sum()) // 2000)]
+        gap = float(np.median(both.query(both.data[probe], k=2)[0][:, 1])) if probe.size else 0.0
+        lips = _Lips(both, is_lip, max(delta, gap), reach)
+    widths = _slab_widths(tree, trace, d_path, inner, delta, max(1, int(delta / h)), cell, lips)
     return length, widths, trace + shift
 
 
@@ -243,10 +294,12 @@ def _slab_widths(
     delta: float,
     step: int,
     cell: float,
+    lips: _Lips | None = None,
 ) -> np.ndarray:
     """Opening width at trace stations: extent of the projected points (those of ``tree``)
     across the trace, plus ``cell`` (delta for a station of one point; a station with none is
-    left out).
+    left out), plus the unseen opening past its edges when ``lips`` are given (module
+    docstring, step 4).
 
     A station's points are those within delta / 2 along the trace tangent and within twice the
     local half-width D (plus 2 delta) across it, so other parts of the crack are not counted.
@@ -260,11 +313,16 @@ def _slab_widths(
     q = tree.data
     blocks = [slice(i, i + STATION_BLOCK) for i in range(0, stations.size, STATION_BLOCK)]
     widths = [
-        _station_widths(q, tree, trace[stations[b]], reach[b], tangent[b], delta, cell)
+        _station_widths(q, tree, trace[stations[b]], reach[b], tangent[b], delta, cell, lips)
         for b in blocks
     ]
-    widths = np.concatenate(widths) if widths else np.zeros(0)
-    return widths if widths.size else np.full(1, delta)
+    if not widths:
+        return np.full(1, delta)
+    seen, unseen = np.concatenate(widths, axis=1)
+    if not seen.size:
+        return np.full(1, delta)
+    # An unseen stretch counts where the stations on either side see one too.
+    return seen + minimum_filter1d(unseen, 2 * UNSEEN_RUN + 1, mode="nearest")
 
 
 def _station_widths(
@@ -275,8 +333,10 @@ def _station_widths(
     tangent: np.ndarray,
     delta: float,
     cell: float,
+    lips: _Lips | None = None,
 ) -> np.ndarray:
-    """Widths of a block of stations (see :func:`_slab_widths`), those with no point left out."""
+    """Widths seen and unseen, (2, n), of the n stations of a block (see :func:`_slab_widths`)
+    that hold a point."""
     balls = tree.query_ball_point(centre, reach, return_sorted=False)
     sizes = np.fromiter((len(b) for b in balls), dtype=np.int64, count=len(balls))
     station = np.repeat(np.arange(len(balls)), sizes)
@@ -288,12 +348,73 @@ def _station_widths(
     # Across the trace: the tangent turned a quarter turn anticlockwise.
     off = rel[inside, 1] * tangent[station, 0] - rel[inside, 0] * tangent[station, 1]
     count = np.bincount(station, minlength=len(balls))
-    count = count[count > 0]
+    seen = np.flatnonzero(count)
+    count = count[seen]
     if count.size == 0:
-        return np.zeros(0)
+        return np.zeros((2, 0))
     first = np.concatenate([[0], np.cumsum(count)[:-1]])  # off is in station order
-    extent = np.maximum.reduceat(off, first) - np.minimum.reduceat(off, first)
-    return np.where(count >= 2, extent + cell, delta)
+    top, bottom = np.maximum.reduceat(off, first), np.minimum.reduceat(off, first)
+    width = np.where(count >= 2, top - bottom + cell, delta)
+    if lips is None:
+        return np.stack([width, np.zeros_like(width)])
+    normal, at = np.column_stack([-tangent[seen, 1], tangent[seen, 0]]), centre[seen]
+    unseen = _unseen(lips, at, normal, top) + _unseen(lips, at, -normal, -bottom)
+    return np.stack([width, unseen])
+
+
+def _unseen(lips: _Lips, centre: np.ndarray, normal: np.ndarray, edge: np.ndarray) -> np.ndarray:
+    """Unseen opening past each station's edge, at ``edge`` along ``normal`` from its centre.
+
+    The station looks along ``normal`` in steps of s / 2 from 1.5 s past the edge, up to the
+    reach; a point within 0.75 s of a step stops it. When the first such point is the surface's
+    and more than 2 s past the edge, the stretch less s is returned, else 0.
+    """
+    s = lips.spacing
+    t = 0.5 * s * np.arange(3, int(math.ceil(lips.reach / (0.5 * s))) + 1)
+    if not t.size:
+        return np.zeros(len(centre))
+    at = centre[:, None, :] + normal[:, None, :] * (edge[:, None, None] + t[None, :, None])
+    d, i = lips.tree.query(at.reshape(-1, 2), distance_upper_bound=0.75 * s)
+    hit = np.isfinite(d).reshape(len(centre), t.size)
+    j = np.argmax(hit, axis=1)  # the first step that stopped, 0 when none did
+    row = np.arange(len(centre))
+    first = np.minimum(i.reshape(len(centre), t.size)[row, j], lips.tree.n - 1)
+    lip = hit[row, j] & lips.is_lip[first]
+    return np.where(lip & (t[j] > 2 * s), t[j] - s, 0.0)
+
+
+class _Cells:
+    """Points binned in cubic cells of side ``side``, to gather those near a crack at once."""
+
+    def __init__(self, pts: np.ndarray, side: float, pad: int) -> None:
+        self.side, self.pad = side, pad
+        self.origin = pts.min(axis=0) - (pad + 1) * side
+        ijk = np.floor((pts - self.origin) / side).astype(np.int64)
+        self.span = ijk.max(axis=0) + pad + 2
+        keys = self._key(ijk)
+        self.order = np.argsort(keys, kind="stable")
+        self.keys = keys[self.order]
+
+    def _key(self, ijk: np.ndarray) -> np.ndarray:
+        return (ijk[..., 0] * self.span[1] + ijk[..., 1]) * self.span[2] + ijk[..., 2]
+
+    def near(self, pts: np.ndarray, radius: float) -> np.ndarray:
+        """Indices of the points in cells within ``radius`` of a point of ``pts`` along every
+        axis (a superset of those within ``radius``), each once, in increasing order."""
+        k = min(self.pad, int(math.ceil(radius / self.side)))
+        ijk = np.floor((pts - self.origin) / self.side).astype(np.int64)
+        ijk = np.clip(ijk, k, self.span - k - 1)
+        home = np.unique(self._key(ijk))
+        d = np.arange(-k, k + 1)
+        offsets = ((d[:, None, None] * self.span[1] + d[None, :, None]) * self.span[2]) + d
+        cells = np.unique((home[:, None] + offsets.ravel()[None, :]).ravel())
+        lo = np.searchsorted(self.keys, cells, side="left")
+        n = np.searchsorted(self.keys, cells, side="right") - lo
+        lo, n = lo[n > 0], n[n > 0]
+        if not n.size:
+            return np.zeros(0, np.int64)
+        at = np.repeat(lo - np.concatenate([[0], np.cumsum(n)[:-1]]), n) + np.arange(n.sum())
+        return np.sort(self.order[at])
 
 
 def measure_cracks(
@@ -327,13 +448,21 @@ def measure_cracks(
         probs = np.asarray(probs, dtype=np.float64)
         if probs.shape != (xyz.shape[0],):
             raise BadInputError(None, f"probs must have shape ({xyz.shape[0]},), got {probs.shape}")
-    tree = None
+    tree = lip_cells = None
     if surface_xyz is not None:
         surface_xyz = np.asarray(surface_xyz, dtype=np.float64)
         if surface_xyz.ndim != 2 or surface_xyz.shape[1] != 3:
             raise BadInputError(
                 None, f"surface_xyz must have shape (S, 3), got {surface_xyz.shape}"
             )
+        if surface_xyz.shape[0]:
+            # Other cracks' points block a station's look for a lip as the surface does, but
+            # are no lip: lip_id holds 0 for the surface, the crack id for the others.
+            cracked = np.flatnonzero(crack_ids != 0)
+            lip_xyz = np.vstack([surface_xyz, xyz[cracked]])
+            lip_pad = int(math.ceil(SURFACE_REACH / LIP_CELL))
+            lip_cells = _Cells(lip_xyz, LIP_CELL, lip_pad)
+            lip_id = np.concatenate([np.zeros(len(surface_xyz), np.int64), crack_ids[cracked]])
         if surface_xyz.shape[0] > MAX_SURFACE:  # a plane needs hundreds of points, not millions
             keep = np.random.default_rng(0).choice(len(surface_xyz), MAX_SURFACE, replace=False)
             surface_xyz = surface_xyz[np.sort(keep)]
@@ -369,7 +498,15 @@ def measure_cracks(
         in_plane = _pca_axes(flat)[:, :2] if len(flat) >= 3 else axes[:, :2]
         q = flat @ in_plane
         spacing = float(np.median(cKDTree(pts).query(pts, k=2)[0][:, 1])) if len(pts) >= 2 else 0.0
-        length, widths, trace = _trace_2d(q, spacing)
+        around = None
+        if lip_cells is not None:
+            # No opening is taken to be wider than half the crack's extent.
+            reach = min(LIP_REACH, 0.5 * float(np.ptp(q[:, 0])))
+            near = lip_cells.near(pts, reach * math.sqrt(2.0))
+            near = near[lip_id[near] != cid]
+            rel = lip_xyz[near] - centroid
+            around = ((rel - np.outer(rel @ normal, normal)) @ in_plane, lip_id[near] == 0, reach)
+        length, widths, trace = _trace_2d(q, spacing, around)
         trace3 = trace @ in_plane.T
         direction = _pca_axes(trace3)[:, 0] if len(trace3) >= 2 else in_plane[:, 0]
         trend, plunge = _trend_plunge(direction)
@@ -424,7 +561,7 @@ def write_crack_table(
 
 
 def surface_near(
-    xyz: np.ndarray, crack_mask: np.ndarray, radius: float = SURFACE_RADIUS
+    xyz: np.ndarray, crack_mask: np.ndarray, radius: float = SURFACE_REACH
 ) -> np.ndarray:
     """Non-crack points in the grid cell of a crack point or in one of its 26 neighbours.
 

@@ -35,6 +35,14 @@ def on_plane(uv: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return uv[:, :1] * a + uv[:, 1:] * b
 
 
+def _one_crack(crack: np.ndarray, surface: np.ndarray, with_surface: bool = True) -> CrackMeasure:
+    """The measure of crack points ``crack`` in a scan of them and ``surface``."""
+    xyz = np.vstack([crack, surface])
+    ids = np.r_[np.ones(len(crack), dtype=int), np.zeros(len(surface), dtype=int)]
+    (row,) = measure_cracks(xyz, ids, surface_xyz=surface if with_surface else None)
+    return row
+
+
 VERTICAL = (np.array([1.0, 0, 0]), np.array([0, 0, 1.0]))
 _R = Rotation.from_euler("xyz", [35, -20, 60], degrees=True).as_matrix()
 TILTED = (_R[:, 0], _R[:, 1])
@@ -109,9 +117,7 @@ def test_deep_crack_needs_the_surface_plane():
     sx, sy = (a.ravel() for a in np.meshgrid(g, np.arange(-0.2, 0.2, 0.01)))
     outside = np.abs(sy) > 0.015
     surface = np.column_stack([sx[outside], sy[outside], np.zeros(outside.sum())])
-    xyz = np.vstack([crack, surface])
-    ids = np.r_[np.ones(len(crack), dtype=int), np.zeros(len(surface), dtype=int)]
-    (row,) = measure_cracks(xyz, ids, surface_xyz=surface)
+    row = _one_crack(crack, surface)
     assert abs(row.width_mean_m - 0.03) <= 0.0075
     assert row.length_m == pytest.approx(1.0, rel=0.10)
     assert row.plunge_deg < 2.0
@@ -135,9 +141,7 @@ def test_narrow_deep_walls_keep_the_scan_spacing(width):
     sx, sy = (a.ravel() for a in np.meshgrid(g, np.arange(-0.2, 0.2, SPACING)))
     outside = np.abs(sy) > width / 2
     surface = np.column_stack([sx[outside], sy[outside], np.zeros(outside.sum())])
-    xyz = np.vstack([crack, surface])
-    ids = np.r_[np.ones(len(crack), dtype=int), np.zeros(len(surface), dtype=int)]
-    (row,) = measure_cracks(xyz, ids, surface_xyz=surface)
+    row = _one_crack(crack, surface)
     tol = max(0.25 * width, 0.005)
     assert abs(row.width_mean_m - width) <= tol
     assert abs(row.width_max_m - width) <= tol
@@ -265,3 +269,73 @@ def test_slab_widths_match_a_station_by_station_reference():
             if off.size:
                 want.append(off.max() - off.min() + cell if off.size >= 2 else delta)
         np.testing.assert_allclose(got, want or [delta], rtol=0, atol=1e-12, err_msg=str(trial))
+
+
+def _half_seen_opening(width: float, seen: float, gap_at: tuple[float, float] | None = None):
+    """A 1 m opening ``width`` wide in a horizontal surface (5 mm grid, |y| < 0.3 m), of which
+    a scanner saw only the far wall: crack points on y in [width/2 - seen, width/2], 20 cm
+    deep; the rest of the opening holds no point. ``gap_at``: an x range where the surface
+    beyond the far lip is missing too (a hole in the scan, no opening)."""
+    s = np.arange(SPACING / 2, 1.0, SPACING)
+    v = np.arange(width / 2 - seen + SPACING / 2, width / 2, SPACING)
+    s, v = (a.ravel() for a in np.meshgrid(s, v))
+    crack = np.column_stack([s, v, -0.2 * (v - (width / 2 - seen)) / seen])
+    g = np.arange(-0.3, 1.3, SPACING)
+    sx, sy = (a.ravel() for a in np.meshgrid(g, np.arange(-0.3, 0.3, SPACING)))
+    keep = np.abs(sy) > width / 2
+    if gap_at is not None:
+        keep &= ~((sx > gap_at[0]) & (sx < gap_at[1]) & (sy > width / 2) & (sy < width / 2 + 0.1))
+    surface = np.column_stack([sx[keep], sy[keep], np.zeros(keep.sum())])
+    return crack, surface
+
+
+@pytest.mark.parametrize("width", [0.06, 0.18])
+def test_unseen_part_of_an_opening_counts_to_its_lips(width):
+    # The crack points span 2 cm of the opening; the lips are `width` apart.
+    crack, surface = _half_seen_opening(width, 0.02)
+    row = _one_crack(crack, surface)
+    tol = max(0.25 * width, 0.005)
+    assert abs(row.width_max_m - width) <= tol
+    assert abs(row.width_mean_m - width) <= tol
+    # Without the surface only the points are measured: the 2 cm strip.
+    alone = _one_crack(crack, surface, with_surface=False)
+    assert abs(alone.width_max_m - 0.02) <= 0.005
+
+
+def test_a_short_hole_in_the_surface_or_another_crack_is_no_opening():
+    # A fully seen 2 cm opening, with a 10 cm deep hole in the surface past one lip for 1 cm
+    # of its length (a couple of stations): not an opening.
+    crack, surface = _half_seen_opening(0.02, 0.02, gap_at=(0.5, 0.51))
+    row = _one_crack(crack, surface)
+    assert abs(row.width_max_m - 0.02) <= 0.005
+    # Past the lip of a half-seen 8 cm opening lies another crack instead of the surface: the
+    # look stops at its points, which are no lip, so only the 2 cm of points are measured.
+    crack, surface = _half_seen_opening(0.08, 0.02)
+    near_lip = surface[:, 1] < 0
+    other = surface[near_lip & (surface[:, 1] > -0.06)]
+    rest = surface[~(near_lip & (surface[:, 1] > -0.06))]
+    xyz = np.vstack([crack, other, rest])
+    ids = np.r_[np.ones(len(crack), int), np.full(len(other), 2), np.zeros(len(rest), int)]
+    rows = measure_cracks(xyz, ids, surface_xyz=rest)
+    assert abs(rows[0].width_max_m - 0.02) <= 0.005
+    # The same opening with that crack's points taken for surface reaches its lip.
+    lipped = _one_crack(crack, surface)
+    assert abs(lipped.width_max_m - 0.08) <= 0.02
+
+
+def test_cells_gather_every_point_within_the_radius():
+    from pointcrack3d.measure import LIP_CELL, _Cells
+
+    rng = np.random.default_rng(5)
+    for trial in range(6):
+        pts = rng.uniform(-1, 1, (4000, 3)) * [1.0, 0.5, 0.3]
+        cells = _Cells(pts, LIP_CELL, 6)
+        probe = pts[rng.choice(len(pts), int(rng.integers(1, 40)), replace=False)]
+        probe = probe + rng.normal(0, 0.02, probe.shape)
+        radius = float(rng.uniform(0.0, 0.3))
+        got = cells.near(probe, radius)
+        cheb = np.abs(pts[:, None, :] - probe[None, :, :]).max(axis=2).min(axis=1)
+        assert np.all(np.diff(got) > 0), trial  # each once, in order
+        assert set(np.flatnonzero(cheb <= radius)) <= set(got.tolist()), trial
+        # No point farther than the radius plus two cells along some axis is gathered.
+        assert np.all(cheb[got] <= radius + 2 * LIP_CELL + 1e-9), trial
