@@ -675,6 +675,14 @@ def _add_evaluate_parser(sub) -> None:
     p.add_argument("--alpha", type=float, default=0.5, help="overlap α of a hit (default 0.5)")
     p.add_argument("--wide", type=float, default=0.03, help="'wide' crack width in m (0.03)")
     p.add_argument(
+        "--true-widths",
+        nargs="+",
+        metavar="TABLE",
+        help="judge which real cracks are wide by these crack tables' width_max_m (CSV or "
+        "JSON with id and width_max_m; one per CLOUD, in order: e.g. widths measured by hand, "
+        "or synth's STEM.truth.cracks.csv) in place of the widths measured on their points",
+    )
+    p.add_argument(
         "--threshold",
         type=float,
         help="Δ_H for the raw point-wise scores (default: detect.config.yaml beside the cloud)",
@@ -694,8 +702,13 @@ def _add_evaluate_parser(sub) -> None:
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from pointcrack3d.config import PAPER_THRESHOLD, load_config
-    from pointcrack3d.errors import OutputExistsError
-    from pointcrack3d.evaluate import evaluate_clouds, metrics_markdown, write_real_cracks
+    from pointcrack3d.errors import BadInputError, OutputExistsError
+    from pointcrack3d.evaluate import (
+        evaluate_clouds,
+        metrics_markdown,
+        read_true_widths,
+        write_real_cracks,
+    )
     from pointcrack3d.metrics import write_metrics
 
     config = _resolve_config(args, {"threshold": "detect.threshold"})
@@ -703,9 +716,19 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if threshold is None:  # the Δ_H detect used, from the configuration it wrote
         beside = Path(args.clouds[0]).parent / "detect.config.yaml"
         threshold = load_config(beside).detect.threshold if beside.is_file() else None
+    tables_given = args.true_widths
+    if tables_given is not None and len(tables_given) != len(args.clouds):
+        raise BadInputError(
+            None, f"--true-widths: {len(tables_given)} table(s) for {len(args.clouds)} cloud(s)"
+        )
+    true_widths = [read_true_widths(t) for t in tables_given] if tables_given else None
     clouds = [read_input(path, args) for path in args.clouds]
     rows, tables = evaluate_clouds(
-        clouds, alpha=args.alpha, wide=args.wide, threshold=threshold or PAPER_THRESHOLD
+        clouds,
+        alpha=args.alpha,
+        wide=args.wide,
+        threshold=threshold or PAPER_THRESHOLD,
+        true_widths=true_widths,
     )
     print(metrics_markdown(rows))
     if args.out:

@@ -5,7 +5,9 @@ beside detect's ``crack_prob`` and ``crack_id``. Point-wise scores are given twi
 final crack points (``crack_id > 0``, after clustering) and, prefixed ``raw_``, for the network's
 points at ``crack_prob >= threshold`` before clustering. Crack-wise scores follow paper §IV-C;
 "wide" cracks are judged by the max width that :func:`~pointcrack3d.measure.measure_cracks`
-measures on the true crack points, so no hand measurement is needed.
+measures on the true crack points, so no hand measurement is needed; or by the widths of a
+table (:func:`read_true_widths`: widths measured by hand, as the paper did, or the simulator's
+``STEM.truth.cracks.csv``).
 """
 
 from __future__ import annotations
@@ -23,7 +25,7 @@ from pointcrack3d.errors import BadInputError
 SUMMARY = (
     "n_true", "n_pred", "cr_det", "cr_det_wide", "cr_con", "cr_pre", "alpha", "precision",
     "recall", "specificity", "f1", "raw_precision", "raw_recall", "raw_specificity", "raw_f1",
-    "threshold",
+    "threshold", "width_source",
 )  # fmt: skip
 
 
@@ -46,11 +48,63 @@ def _truth_and_prediction(cloud: PointCloud) -> tuple[np.ndarray, np.ndarray, np
     return truth, pred, probs, measure_cracks(cloud.xyz, truth, probs=probs, surface_xyz=surface)
 
 
-def _widths(measures) -> dict[int, float]:
-    return {c.id: c.width_max_m for c in measures}
+def _widths(measures, table: Mapping[int, float] | None = None) -> dict[int, float]:
+    if table is None:
+        return {c.id: c.width_max_m for c in measures}
+    return {c.id: table[c.id] for c in measures}
 
 
-def _real_cracks(truth, pred, measures, alpha) -> list[dict[str, Any]]:
+def read_true_widths(path: str | Path) -> dict[int, float]:
+    """Max width in metres of each real crack, by crack id, from a crack table.
+
+    The table is CSV (a header row) or JSON (a list of objects) with at least the columns
+    ``id`` and ``width_max_m``, as synth's ``STEM.truth.cracks.csv`` and detect's crack tables
+    have; other columns are ignored.
+
+    Raises:
+        BadInputError: The file is missing or unreadable, lacks a column, or holds an id or
+            width that is not a number (negative widths and repeated ids included).
+    """
+    import csv
+    import json
+
+    path = Path(path)
+    try:
+        text = path.read_text()
+        if path.suffix.lower() == ".json":
+            records = json.loads(text)
+            if not isinstance(records, list) or not all(isinstance(r, dict) for r in records):
+                raise BadInputError(path, "a JSON crack table is a list of objects")
+        else:
+            records = list(csv.DictReader(text.splitlines()))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, csv.Error) as exc:
+        raise BadInputError(path, f"cannot read the crack table: {exc}") from exc
+    out: dict[int, float] = {}
+    for n, rec in enumerate(records, start=1):
+        missing = [k for k in ("id", "width_max_m") if rec.get(k) in (None, "")]
+        if missing:
+            raise BadInputError(path, f"row {n} has no {' or '.join(missing)}")
+        try:
+            cid, width = float(rec["id"]), float(rec["width_max_m"])
+        except (TypeError, ValueError):
+            raise BadInputError(path, f"row {n}: id and width_max_m must be numbers") from None
+        if cid != int(cid) or not np.isfinite(width) or width < 0:
+            raise BadInputError(path, f"row {n}: bad id {rec['id']!r} or width {width!r}")
+        if int(cid) in out:
+            raise BadInputError(path, f"crack id {int(cid)} appears twice")
+        out[int(cid)] = width
+    return out
+
+
+def _table_widths(measures, table, where) -> dict[int, float]:
+    """The table's width of each measured real crack; every one must be in the table."""
+    missing = [c.id for c in measures if c.id not in table]
+    if missing:
+        raise BadInputError(where, f"the width table has no row for real crack(s) {missing[:10]}")
+    return _widths(measures, table)
+
+
+def _real_cracks(truth, pred, measures, alpha, table=None) -> list[dict[str, Any]]:
     from pointcrack3d.metrics import real_crack_hits
 
     hits = real_crack_hits(truth, pred, alpha=alpha)
@@ -61,6 +115,7 @@ def _real_cracks(truth, pred, measures, alpha) -> list[dict[str, Any]]:
             "n_points": c.n_points,
             "length_m": c.length_m,
             "width_max_m": c.width_max_m,
+            "true_width_max_m": table[c.id] if table is not None else np.nan,
             "points_per_m": c.n_points / c.length_m if c.length_m > 0 else np.nan,
             "mean_prob": c.mean_prob,
             "found_points": int(found),
@@ -122,39 +177,56 @@ def evaluate_clouds(
     alpha: float = 0.5,
     wide: float = 0.03,
     threshold: float = 0.59,
+    true_widths: Sequence[Mapping[int, float]] | None = None,
 ) -> tuple[list[dict[str, Any]], list[list[dict[str, Any]]]]:
     """The rows of :func:`evaluate_many`, and per cloud a table of its real cracks.
 
+    ``true_widths``: per cloud, the max width of each of its real cracks by id (e.g. from
+    :func:`read_true_widths`), to judge which are wide by in place of the measured widths;
+    every row then says ``width_source`` "table", else "measured".
+
     Each real-crack row holds the crack's ``id``, ``n_points``, ``length_m``, ``width_max_m``
-    (measured on its true points), ``points_per_m`` (points per metre of trace: how densely
+    (measured on its true points), ``true_width_max_m`` (the table's, NaN without one),
+    ``points_per_m`` (points per metre of trace: how densely
     the scan sampled it), ``mean_prob`` (of its points), ``found_points`` (its points in a
     predicted crack), ``n_hits`` (predicted cracks hitting it under the α rule) and
     ``detected`` (1 when ``n_hits`` > 0): which cracks were missed, and what they share.
     """
+    if true_widths is not None and len(true_widths) != len(clouds):
+        raise BadInputError(
+            None, f"{len(true_widths)} width table(s) for {len(clouds)} cloud(s): give one each"
+        )
     parts = [_truth_and_prediction(c) for c in clouds]
+    tabled = true_widths or [None] * len(clouds)
+    widths = [
+        _widths(measures) if t is None else _table_widths(measures, t, c.meta.get("path"))
+        for c, (_, _, _, measures), t in zip(clouds, parts, tabled, strict=True)
+    ]
+    source = {"width_source": "measured" if true_widths is None else "table"}
     rows = [
         {"cloud": str(c.meta.get("path", i)),
-         **_scores(truth, pred, prob, _widths(measures), alpha, wide, threshold)}
-        for i, (c, (truth, pred, prob, measures)) in enumerate(zip(clouds, parts, strict=True))
+         **_scores(truth, pred, prob, w, alpha, wide, threshold), **source}
+        for i, (c, (truth, pred, prob, _), w) in enumerate(zip(clouds, parts, widths, strict=True))
     ]  # fmt: skip
-    tables = [_real_cracks(truth, pred, measures, alpha) for truth, pred, _, measures in parts]
+    tables = [_real_cracks(truth, pred, measures, alpha, t)
+              for (truth, pred, _, measures), t in zip(parts, tabled, strict=True)]  # fmt: skip
     if len(parts) > 1:
         from pointcrack3d.metrics import pool_instances
 
         truths, shifts = pool_instances([truth for truth, _, _, _ in parts])
         preds, _ = pool_instances([pred for _, pred, _, _ in parts])
-        widths = {k + shift: v for (_, _, _, measures), shift in zip(parts, shifts, strict=True)
-                  for k, v in _widths(measures).items()}  # fmt: skip
+        pooled_widths = {k + shift: v for w, shift in zip(widths, shifts, strict=True)
+                         for k, v in w.items()}  # fmt: skip
         pooled = _scores(truths, preds, np.concatenate([prob for _, _, prob, _ in parts]),
-                         widths, alpha, wide, threshold)  # fmt: skip
-        rows.append({"cloud": "all", **pooled})
+                         pooled_widths, alpha, wide, threshold)  # fmt: skip
+        rows.append({"cloud": "all", **pooled, **source})
     return rows, tables
 
 
 #: Columns of the real-crack table (:func:`evaluate_clouds`, :func:`write_real_cracks`).
 REAL_CRACK_COLUMNS = (
-    "id", "n_points", "length_m", "width_max_m", "points_per_m", "mean_prob", "found_points",
-    "n_hits", "detected",
+    "id", "n_points", "length_m", "width_max_m", "true_width_max_m", "points_per_m",
+    "mean_prob", "found_points", "n_hits", "detected",
 )  # fmt: skip
 
 

@@ -81,3 +81,90 @@ def test_real_crack_table_names_the_missed_crack(tmp_path):
     assert lines[2].startswith("2,") and lines[2].endswith(",0,0")
     with pytest.raises(OutputExistsError):
         write_real_cracks(first, path)
+
+
+def _table(path, rows, kind="csv"):
+    import json
+
+    if kind == "json":
+        path.write_text(json.dumps([{"id": i, "width_max_m": w, "n_points": 1} for i, w in rows]))
+    else:
+        path.write_text("id,n_points,width_max_m\n" + "".join(f"{i},1,{w}\n" for i, w in rows))
+    return path
+
+
+def test_true_widths_decide_which_cracks_are_wide(tmp_path):
+    from pointcrack3d.evaluate import read_true_widths
+
+    # Measured, both cracks are 4 cm wide; by the table only the missed crack 2 is wide.
+    csv_table = _table(tmp_path / "t.csv", [(1, 0.01), (2, 0.05), (7, 0.3)])
+    json_table = _table(tmp_path / "t.json", [(1, 0.01), (2, 0.05)], kind="json")
+    assert read_true_widths(csv_table) == {1: 0.01, 2: 0.05, 7: 0.3}  # 7: no points, ignored
+    assert read_true_widths(json_table) == {1: 0.01, 2: 0.05}
+    widths = [read_true_widths(csv_table), read_true_widths(json_table)]
+    rows, tables = evaluate_clouds([_labelled(), _labelled(shift=5.0)], true_widths=widths)
+    assert [r["n_wide"] for r in rows] == [1, 1, 2]
+    assert [r["cr_det_wide"] for r in rows] == [0.0, 0.0, 0.0]
+    assert {r["width_source"] for r in rows} == {"table"}
+    assert [r["true_width_max_m"] for r in tables[0]] == [0.01, 0.05]
+    assert [r["cr_det"] for r in rows] == [0.5, 0.5, 0.5]  # the rest is unchanged
+    # Crack 1 wide by the table: the pooled rate is 1 of 2.
+    widths[1] = {1: 0.04, 2: 0.0}
+    rows, _ = evaluate_clouds([_labelled(), _labelled(shift=5.0)], true_widths=widths)
+    assert [r["n_wide"] for r in rows] == [1, 1, 2] and rows[-1]["cr_det_wide"] == 0.5
+    measured, tables = evaluate_clouds([_labelled()])
+    assert measured[0]["width_source"] == "measured" and measured[0]["n_wide"] == 2
+    assert np.isnan(tables[0][0]["true_width_max_m"])
+
+
+@pytest.mark.parametrize(
+    "text, problem",
+    [
+        ("id,width\n1,0.1\n", "no width_max_m"),
+        ("id,width_max_m\n1,wide\n", "must be numbers"),
+        ("id,width_max_m\n1.5,0.1\n", "bad id"),
+        ("id,width_max_m\n1,-0.1\n", "bad id"),
+        ("id,width_max_m\n1,0.1\n1,0.2\n", "appears twice"),
+    ],
+)
+def test_bad_width_tables_name_the_file_and_the_problem(tmp_path, text, problem):
+    from pointcrack3d.evaluate import read_true_widths
+
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    with pytest.raises(BadInputError, match=problem) as err:
+        read_true_widths(path)
+    assert "bad.csv" in str(err.value)
+
+
+def test_width_tables_must_cover_every_cloud_and_crack(tmp_path):
+    from pointcrack3d.evaluate import read_true_widths
+
+    with pytest.raises(BadInputError, match="cannot read"):
+        read_true_widths(tmp_path / "none.csv")
+    (tmp_path / "list.json").write_text('{"id": 1}')
+    with pytest.raises(BadInputError, match="list of objects"):
+        read_true_widths(tmp_path / "list.json")
+    with pytest.raises(BadInputError, match=r"no row for real crack\(s\) \[2\]"):
+        evaluate_clouds([_labelled()], true_widths=[{1: 0.1}])
+    with pytest.raises(BadInputError, match="give one each"):
+        evaluate_clouds([_labelled(), _labelled()], true_widths=[{1: 0.1, 2: 0.1}])
+
+
+def test_cli_true_widths(tmp_path, capsys):
+    import json
+
+    from pointcrack3d.cli import main
+    from pointcrack3d.io import write_cloud
+
+    cloud = tmp_path / "scan.cracks.ply"
+    write_cloud(_labelled(), cloud)
+    table = _table(tmp_path / "scan.truth.cracks.csv", [(1, 0.01), (2, 0.05)])
+    out = tmp_path / "m"
+    assert main(["evaluate", str(cloud), "--true-widths", str(table), "-o", str(out)]) == 0
+    metrics = json.loads((tmp_path / "m.json").read_text())
+    assert metrics["n_wide"] == 1 and metrics["width_source"] == "table"
+    assert "true_width_max_m" in (tmp_path / "m.real-cracks.csv").read_text().splitlines()[0]
+    args = ["evaluate", str(cloud), "--true-widths", str(table), str(table)]
+    assert main(args) == 1
+    assert "2 table(s) for 1 cloud(s)" in capsys.readouterr().err
