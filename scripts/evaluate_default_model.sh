@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Score a model on simulated scenes never used in training (other seeds, other scanner poses).
 #   bash scripts/evaluate_default_model.sh [MODEL] [WORKDIR] [FIRST_SEED]
-# Prints the evaluate table and writes WORKDIR/metrics-*.{md,csv,json}. The sixteen scenes are
+# Prints the evaluate table and writes WORKDIR/metrics-*.{md,csv,json}, then again with the wide
+# cracks judged by the simulator's widths (WORKDIR/true-widths-*). The sixteen scenes are
 # seeds FIRST_SEED to FIRST_SEED + 15 (default 201-216, the test scans); 301 and 401 give a
 # second and a third set of the same kinds and poses, 301-316 and 401-416.
 set -euo pipefail
@@ -22,5 +23,10 @@ for spec in 0:cliff:1 1:cliff:2 2:tunnel:1 3:cliff:1 4:cliff:2 5:tunnel:1 6:tunn
 done
 pointcrack3d detect "${scans[@]}" -o "$work/detect" --model "$model" --overwrite --no-progress
 outs=()
-for scan in "${scans[@]}"; do outs+=("$work/detect/$(basename "${scan%.ply}").cracks.ply"); done
+tables=()
+for scan in "${scans[@]}"; do
+  outs+=("$work/detect/$(basename "${scan%.ply}").cracks.ply")
+  tables+=("${scan%.ply}.truth.cracks.csv")
+done
 pointcrack3d evaluate "${outs[@]}" -o "$work/metrics" --overwrite
+pointcrack3d evaluate "${outs[@]}" --true-widths "${tables[@]}" -o "$work/true-widths" --overwrite
