@@ -32,7 +32,8 @@ The crack points are taken to be the points inside the crack's opening. For each
    points span only part of it. So, as the paper measured widths by hand (between the points on
    the opposite edges of the crack), each station also looks past either edge of its points,
    along the line across the trace, for the first point of the surface (``surface_xyz``) or of
-   another crack, up to ``min(LIP_REACH, half the crack's extent)`` away. When that point is on
+   another crack, up to ``min(lip_reach, half the crack's extent)`` away (LIP_REACH, 0.2 m,
+   by default). When that point is on
    the surface, more than 2 s past the edge (s: the larger of δ and the surface's own point
    spacing), the stretch less s is unseen opening and is added to the station's width, but
    only where the UNSEEN_RUN stations on either side see an unseen stretch too (the least of
@@ -422,6 +423,7 @@ def measure_cracks(
     crack_ids: np.ndarray,
     probs: np.ndarray | None = None,
     surface_xyz: np.ndarray | None = None,
+    lip_reach: float = LIP_REACH,
 ) -> list[CrackMeasure]:
     """Measure every crack: point count, centroid, length, widths, orientation, mean prob.
 
@@ -431,7 +433,12 @@ def measure_cracks(
         xyz: Coordinates, (N, 3), float64.
         crack_ids: Crack id per point, (N,); 0 = no crack.
         probs: Crack probability per point, (N,), or None.
-        surface_xyz: Non-crack surface points, (S, 3), for the local plane, or None.
+        surface_xyz: Non-crack surface points, (S, 3), for the local plane and the lips, or
+            None. For the lips it must hold every surface point within ``lip_reach * sqrt(2)``
+            of a crack point (as :func:`surface_near` with its default radius does for the
+            default ``lip_reach``).
+        lip_reach: Farthest in metres past the crack points' edge that a width station looks
+            for a lip (module docstring, step 4); 0 = widths of the crack points alone.
 
     Returns:
         One :class:`CrackMeasure` per crack id, in increasing id order.
@@ -448,6 +455,8 @@ def measure_cracks(
         probs = np.asarray(probs, dtype=np.float64)
         if probs.shape != (xyz.shape[0],):
             raise BadInputError(None, f"probs must have shape ({xyz.shape[0]},), got {probs.shape}")
+    if not (math.isfinite(lip_reach) and lip_reach >= 0):
+        raise BadInputError(None, f"lip_reach must be >= 0 metres, got {lip_reach!r}")
     tree = lip_cells = None
     if surface_xyz is not None:
         surface_xyz = np.asarray(surface_xyz, dtype=np.float64)
@@ -455,12 +464,12 @@ def measure_cracks(
             raise BadInputError(
                 None, f"surface_xyz must have shape (S, 3), got {surface_xyz.shape}"
             )
-        if surface_xyz.shape[0]:
+        if surface_xyz.shape[0] and lip_reach > 0:
             # Other cracks' points block a station's look for a lip as the surface does, but
             # are no lip: lip_id holds 0 for the surface, the crack id for the others.
             cracked = np.flatnonzero(crack_ids != 0)
             lip_xyz = np.vstack([surface_xyz, xyz[cracked]])
-            lip_pad = int(math.ceil(SURFACE_REACH / LIP_CELL))
+            lip_pad = int(math.ceil(lip_reach * math.sqrt(2.0) / LIP_CELL))
             lip_cells = _Cells(lip_xyz, LIP_CELL, lip_pad)
             lip_id = np.concatenate([np.zeros(len(surface_xyz), np.int64), crack_ids[cracked]])
         if surface_xyz.shape[0] > MAX_SURFACE:  # a plane needs hundreds of points, not millions
@@ -501,7 +510,7 @@ def measure_cracks(
         around = None
         if lip_cells is not None:
             # No opening is taken to be wider than half the crack's extent.
-            reach = min(LIP_REACH, 0.5 * float(np.ptp(q[:, 0])))
+            reach = min(lip_reach, 0.5 * float(np.ptp(q[:, 0])))
             near = lip_cells.near(pts, reach * math.sqrt(2.0))
             near = near[lip_id[near] != cid]
             rel = lip_xyz[near] - centroid

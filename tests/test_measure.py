@@ -180,6 +180,9 @@ def test_bad_input():
         measure_cracks(np.zeros((3, 2)), np.zeros(3))
     with pytest.raises(BadInputError, match="probs"):
         measure_cracks(np.zeros((3, 3)), np.zeros(3), probs=np.zeros(4))
+    for bad in (-0.1, math.nan):
+        with pytest.raises(BadInputError, match="lip_reach"):
+            measure_cracks(np.zeros((3, 3)), np.zeros(3), lip_reach=bad)
 
 
 def test_write_crack_table_round_trip(tmp_path):
@@ -297,9 +300,16 @@ def test_unseen_part_of_an_opening_counts_to_its_lips(width):
     tol = max(0.25 * width, 0.005)
     assert abs(row.width_max_m - width) <= tol
     assert abs(row.width_mean_m - width) <= tol
-    # Without the surface only the points are measured: the 2 cm strip.
+    # Without the surface, or with no reach, only the points are measured: the 2 cm strip.
     alone = _one_crack(crack, surface, with_surface=False)
     assert abs(alone.width_max_m - 0.02) <= 0.005
+    xyz = np.vstack([crack, surface])
+    ids = np.r_[np.ones(len(crack), dtype=int), np.zeros(len(surface), dtype=int)]
+    (unlooked,) = measure_cracks(xyz, ids, surface_xyz=surface, lip_reach=0.0)
+    assert abs(unlooked.width_max_m - 0.02) <= 0.005
+    # A reach short of the far lip finds no lip within it: no unseen stretch is added.
+    (short,) = measure_cracks(xyz, ids, surface_xyz=surface, lip_reach=width - 0.04)
+    assert abs(short.width_max_m - 0.02) <= 0.005
 
 
 def test_a_short_hole_in_the_surface_or_another_crack_is_no_opening():
