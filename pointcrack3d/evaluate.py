@@ -187,10 +187,10 @@ def evaluate_clouds(
 
     Each real-crack row holds the crack's ``id``, ``n_points``, ``length_m``, ``width_max_m``
     (measured on its true points), ``true_width_max_m`` (the table's, NaN without one),
-    ``points_per_m`` (points per metre of trace: how densely
-    the scan sampled it), ``mean_prob`` (of its points), ``found_points`` (its points in a
-    predicted crack), ``n_hits`` (predicted cracks hitting it under the α rule) and
-    ``detected`` (1 when ``n_hits`` > 0): which cracks were missed, and what they share.
+    ``points_per_m`` (points per metre of trace: how densely the scan sampled it),
+    ``mean_prob`` (of its points), ``found_points`` (its points in a predicted crack),
+    ``n_hits`` (predicted cracks hitting it under the α rule) and ``detected`` (1 when
+    ``n_hits`` > 0): which cracks were missed, and what they share.
     """
     if true_widths is not None and len(true_widths) != len(clouds):
         raise BadInputError(

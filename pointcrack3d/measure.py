@@ -33,12 +33,12 @@ The crack points are taken to be the points inside the crack's opening. For each
    the opposite edges of the crack), each station also looks past either edge of its points,
    along the line across the trace, for the first point of the surface (``surface_xyz``) or of
    another crack, up to ``min(lip_reach, half the crack's extent)`` away (LIP_REACH, 0.2 m,
-   by default). When that point is on
-   the surface, more than 2 s past the edge (s: the larger of δ and the surface's own point
-   spacing), the stretch less s is unseen opening and is added to the station's width, but
-   only where the UNSEEN_RUN stations on either side see an unseen stretch too (the least of
-   them is added): a lone gap between surface points is not an opening. Without
-   ``surface_xyz`` widths are those of the crack points alone.
+   by default). When that point is on the surface, more than 2 s past the edge (s: the larger
+   of δ and the surface's own point spacing), the stretch less s is unseen opening and is
+   added to the station's width, but only where the UNSEEN_RUN stations on either side see an
+   unseen stretch too (the least of them is added): a lone gap between surface points is not
+   an opening. Without ``surface_xyz``, or with ``lip_reach`` 0, widths are those of the
+   crack points alone.
 5. **Orientation** of the trace's first principal axis, taken pointing downwards (z is up):
    ``plunge_deg`` = angle below the horizontal, 0–90; ``trend_deg`` = azimuth of its horizontal
    part, clockwise from north (+y), 0–360 (0–180 for an exactly horizontal trace, 0 for a
