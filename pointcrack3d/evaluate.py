@@ -153,7 +153,8 @@ def evaluate_detection(
         threshold: Δ_H for the ``raw_`` point-wise scores.
     """
     truth, pred, probs, measures = _truth_and_prediction(cloud)
-    return _scores(truth, pred, probs, _widths(measures), alpha, wide, threshold)
+    scores = _scores(truth, pred, probs, _widths(measures), alpha, wide, threshold)
+    return {**scores, "width_source": "measured"}
 
 
 def evaluate_many(

@@ -41,6 +41,7 @@ def test_scores_of_a_hand_made_detection():
     assert m["tp"] == n1 and m["fn"] == n1  # the two cracks have the same size
     assert m["recall"] == 0.5
     assert m["cr_det_wide"] == 0.5  # both cracks are 4 cm wide, measured on the points
+    assert m["width_source"] == "measured"
 
 
 def test_pooled_row_counts_every_crack_once():
