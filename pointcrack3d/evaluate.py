@@ -48,10 +48,8 @@ def _truth_and_prediction(cloud: PointCloud) -> tuple[np.ndarray, np.ndarray, np
     return truth, pred, probs, measure_cracks(cloud.xyz, truth, probs=probs, surface_xyz=surface)
 
 
-def _widths(measures, table: Mapping[int, float] | None = None) -> dict[int, float]:
-    if table is None:
-        return {c.id: c.width_max_m for c in measures}
-    return {c.id: table[c.id] for c in measures}
+def _widths(measures) -> dict[int, float]:
+    return {c.id: c.width_max_m for c in measures}
 
 
 def read_true_widths(path: str | Path) -> dict[int, float]:
@@ -101,7 +99,7 @@ def _table_widths(measures, table, where) -> dict[int, float]:
     missing = [c.id for c in measures if c.id not in table]
     if missing:
         raise BadInputError(where, f"the width table has no row for real crack(s) {missing[:10]}")
-    return _widths(measures, table)
+    return {c.id: table[c.id] for c in measures}
 
 
 def _real_cracks(truth, pred, measures, alpha, table=None) -> list[dict[str, Any]]:
