@@ -20,7 +20,7 @@ import numpy as np
 from pykdtree.kdtree import KDTree
 
 from pointcrack3d.config import TileConfig
-from pointcrack3d.descriptors import (
+from pointcrack3d.features import (
     DENSITY_CLIP,
     DENSITY_K,
     DENSITY_NEIGHBOURS,

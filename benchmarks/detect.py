@@ -2,7 +2,7 @@
 
     python benchmarks/detect.py                  # the 10 M-point "benchmark" preset
     python benchmarks/detect.py --preset train   # ~0.5 M points, quicker
-    python benchmarks/detect.py --model FILE     # another model (e.g. one with a point refiner)
+    python benchmarks/detect.py --model FILE     # another model
 
 The scan is simulated once and cached under benchmarks/.data/. Each run happens in a fresh
 process so its peak resident memory (ru_maxrss of that child) is the detection's alone.
@@ -25,8 +25,8 @@ CHILD = r"""
 import json, resource, sys, time
 from pointcrack3d.config import DetectConfig
 from pointcrack3d.io import read_cloud, write_cloud
-from pointcrack3d.model_file import default_model_path, load_model
-from pointcrack3d.predict import detect_cloud, detection_outputs, write_detection
+from pointcrack3d.model.file import default_model_path, load_model
+from pointcrack3d.detect import detect_cloud, detection_outputs, write_detection
 mode, scan, out, model = sys.argv[1:5]
 t0 = time.perf_counter(); cloud = read_cloud(scan); t_read = time.perf_counter() - t0
 if mode == "io":
@@ -62,7 +62,7 @@ def main() -> None:
     ap.add_argument("--model", default="", help="model file (default: the shipped model)")
     args = ap.parse_args()
     from pointcrack3d.io import write_cloud
-    from pointcrack3d.synthetic import make_scene
+    from pointcrack3d.synth import make_scene
 
     data = HERE / ".data"
     data.mkdir(exist_ok=True)
@@ -80,9 +80,7 @@ def main() -> None:
     total_ref = ref["read"] + ref["write"]
     print(f"\nscan: {scan.name}; reference = read + write with no detection (same process kind)")
     print(f"{'stage':<12}{'detect s':>12}{'reference s':>14}")
-    for key in ("read", "tile", "network", "merge", "refine", "cluster", "measure", "write"):
-        if key == "refine" and key not in det:  # a model without a point refiner
-            continue
+    for key in ("read", "tile", "network", "merge", "cluster", "measure", "write"):
         print(f"{key:<12}{det.get(key, float('nan')):>12.2f}{ref.get(key, float('nan')):>14.2f}")
     print(f"{'total':<12}{total_det:>12.2f}{total_ref:>14.2f}   ratio {total_det / total_ref:.1f}x")
     print(f"{'peak RSS MB':<12}{det['peak_rss_mb']:>12.0f}{ref['peak_rss_mb']:>14.0f}")

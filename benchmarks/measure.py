@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from pointcrack3d.measure import LIP_REACH, measure_cracks, surface_near
-from pointcrack3d.synthetic import make_scene
+from pointcrack3d.synth import make_scene
 
 
 def _timed(repeats: int, xyz, ids, surface, reach) -> tuple[float, list]:

@@ -38,7 +38,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
 
-    cluster_cracks(np.zeros((3, 3)), np.ones(3), 0.5, 0.1, 1, seed_threshold=0.75)  # compile
+    cluster_cracks(np.zeros((3, 3)), np.ones(3), DetectionParams(0.5, 0.1, 1, seed_threshold=0.75))  # compile
     rows = []
     for n in args.points:
         xyz = crack_points(n)

@@ -27,9 +27,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
 
-    cluster_cracks(
-        np.random.default_rng(0).random((50, 3)), np.ones(50), 0.5, 0.5, 1, split_angle=30
-    )
+    cluster_cracks(np.random.default_rng(0).random((50, 3)), np.ones(50), DetectionParams(0.5, 0.5, 1, split_angle=30))
     rows = []
     for n in args.points:
         xyz = crack_points(n)

@@ -14,7 +14,7 @@ import time
 
 import numpy as np
 
-from pointcrack3d.synthetic import make_scene
+from pointcrack3d.synth import make_scene
 
 
 def scene_for(n: int, seed: int):

@@ -1,6 +1,7 @@
-# PointCrack3D configuration: one mapping per stage; every key is optional and defaults to
-# the value shown (the paper's settings). Use with --config FILE; override single values with
-# --set stage.key=value. Keys mirror the dataclasses in pointcrack3d/config.py.
+# PointCrack3D configuration: one mapping per stage; every key is optional and defaults
+# to the value shown. Use with --config FILE; override single values with
+# --set stage.key=value. Generated from pointcrack3d/config.py by
+# `python scripts/default_config.py`: do not edit by hand.
 tile:
   size: 0.5
   n_points: 2048
@@ -41,9 +42,9 @@ train:
   edge_distance: 0.15
   negatives: 0.0
   val_fraction: 0.3333333333333333
+  crack_balance: 0.0
   min_crack_precision: 0.5
   min_point_recall: 0.0
-  refine: "off"
   seed: 0
   device: auto
   threads: 0
@@ -57,7 +58,6 @@ detect:
   stride: null
   n_points: null
   descriptor_spacing: null
-  refine: true
   batch_size: 8
   device: auto
 synth:

@@ -6,7 +6,7 @@ import sys
 import time
 from pathlib import Path
 
-from pointcrack3d.synthetic import make_scene, render_scene
+from pointcrack3d.synth import make_scene, render_scene
 
 if __name__ == "__main__":
     here = Path(__file__).parent

@@ -2,10 +2,17 @@
 
 The public verbs, one per pipeline stage::
 
-    cloud = read_cloud("scan.laz")
-    bundle = load_model(default_model_path())
-    detection = detect_cloud(cloud, bundle)           # probs, crack_ids, measured cracks
-    write_cloud(cloud.with_fields(crack_prob=detection.probs), "out.laz")
+    import pointcrack3d as pc
+
+    cloud = pc.read_cloud("scan.laz")
+    model = pc.load_model()                         # the shipped default model
+    result = pc.detect_cloud(cloud, model)          # probs, crack_ids, one measure per crack
+    pc.write_cloud(cloud.with_fields(crack_prob=result.probs), "out.laz")
+
+    run = pc.train_model(clouds, pc.load_config(None), "runs/mine")   # labelled scans
+    tuned = pc.calibrate_model(pc.load_model(run), labelled, config)  # choose detection values
+    rows, tables = pc.evaluate_clouds(labelled_outputs)               # score detect's outputs
+    scene = pc.make_scene("tiny", seed=0)                             # a simulated scan
 
 Heavy modules (torch, numba) load on first use of a verb that needs them.
 """
@@ -16,6 +23,7 @@ import importlib
 from typing import Any
 
 from pointcrack3d.cloud import PointCloud, concatenate
+from pointcrack3d.config import Config, DetectConfig, DetectionParams, load_config
 from pointcrack3d.errors import BadInputError, PointCrackError
 
 __version__ = "0.1.0"
@@ -24,31 +32,26 @@ __version__ = "0.1.0"
 _VERBS = {
     "read_cloud": "pointcrack3d.io",
     "write_cloud": "pointcrack3d.io",
-    "make_scene": "pointcrack3d.synthetic",
-    "iter_tiles": "pointcrack3d.tiling",
+    "make_scene": "pointcrack3d.synth",
     "tile_cloud": "pointcrack3d.tiling",
-    "merge_tile_probs": "pointcrack3d.merge",
-    "PointConvSegNet": "pointcrack3d.model",
-    "focal_loss": "pointcrack3d.losses",
+    "load_model": "pointcrack3d.model.file",
+    "save_model": "pointcrack3d.model.file",
+    "default_model_path": "pointcrack3d.model.file",
+    "predict_cloud": "pointcrack3d.detect",
+    "detect_cloud": "pointcrack3d.detect",
     "train_model": "pointcrack3d.train",
-    "load_model": "pointcrack3d.model_file",
-    "save_model": "pointcrack3d.model_file",
-    "default_model_path": "pointcrack3d.model_file",
-    "ensemble_models": "pointcrack3d.model_file",
-    "predict_cloud": "pointcrack3d.predict",
-    "detect_cloud": "pointcrack3d.predict",
+    "calibrate_model": "pointcrack3d.calibrate",
     "cluster_cracks": "pointcrack3d.cluster",
-    "euclidean_clusters": "pointcrack3d.cluster",
-    "split_traces": "pointcrack3d.cluster",
     "measure_cracks": "pointcrack3d.measure",
     "point_metrics": "pointcrack3d.metrics",
     "crack_metrics": "pointcrack3d.metrics",
+    "evaluate_clouds": "pointcrack3d.evaluate",
     "evaluate_detection": "pointcrack3d.evaluate",
-    "load_config": "pointcrack3d.config",
 }
 
 __all__ = [
-    "BadInputError", "PointCloud", "PointCrackError", "__version__", "concatenate", *_VERBS,
+    "BadInputError", "Config", "DetectConfig", "DetectionParams", "PointCloud", "PointCrackError",
+    "__version__", "concatenate", "load_config", *_VERBS,
 ]  # fmt: skip
 
 
@@ -56,3 +59,7 @@ def __getattr__(name: str) -> Any:
     if name in _VERBS:
         return getattr(importlib.import_module(_VERBS[name]), name)
     raise AttributeError(f"module 'pointcrack3d' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)

@@ -1,4 +1,4 @@
-"""The PointCloud container shared by every stage (DESIGN.md, "PointCloud")."""
+"""The PointCloud container shared by every stage."""
 
 from __future__ import annotations
 

@@ -24,18 +24,6 @@ clusters never merge, however many faint points lie between them; the faint poin
 as crack points, so point recall is that of Δ_H. This is the hysteresis thresholding of edge
 detection (Canny, 1986) with the faint points shared out by geodesic distance.
 
-**Core splitting** (``core_step``, not in the paper): two cracks that meet, or a crack and the
-faint rim of surface beside it, are still one cluster when a chain of points above the
-clusters' own threshold joins them, however few its points. Within each cluster of at least
-2 · :data:`CORE_MIN_POINTS` points, the points at or above the base threshold (Δ_S, or Δ_H
-without seeded growth) plus one, two, ... ``core_step`` are linked at Δ_r in turn; where a
-level leaves two or more components of at least :data:`CORE_MIN_POINTS` points, each is a
-*core*, searched again from the next level up (where it leaves one, the search goes on up; where
-none, the component is a core). A cluster with two or more cores is shared out among them: each
-of its points joins the core nearest to it along the cluster (:func:`grow_clusters`). The ridge
-of probability along each crack then keeps it apart from the ones it touches, as a watershed
-would.
-
 **Trace splitting** (``split_angle``, not in the paper): two cracks that cross or meet are one
 cluster, which again hits neither under the α rule, and one row of the crack table. Each crack
 point gets the main axis of its 16 nearest crack neighbours of its cluster within
@@ -58,20 +46,17 @@ import heapq
 import numba
 import numpy as np
 
+from pointcrack3d.config import DetectionParams
 from pointcrack3d.errors import BadInputError
 
 __all__ = [
-    "check_cluster_values",
     "cluster_cracks",
     "euclidean_clusters",
     "grow_clusters",
     "mean_probabilities",
-    "split_cores",
     "split_traces",
 ]
 
-#: Core splitting: fewest points in a core.
-CORE_MIN_POINTS = 10
 #: Trace splitting: neighbourhood radius of a point's axis, in units of Δ_r.
 SPLIT_NEIGHBOURHOOD = 1.5
 #: Trace splitting: least (λ1 − λ2) / λ1 of a linear point.
@@ -531,80 +516,6 @@ def _split_labels(
     return np.unique(out, return_inverse=True)[1].ravel()
 
 
-def _cores(pts, probs, members, base, step, k, radius, out) -> None:
-    """Append to ``out`` the cores (index arrays) of one component, searched from the level
-    ``base + k * step`` up."""
-    while base + k * step < 1.0:
-        sub = members[probs[members] >= base + k * step]
-        if sub.size < CORE_MIN_POINTS:
-            break
-        lab = euclidean_clusters(pts[sub], radius)
-        big = np.flatnonzero(np.bincount(lab) >= CORE_MIN_POINTS)
-        if big.size >= 2:
-            for b in big:
-                _cores(pts, probs, sub[lab == b], base, step, k + 1, radius, out)
-            return
-        k += 1
-    out.append(members)
-
-
-def _share_out(sub: np.ndarray, cores: list[np.ndarray], radius: float) -> np.ndarray:
-    """Core label 0..C-1 of each point of one cluster (``sub``, its coordinates): the core
-    nearest along the cluster; a point no chain within the cluster reaches takes the label of
-    its nearest labelled point. Cores are numbered by their lexicographically smallest point,
-    so that ties do not depend on the order of the points."""
-    own = np.concatenate([np.full(c.size, j) for j, c in enumerate(cores)])
-    return _nearest_fill(sub, _grow_ranked(sub, np.concatenate(cores), own, radius)[0])
-
-
-def split_cores(
-    xyz: np.ndarray,
-    probs: np.ndarray,
-    labels: np.ndarray,
-    base: float,
-    step: float,
-    radius: float,
-) -> np.ndarray:
-    """Clusters split at their cores of higher probability (module docstring, not in the paper).
-
-    Args:
-        xyz: Coordinates of the clustered points, (M, 3).
-        probs: Their crack probabilities, (M,).
-        labels: Cluster 0..K-1 of each point, (M,).
-        base: The threshold the clusters were made at (Δ_S, or Δ_H without seeded growth); the
-            levels searched are ``base + step``, ``base + 2 step``, ... below 1.
-        step: Probability step between levels, > 0.
-        radius: Δ_r in metres (inclusive).
-
-    Returns:
-        Cluster labels, (M,) int64, 0..K'-1 with K' >= K; a cluster with fewer than two cores
-        keeps its points together.
-    """
-    xyz = _check_xyz(xyz)
-    radius = _check_radius(radius)
-    probs = _per_point(xyz, probs, "probs")
-    labels = _per_point(xyz, labels, "labels").astype(np.int64)
-    if not np.isfinite(step) or step <= 0:
-        raise BadInputError(None, f"core step must be > 0, got {step!r}")
-    if labels.size == 0:
-        return labels
-    order = np.argsort(labels, kind="stable")
-    bounds = np.searchsorted(labels[order], np.arange(int(labels.max()) + 2))
-    out = labels.copy()
-    next_label = int(labels.max()) + 1
-    for cluster in np.flatnonzero(np.diff(bounds) >= 2 * CORE_MIN_POINTS):
-        members = order[bounds[cluster] : bounds[cluster + 1]]
-        sub = xyz[members]
-        cores: list[np.ndarray] = []
-        _cores(sub, probs[members], np.arange(members.size), base, step, 1, radius, cores)
-        if len(cores) < 2:
-            continue
-        grown = _share_out(sub, cores, radius)
-        out[members] = np.where(grown == 0, cluster, next_label + grown - 1)
-        next_label += len(cores) - 1
-    return np.unique(out, return_inverse=True)[1].ravel()
-
-
 def split_traces(
     xyz: np.ndarray,
     crack_ids: np.ndarray,
@@ -662,55 +573,16 @@ def mean_probabilities(labels: np.ndarray, probs: np.ndarray) -> np.ndarray:
     return np.bincount(labels, weights=probs.astype(np.float64)) / np.maximum(counts, 1)
 
 
-def check_cluster_values(
-    threshold: float,
-    min_points: int,
-    min_mean_prob: float = 0.0,
-    seed_threshold: float | None = None,
-    split_angle: float = 0.0,
-    core_step: float = 0.0,
-    radius: float | None = None,
-) -> None:
-    """Raise :class:`BadInputError` for a value :func:`cluster_cracks` would refuse, before any
-    clustering work; ``radius`` is checked when given (:func:`cluster_cracks` leaves it to the
-    clustering, which meets it only where there are crack points)."""
-    if not np.isfinite(threshold):
-        raise BadInputError(None, f"threshold must be finite, got {threshold!r}")
-    if int(min_points) != min_points or min_points < 1:
-        raise BadInputError(None, f"min_points must be an integer >= 1, got {min_points!r}")
-    if not np.isfinite(min_mean_prob):
-        raise BadInputError(None, f"min_mean_prob must be finite, got {min_mean_prob!r}")
-    if seed_threshold is not None and not np.isfinite(seed_threshold):
-        raise BadInputError(None, f"seed_threshold must be finite, got {seed_threshold!r}")
-    if not np.isfinite(core_step) or not 0 <= core_step < 1:
-        raise BadInputError(None, f"core_step must be in [0, 1) (0 = off), got {core_step!r}")
-    if not np.isfinite(split_angle) or not 0 <= split_angle < 90:
-        raise BadInputError(
-            None, f"split_angle must be in [0, 90) degrees (0 = off), got {split_angle!r}"
-        )
-    if radius is not None:
-        _check_radius(radius)
-
-
 def cluster_cracks(
-    xyz: np.ndarray,
-    probs: np.ndarray,
-    threshold: float = 0.59,
-    radius: float = 0.04,
-    min_points: int = 20,
-    min_mean_prob: float = 0.0,
-    seed_threshold: float | None = None,
-    split_angle: float = 0.0,
-    core_step: float = 0.0,
+    xyz: np.ndarray, probs: np.ndarray, params: DetectionParams = DetectionParams()
 ) -> np.ndarray:
     """Crack instance ids from per-point crack probabilities (paper §III-C).
 
-    Points with ``probs >= threshold`` are clustered by :func:`euclidean_clusters`; or, with a
-    ``seed_threshold`` above ``threshold``, the points at or above it are, and the others
-    join them by :func:`grow_clusters` (seeded growth, module docstring); with a ``core_step``,
-    each cluster is split at its cores (module docstring). Clusters with fewer than
-    ``min_points`` points, or whose points' mean probability is below ``min_mean_prob``
-    (Δ_p, not in the paper; 0 = off), become 0; with a ``split_angle``, the clusters left are
+    Points with ``probs >= params.threshold`` are clustered by :func:`euclidean_clusters`; or,
+    with seeded growth, the points at or above ``params.seed_threshold`` are, and the others
+    join them by :func:`grow_clusters` (module docstring). Clusters with fewer than
+    ``params.min_points`` points, or whose points' mean probability is below
+    ``params.min_mean_prob``, become 0; with a ``params.split_angle``, the clusters left are
     split where traces meet (module docstring). Ids run 1..K by size, largest first; ties go to
     the cluster whose lexicographically smallest (x, y, z) point is smaller, so the ids do not
     depend on the order of the points.
@@ -718,16 +590,7 @@ def cluster_cracks(
     Args:
         xyz: Coordinates, (N, 3).
         probs: Crack probability per point, (N,); NaN is an error.
-        threshold: Δ_H; a point is a crack point at or above it.
-        radius: Δ_r in metres (inclusive).
-        min_points: Δ_n, >= 1.
-        min_mean_prob: Δ_p; a cluster is kept only if its mean probability reaches it.
-        seed_threshold: Δ_S; None, or at or below ``threshold`` (0 = off), = single linkage
-            of all crack points, as in the paper.
-        split_angle: Largest angle in degrees between the axes of linked points of one trace
-            (trace splitting, module docstring); 0 = off, as in the paper.
-        core_step: Probability step between the levels of core splitting (module docstring);
-            0 = off, as in the paper.
+        params: Δ_H, Δ_r, Δ_n, Δ_p, Δ_S and the split angle (the paper's Table V by default).
 
     Returns:
         Crack ids, (N,) int32: 0 = no crack, 1..K = crack instance.
@@ -736,34 +599,29 @@ def cluster_cracks(
     probs = _per_point(xyz, probs, "probs")
     if np.isnan(probs).any():
         raise BadInputError(None, f"probs holds {int(np.isnan(probs).sum())} NaN value(s)")
-    check_cluster_values(
-        threshold, min_points, min_mean_prob, seed_threshold, split_angle, core_step
-    )
-
+    if not isinstance(params, DetectionParams):
+        raise BadInputError(None, f"params must be DetectionParams, got {type(params).__name__}")
+    radius = params.radius
     crack_ids = np.zeros(xyz.shape[0], dtype=np.int32)
-    idx = np.flatnonzero(probs >= threshold)
+    idx = np.flatnonzero(probs >= params.threshold)
     if idx.size == 0:
         return crack_ids
     pts = xyz[idx]
-    seeded = seed_threshold is not None and seed_threshold > threshold
-    if not seeded:
+    if not params.seeded:
         labels = euclidean_clusters(pts, radius)
     else:
-        seed = probs[idx] >= seed_threshold
+        seed = probs[idx] >= params.seed_threshold
         if not seed.any():
             return crack_ids
         seed_labels = euclidean_clusters(pts[seed], radius)
         labels = _grow_ranked(pts, np.flatnonzero(seed), seed_labels, radius)[0]
         reached = labels >= 0
         idx, pts, labels = idx[reached], pts[reached], labels[reached]
-    if core_step > 0:
-        base = float(seed_threshold) if seeded else float(threshold)
-        labels = split_cores(pts, probs[idx], labels, base, float(core_step), radius)
     sizes = np.bincount(labels)
-    big = sizes >= min_points
-    if min_mean_prob > 0:
-        big &= mean_probabilities(labels, probs[idx]) >= min_mean_prob
+    big = sizes >= params.min_points
+    if params.min_mean_prob > 0:
+        big &= mean_probabilities(labels, probs[idx]) >= params.min_mean_prob
     crack_ids[idx] = _ids_by_size(pts, labels, big)
-    if split_angle and big.any():
-        return split_traces(xyz, crack_ids, radius, split_angle, min_points)
+    if params.split_angle and big.any():
+        return split_traces(xyz, crack_ids, radius, params.split_angle, params.min_points)
     return crack_ids

@@ -1,7 +1,11 @@
-"""One frozen dataclass per stage; one YAML file can set any of them (DESIGN.md, "Configuration").
+"""One frozen dataclass per stage; one YAML file can set any of them.
 
 The YAML file has one mapping per stage, keyed by the names in :class:`Config`; unknown keys
 are an error naming the key. The CLI overrides single values with ``--set stage.key=value``.
+``configs/default.yaml`` is generated from these classes: ``python -m pointcrack3d.config``.
+
+:class:`DetectionParams` holds the values that turn probabilities into crack instances; it is
+validated once, when it is made, and travels in the model file.
 """
 
 from __future__ import annotations
@@ -11,6 +15,7 @@ from dataclasses import dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any, get_args, get_origin, get_type_hints
 
+import numpy as np
 import yaml
 
 from pointcrack3d.errors import ConfigError
@@ -94,10 +99,6 @@ class TrainConfig:
             to find the most cracks with at least this crack precision (not in the paper).
         min_point_recall: ... and, where some choice reaches it as well, at least this point
             recall (share of the crack points in a predicted crack; 0 = any).
-        refine: Point refiner when Δ_H ... Δ_p are chosen (two or more labelled scans; not
-            in the paper, :mod:`pointcrack3d.refine`): "off"; "try": fit one and keep it if
-            the values chosen with it find more cracks, or as many more precisely; "keep": fit
-            one and keep it (fewer false points and pieces, often a few cracks fewer).
         seed: Seed of every random choice in training.
         device: "cpu", "cuda" or "auto".
         threads: Torch threads (0 = leave torch's default).
@@ -120,7 +121,6 @@ class TrainConfig:
     crack_balance: float = 0.0
     min_crack_precision: float = 0.5
     min_point_recall: float = 0.0
-    refine: str = "off"
     seed: int = 0
     device: str = "auto"
     threads: int = 0
@@ -129,53 +129,124 @@ class TrainConfig:
 #: Largest loss weight ``train.crack_balance`` gives a crack point.
 MAX_CRACK_WEIGHT = 10.0
 
-#: The paper's Δ_H and Δ_r (Table V), used for models that carry none of their own.
-PAPER_THRESHOLD = 0.59
-PAPER_RADIUS = 0.04
-#: The paper's Δ_n (Table V), likewise.
-PAPER_MIN_POINTS = 20
+
+def _number(value: Any, name: str, *, integer: bool = False) -> float:
+    """``value`` as a finite int / float, or ConfigError naming ``name``."""
+    ok = isinstance(value, int | float) and not isinstance(value, bool)
+    if ok and integer and not float(value).is_integer():
+        ok = False
+    if not ok or not np.isfinite(value):
+        kind = "a whole number" if integer else "a number"
+        raise ConfigError(f"detection {name}: expected {kind}, got {value!r}")
+    return value
+
+
+@dataclass(frozen=True)
+class DetectionParams:
+    """Every value that turns per-point crack probabilities into crack instances.
+
+    The paper's Table V gives Δ_H, Δ_r and Δ_n (the defaults); the rest are additions, each
+    off at 0. Values are checked when the object is made: a bad one raises ConfigError naming
+    it. A model file carries the values chosen for it (``calibrate``).
+
+    Attributes:
+        threshold: Δ_H in (0, 1): a point with ``prob >= threshold`` is a crack point.
+        radius: Δ_r in metres, > 0: crack points at most this far apart are one crack.
+        min_points: Δ_n, >= 1: cracks with fewer points are dropped.
+        min_mean_prob: Δ_p in [0, 1]: cracks whose points' mean probability is below it are
+            dropped; 0 = off.
+        seed_threshold: Δ_S in (Δ_H, 1]: only points at or above it are linked into cracks,
+            the other crack points join the nearest (seeded growth); 0 = off.
+        split_angle: Degrees in (0, 90): cracks are split where traces cross or meet at more
+            than this angle (trace splitting); 0 = off.
+        stride: Tile stride in metres at detection; None = the model's tile size.
+        n_points: Points per tile at detection; None = the model's training tiles'.
+    """
+
+    threshold: float = 0.59
+    radius: float = 0.04
+    min_points: int = 20
+    min_mean_prob: float = 0.0
+    seed_threshold: float = 0.0
+    split_angle: float = 0.0
+    stride: float | None = None
+    n_points: int | None = None
+
+    def __post_init__(self) -> None:
+        def check(name: str, ok: bool, rule: str) -> None:
+            if not ok:
+                raise ConfigError(f"detection {name} must be {rule}, got {getattr(self, name)!r}")
+
+        h = _number(self.threshold, "threshold")
+        check("threshold", 0 < h < 1, "in (0, 1)")
+        check("radius", _number(self.radius, "radius") > 0, "> 0 metres")
+        check("min_points", _number(self.min_points, "min_points", integer=True) >= 1, ">= 1")
+        check("min_mean_prob", 0 <= _number(self.min_mean_prob, "min_mean_prob") <= 1,
+              "in [0, 1] (0 = off)")  # fmt: skip
+        seed = _number(self.seed_threshold, "seed_threshold")
+        check("seed_threshold", seed == 0 or h < seed <= 1,
+              f"0 (off) or in (threshold {h:g}, 1]")  # fmt: skip
+        angle = _number(self.split_angle, "split_angle")
+        check("split_angle", angle == 0 or 0 < angle < 90, "0 (off) or in (0, 90) degrees")
+        if self.stride is not None:
+            check("stride", _number(self.stride, "stride") > 0, "> 0 metres or None")
+        if self.n_points is not None:
+            check("n_points", _number(self.n_points, "n_points", integer=True) >= 1,
+                  ">= 1 or None")  # fmt: skip
+        for name, kind in (("min_points", int), ("n_points", int)):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, kind(value))
+        for name in ("threshold", "radius", "min_mean_prob", "seed_threshold", "split_angle"):
+            object.__setattr__(self, name, float(getattr(self, name)))
+        if self.stride is not None:
+            object.__setattr__(self, "stride", float(self.stride))
+
+    @property
+    def seeded(self) -> bool:
+        """Whether seeded growth is on (Δ_S > 0)."""
+        return self.seed_threshold > 0
+
+
+def detection_from_dict(data: Any, where: str) -> DetectionParams:
+    """:class:`DetectionParams` from a mapping as :func:`config_to_dict` writes it, types
+    checked strictly (no strings for numbers): for values read from a file."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: detection values must be a mapping, got {data!r}")
+    known = {f.name for f in fields(DetectionParams)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ConfigError(f"{where}: unknown detection value(s) {unknown}")
+    try:
+        return DetectionParams(**data)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}") from None
 
 
 @dataclass(frozen=True)
 class DetectConfig:
-    """Detection: merge, threshold and cluster (paper §III-C, Table V defaults).
+    """Detection: merge, threshold and cluster (paper §III-C).
+
+    Each of the fields named as :class:`DetectionParams`' overrides the model's value of it
+    where given; None = the model's own (chosen on labelled scans by ``calibrate``; the
+    paper's Table V for a model without them). See :class:`DetectionParams` for each value.
 
     Attributes:
-        threshold: Probability Δ_H at or above which a point is a crack point; None = the
-            model's own, chosen on validation data when it was trained (0.59, the paper's,
-            for a model without one).
-        radius: Points closer than Δ_r metres belong to one crack; None = the model's own,
-            chosen with Δ_H when it was trained (0.04, the paper's, for a model without one).
-        min_points: Clusters with fewer than Δ_n points are dropped; None = the model's own,
-            chosen with Δ_H on validation scans when it was trained (20, the paper's, for a
-            model without one).
-        min_mean_prob: Clusters whose points' mean probability is below Δ_p are dropped (not
-            in the paper); None = the model's own, chosen with Δ_H on validation scans when it
-            was trained (0 = off, for a model without one).
-        seed_threshold: Δ_S (not in the paper): only points at or above it are linked into
-            cracks, and the other crack points join the nearest of those (seeded growth,
-            :mod:`pointcrack3d.cluster`); at or below Δ_H = off; None = the model's own, chosen
-            with Δ_H (off for a model without one).
-        split_angle: Split cracks where traces cross or meet, linking only points whose trace
-            axes differ by at most this many degrees (trace splitting, not in the paper,
-            :mod:`pointcrack3d.cluster`); 0 = off; None = the model's own, chosen with Δ_H
-            (off for a model without one).
-        core_step: Split each crack at its cores of higher crack probability, searched at
-            levels this far apart above Δ_S (core splitting, not in the paper,
-            :mod:`pointcrack3d.cluster`); 0 = off; None = the model's own, chosen with Δ_H
-            (off for a model without one).
-        stride: Tile stride at detection in metres (None = the one the model's detection
-            parameters were chosen at, else its tile size).
-        n_points: Points per tile at detection (None = the number the model's detection
-            parameters were chosen at, else its training tiles'). More points show the network
-            finer cracks, for more network time; its coarser levels keep their sizes.
-        descriptor_spacing: Spacing in metres the "local" shape descriptors are computed at
-            (``tile.descriptor_spacing``: for a scan much denser than the model's training
-            scans); None = the model's own, 0 = among every point. ``calibrate`` with it gives
-            a model that carries it.
-        refine: Run the model's point refiner, where it has one (:mod:`pointcrack3d.refine`).
+        threshold: Δ_H, crack probability threshold in (0, 1) (default: the model's).
+        radius: Δ_r, clustering distance in metres (default: the model's).
+        min_points: Δ_n, smallest crack in points (default: the model's).
+        min_mean_prob: Δ_p, smallest mean crack probability of a crack, 0 = off (default: the
+            model's).
+        seed_threshold: Δ_S, seeded growth threshold, 0 = off (default: the model's).
+        split_angle: Trace splitting angle in degrees, 0 = off (default: the model's).
+        stride: Tile stride in metres (default: the model's, else its tile size).
+        n_points: Points per tile seen by the network; more show it finer cracks, for more
+            network time (default: the model's).
+        descriptor_spacing: Spacing in metres the "local" shape descriptors are computed at,
+            for a scan much denser than the model's training scans; 0 = among every point
+            (default: the model's). A model calibrated with it carries it.
         batch_size: Tiles per network call.
-        device: "cpu", "cuda" or "auto".
+        device: cpu, cuda or auto.
     """
 
     threshold: float | None = None
@@ -184,13 +255,21 @@ class DetectConfig:
     min_mean_prob: float | None = None
     seed_threshold: float | None = None
     split_angle: float | None = None
-    core_step: float | None = None
     stride: float | None = None
     n_points: int | None = None
     descriptor_spacing: float | None = None
-    refine: bool = True
     batch_size: int = 8
     device: str = "auto"
+
+    def overrides(self) -> dict[str, Any]:
+        """The detection values this configuration sets (those not None)."""
+        names = [f.name for f in fields(DetectionParams)]
+        return {n: getattr(self, n) for n in names if getattr(self, n) is not None}
+
+    def resolve(self, params: DetectionParams | None) -> DetectionParams:
+        """``params`` (a model's values; None = the paper's) with this configuration's
+        overrides, checked."""
+        return replace(params or DetectionParams(), **self.overrides())
 
 
 @dataclass(frozen=True)
@@ -342,3 +421,14 @@ def save_config(config: Any, path: str | Path) -> None:
 
     with atomic_path(path, overwrite=True) as tmp:
         Path(tmp).write_text(yaml.safe_dump(config_to_dict(config), sort_keys=False))
+
+
+def default_yaml() -> str:
+    """``configs/default.yaml``: every key of every stage with its default."""
+    head = (
+        "# PointCrack3D configuration: one mapping per stage; every key is optional and defaults\n"
+        "# to the value shown. Use with --config FILE; override single values with\n"
+        "# --set stage.key=value. Generated from pointcrack3d/config.py by\n"
+        "# `python scripts/default_config.py`: do not edit by hand.\n"
+    )
+    return head + yaml.safe_dump(config_to_dict(Config()), sort_keys=False)

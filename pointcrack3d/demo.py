@@ -25,18 +25,18 @@ def run_demo(
     Returns:
         A printable summary: the crack table and the scores.
     """
+    from pointcrack3d.detect import (
+        detect_cloud,
+        detection_outputs,
+        resolved_config,
+        write_detection,
+    )
     from pointcrack3d.evaluate import evaluate_detection, metrics_markdown
     from pointcrack3d.io import write_cloud
     from pointcrack3d.metrics import write_metrics
-    from pointcrack3d.model_file import default_model_path, load_model
-    from pointcrack3d.predict import (
-        detect_cloud,
-        detection_outputs,
-        resolve_detect_config,
-        write_detection,
-    )
+    from pointcrack3d.model.file import load_model
     from pointcrack3d.report import render_cloud
-    from pointcrack3d.synthetic import make_scene, write_crack_truth
+    from pointcrack3d.synth import make_scene, write_crack_truth
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -45,8 +45,8 @@ def run_demo(
     write_crack_truth(
         scene, out / "truth.cracks.csv", out / "truth.cracks.json", overwrite=overwrite
     )
-    bundle = load_model(model or default_model_path())
-    config = resolve_detect_config(DetectConfig(), bundle)
+    bundle = load_model(model)
+    config = resolved_config(DetectConfig(), bundle)
     save_config(config, out / "detect.config.yaml")
     detection = detect_cloud(scene.cloud, bundle, config, progress=progress)
     outputs = detection_outputs(out, "scan", ".ply")

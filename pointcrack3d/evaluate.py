@@ -32,8 +32,8 @@ SUMMARY = (
 def _truth_and_prediction(cloud: PointCloud) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
     """True instances, predicted ids, probabilities and the measures of the true cracks of one
     labelled cloud."""
+    from pointcrack3d.dataset import crack_instances
     from pointcrack3d.measure import measure_cracks, surface_near
-    from pointcrack3d.train import crack_instances
 
     where = cloud.meta.get("path")
     for name in ("crack_id", "crack_prob"):
@@ -234,7 +234,7 @@ def write_real_cracks(
 ) -> Path:
     """Write one cloud's real-crack table (:func:`evaluate_clouds`) as CSV, one row per crack."""
     from pointcrack3d.io.atomic import write_csv
-    from pointcrack3d.metrics import _text as cell  # the metrics tables' number format
+    from pointcrack3d.metrics import number_text as cell
 
     cells = ([cell(row[k]) for k in REAL_CRACK_COLUMNS] for row in rows)
     return write_csv(path, REAL_CRACK_COLUMNS, cells, overwrite=overwrite)

@@ -101,7 +101,7 @@ def _workers(n: int) -> int:
 
 @dataclass(frozen=True)
 class CrackMeasure:
-    """One row of the crack table (DESIGN.md, "Crack table"); lengths in metres.
+    """One row of the crack table; lengths in metres.
 
     Attributes:
         id: Crack id (1..K).
@@ -544,7 +544,7 @@ def write_crack_table(
     *,
     overwrite: bool = False,
 ) -> None:
-    """Write the crack table as CSV and JSON, atomically (DESIGN.md, "Crack table").
+    """Write the crack table as CSV and JSON, atomically.
 
     CSV columns follow :class:`CrackMeasure`'s fields; NaN is written as ``nan`` in CSV and
     ``null`` in JSON. An empty list gives a header-only CSV and ``[]``. Both targets are

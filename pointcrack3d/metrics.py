@@ -233,7 +233,8 @@ def _plain(v: Any) -> Any:
     return v
 
 
-def _text(v: Any) -> str:
+def number_text(v: Any) -> str:
+    """A metrics table cell: floats to 6 significant digits, NaN as "nan"."""
     v = _plain(v)
     if v is None:
         return "nan"
@@ -284,9 +285,9 @@ def write_metrics(
                 with open(tmp, "w", newline="") as fh:
                     writer = csv.writer(fh)
                     writer.writerow(names)
-                    writer.writerow([_text(metrics[k]) for k in names])
+                    writer.writerow([number_text(metrics[k]) for k in names])
             else:
                 lines = ["| metric | value |", "| --- | --- |"]
-                lines += [f"| {k} | {_text(metrics[k])} |" for k in names]
+                lines += [f"| {k} | {number_text(metrics[k])} |" for k in names]
                 tmp.write_text("\n".join(lines) + "\n")
     return paths

@@ -19,22 +19,15 @@ as index arrays into the cloud; the cloud itself is never copied per tile.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Any
 
 import numba
 import numpy as np
 
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.config import TileConfig
-from pointcrack3d.descriptors import DESCRIPTOR_NAMES, LocalShape
 from pointcrack3d.errors import BadInputError, ConfigError
-
-#: Feature names understood by :func:`cloud_features`, with their column counts: the scan's
-#: colour and intensity (paper Table III) and the full-resolution shape descriptors of
-#: :mod:`pointcrack3d.descriptors`.
-FEATURE_COLUMNS = {"rgb": 3, "intensity": 1, "local": len(DESCRIPTOR_NAMES)}
 
 #: Finest grid Algorithm 1 tries (cells per cube side) before giving up on separating points.
 GRID_CAP = 4096
@@ -585,150 +578,3 @@ def tile_coordinates(xyz: np.ndarray, tile: Tile, size: float) -> np.ndarray:
     """
     local = (np.asarray(xyz, dtype=np.float64)[tile.sample] - tile.origin) / float(size)
     return np.clip(local, 0.0, 1.0).astype(np.float32)
-
-
-# --------------------------------------------------------------------------------------------
-# Features, normalisation and augmentation
-
-
-class CloudFeatures:
-    """The raw per-point features beside xyz of one cloud, for any of its points on demand.
-
-    Columns come in the order of ``names``: "rgb" gives 3 (0..255), "intensity" 1, "local" the
-    :data:`~pointcrack3d.descriptors.DESCRIPTOR_NAMES` columns, computed from the whole cloud
-    only for the points asked for (detection needs them only at the tiles' samples).
-
-    Raises:
-        ConfigError: A name is not a known feature.
-        BadInputError: The cloud lacks a requested attribute (names the file when known).
-    """
-
-    def __init__(
-        self, cloud: PointCloud, names: Sequence[str], descriptor_spacing: float | None = None
-    ) -> None:
-        self.names = tuple(names)
-        self._columns: list[np.ndarray | None] = []
-        self._shape = None
-        for name in self.names:
-            if name not in FEATURE_COLUMNS:
-                raise ConfigError(f"unknown feature {name!r}; known: {sorted(FEATURE_COLUMNS)}")
-            if name == "local":
-                self._shape = self._shape or LocalShape(cloud.xyz, descriptor_spacing)
-                self._columns.append(None)
-                continue
-            value = getattr(cloud, name)
-            if value is None:
-                raise BadInputError(
-                    cloud.meta.get("path"),
-                    f"the model needs feature '{name}' but the cloud has no {name}; use a scan "
-                    f"with {name} or a model trained without it",
-                )
-            self._columns.append(np.asarray(value).reshape(len(cloud), -1))
-        self.n_columns = sum(FEATURE_COLUMNS[name] for name in self.names)
-
-    def take(self, index: np.ndarray) -> np.ndarray:
-        """(len(index), n_columns) float32 features of the points ``index``."""
-        index = np.asarray(index, dtype=np.int64).reshape(-1)
-        out = np.empty((index.size, self.n_columns), np.float32)
-        col = 0
-        for name, values in zip(self.names, self._columns, strict=True):
-            width = FEATURE_COLUMNS[name]
-            out[:, col : col + width] = self._shape.at(index) if values is None else values[index]
-            col += width
-        return out
-
-
-def cloud_features(
-    cloud: PointCloud, names: Sequence[str], descriptor_spacing: float | None = None
-) -> np.ndarray:
-    """The raw features of every point, (N, C) float32 (see :class:`CloudFeatures`)."""
-    return CloudFeatures(cloud, names, descriptor_spacing).take(np.arange(len(cloud)))
-
-
-class FeatureNormalizer:
-    """Min-max scaling of features to [0, 1], fitted on the training set (paper §III-A).
-
-    The statistics travel inside the model file as :meth:`to_dict`. Values outside the
-    training range are clipped to [0, 1]; a constant column maps to 0.
-
-    Attributes:
-        low: (C,) float64 per-column minimum.
-        high: (C,) float64 per-column maximum.
-    """
-
-    def __init__(self, low: np.ndarray, high: np.ndarray) -> None:
-        self.low = np.asarray(low, dtype=np.float64).reshape(-1)
-        self.high = np.asarray(high, dtype=np.float64).reshape(-1)
-        if self.low.shape != self.high.shape:
-            raise BadInputError(None, f"low {self.low.shape} and high {self.high.shape} differ")
-
-    @classmethod
-    def fit(cls, feats: np.ndarray) -> FeatureNormalizer:
-        """Fit on (N, C) training features (every training cloud concatenated)."""
-        feats = np.asarray(feats, dtype=np.float64)
-        if feats.ndim != 2 or feats.shape[0] == 0:
-            raise BadInputError(None, f"features must be (N, C) with N >= 1, got {feats.shape}")
-        return cls(feats.min(axis=0), feats.max(axis=0))
-
-    def update(self, feats: np.ndarray) -> FeatureNormalizer:
-        """A normaliser whose range also covers ``feats`` (for streaming over clouds)."""
-        other = FeatureNormalizer.fit(feats)
-        return FeatureNormalizer(np.minimum(self.low, other.low), np.maximum(self.high, other.high))
-
-    def transform(self, feats: np.ndarray) -> np.ndarray:
-        """(..., C) features scaled to [0, 1] as float32."""
-        feats = np.asarray(feats, dtype=np.float64)
-        if feats.shape[-1:] != self.low.shape:
-            raise BadInputError(
-                None, f"features have {feats.shape[-1:]} columns, normaliser {self.low.shape}"
-            )
-        span = self.high - self.low
-        span = np.where(span > 0, span, 1.0)
-        return np.clip((feats - self.low) / span, 0.0, 1.0).astype(np.float32)
-
-    def to_dict(self) -> dict[str, Any]:
-        """Plain JSON-able statistics."""
-        return {"kind": "minmax", "low": self.low.tolist(), "high": self.high.tolist()}
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> FeatureNormalizer:
-        """Inverse of :meth:`to_dict`; raises BadInputError on a malformed mapping."""
-        try:
-            if data.get("kind", "minmax") != "minmax":
-                raise ValueError(f"unknown kind {data.get('kind')!r}")
-            return cls(np.asarray(data["low"], float), np.asarray(data["high"], float))
-        except (AttributeError, KeyError, TypeError, ValueError) as exc:
-            raise BadInputError(None, f"bad feature normalisation statistics: {exc}") from None
-
-
-def augment_offsets(rng: RngLike, copies: int = 10, max_shift: float = 0.5) -> np.ndarray:
-    """Translations of the training cloud before tiling (paper §IV-A).
-
-    Each copy moves along a random non-empty subset of the axes (each axis with probability
-    1/2), by U[0, max_shift] metres on each chosen axis.
-
-    Returns:
-        (copies, 3) float64 offsets.
-    """
-    gen = _generator(rng)
-    if copies < 0:
-        raise BadInputError(None, f"copies must be >= 0, got {copies}")
-    chosen = gen.random((copies, 3)) < 0.5
-    none = ~chosen.any(axis=1)
-    chosen[none, gen.integers(0, 3, int(none.sum()))] = True
-    return np.where(chosen, gen.uniform(0.0, max_shift, (copies, 3)), 0.0)
-
-
-def jitter(xyz: np.ndarray, rng: RngLike, sigma: float = 0.001, clip: float = 0.005) -> np.ndarray:
-    """Per-point jitter ``sigma * N(0, 1)`` clipped to ``[-clip, clip]`` (paper §IV-A).
-
-    Args:
-        xyz: (..., 3) coordinates; a new array is returned, floating dtype kept.
-        rng: Generator or seed.
-        sigma: Standard deviation, in the units of ``xyz``.
-        clip: Largest displacement per coordinate.
-    """
-    xyz = np.asarray(xyz)
-    dtype = xyz.dtype if np.issubdtype(xyz.dtype, np.floating) else np.float64
-    noise = np.clip(sigma * _generator(rng).standard_normal(xyz.shape), -clip, clip)
-    return (xyz + noise).astype(dtype)

@@ -5,7 +5,7 @@
 #    pointcrack3d/data/default_model.yaml: seeds 11, 12, 14, 18 and 21 (cliffs, one scanner
 #    pose), 15 and 22 (cliffs merged from two poses), 13, 17 and 20 (tunnels, one pose), 16 and
 #    19 (tunnels, two poses).
-# 2. calibrate: Δ_H, Δ_r, Δ_n, Δ_S, Δ_p, the trace splitting angle and the core step chosen on
+# 2. calibrate: Δ_H, Δ_r, Δ_n, Δ_S, Δ_p and the trace splitting angle chosen on
 #    24 whole scans of their own, seeds 101-124 (cliffs and tunnels, one or two scanner poses,
 #    113-124 repeating the kinds and poses of 101-112; 360 cracks), at 2048 points per tile.
 # 3. fine-tune: one more epoch from that model at a quarter of the learning rate, on the twelve

@@ -28,12 +28,3 @@ def tiny_cloud(rng: np.random.Generator) -> PointCloud:
             "return_number": rng.integers(1, 4, n).astype(np.uint8),
         },
     )
-
-
-@pytest.fixture
-def bridged() -> tuple[np.ndarray, np.ndarray]:
-    """Two cracks in line along x, 5 mm apart, certain (0.9), joined by a bridge of eight
-    points at 0.55 (x = 0.005 ... 0.04): coordinates and probabilities."""
-    x = np.round(np.arange(-0.3, 0.3001, 0.005), 4)
-    probs = np.where((x > 0) & (x < 0.045), 0.55, 0.9)
-    return np.c_[x, np.zeros_like(x), np.zeros_like(x)], probs

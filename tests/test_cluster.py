@@ -11,14 +11,13 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial.distance import pdist, squareform
 
 from pointcrack3d.cluster import (
-    CORE_MIN_POINTS,
     cluster_cracks,
     euclidean_clusters,
     grow_clusters,
-    split_cores,
     split_traces,
 )
-from pointcrack3d.errors import BadInputError
+from pointcrack3d.config import DetectionParams
+from pointcrack3d.errors import BadInputError, ConfigError
 
 
 def brute_force(xyz: np.ndarray, radius: float) -> np.ndarray:
@@ -103,16 +102,16 @@ def test_cluster_cracks_threshold_min_points_and_size_order():
     xs = [0.0, 0.01, 0.02, 1.0, 1.01, 1.02, 1.03, 1.04, 2.0, 2.01, 2.02, 0.5]
     xyz = np.column_stack([xs, np.zeros(12), np.zeros(12)])
     probs = np.array([0.9] * 11 + [0.5])
-    ids = cluster_cracks(xyz, probs, threshold=0.59, radius=0.015, min_points=3)
+    ids = cluster_cracks(xyz, probs, DetectionParams(threshold=0.59, radius=0.015, min_points=3))
     assert ids.dtype == np.int32
     # Largest first; the tie between the two size-3 groups goes to the smaller x.
     assert ids.tolist() == [2, 2, 2, 1, 1, 1, 1, 1, 3, 3, 3, 0]
-    ids = cluster_cracks(xyz, probs, threshold=0.59, radius=0.015, min_points=4)
+    ids = cluster_cracks(xyz, probs, DetectionParams(threshold=0.59, radius=0.015, min_points=4))
     assert ids.tolist() == [0, 0, 0, 1, 1, 1, 1, 1, 0, 0, 0, 0]
     # Threshold is inclusive: prob exactly 0.59 is a crack point.
-    one = cluster_cracks(np.zeros((1, 3)), np.array([0.59]), 0.59, 0.04, 1)
+    one = cluster_cracks(np.zeros((1, 3)), np.array([0.59]), DetectionParams(0.59, 0.04, 1))
     assert one.tolist() == [1]
-    assert cluster_cracks(xyz, np.zeros(12), 0.59, 0.04, 1).tolist() == [0] * 12
+    assert cluster_cracks(xyz, np.zeros(12), DetectionParams(0.59, 0.04, 1)).tolist() == [0] * 12
 
 
 def test_cluster_cracks_min_mean_prob_drops_faint_clusters_then_renumbers():
@@ -120,15 +119,26 @@ def test_cluster_cracks_min_mean_prob_drops_faint_clusters_then_renumbers():
     xyz = np.column_stack([xs, np.zeros(9), np.zeros(9)])
     # means (exact in binary): group 0 -> 0.75, group 1 -> 0.625, group 2 -> 0.875
     probs = np.array([0.75, 0.75, 0.75, 0.5, 0.5, 0.75, 0.75, 0.875, 0.875])
-    assert cluster_cracks(xyz, probs, 0.5, 0.015, 1).tolist() == [2, 2, 2, 1, 1, 1, 1, 3, 3]
+    assert cluster_cracks(xyz, probs, DetectionParams(0.5, 0.015, 1)).tolist() == [
+        2,
+        2,
+        2,
+        1,
+        1,
+        1,
+        1,
+        3,
+        3,
+    ]
     # exactly at the mean is kept; below it dropped; the survivors are renumbered by size
-    assert cluster_cracks(xyz, probs, 0.5, 0.015, 1, min_mean_prob=0.625).tolist() == [
-        2, 2, 2, 1, 1, 1, 1, 3, 3
-    ]  # fmt: skip
-    assert cluster_cracks(xyz, probs, 0.5, 0.015, 1, min_mean_prob=0.63).tolist() == [
-        1, 1, 1, 0, 0, 0, 0, 2, 2
-    ]  # fmt: skip
-    assert cluster_cracks(xyz, probs, 0.5, 0.015, 1, min_mean_prob=0.9).tolist() == [0] * 9
+    at = DetectionParams(0.5, 0.015, 1, min_mean_prob=0.625)
+    assert cluster_cracks(xyz, probs, at).tolist() == [2, 2, 2, 1, 1, 1, 1, 3, 3]
+    above = DetectionParams(0.5, 0.015, 1, min_mean_prob=0.63)
+    assert cluster_cracks(xyz, probs, above).tolist() == [1, 1, 1, 0, 0, 0, 0, 2, 2]
+    assert (
+        cluster_cracks(xyz, probs, DetectionParams(0.5, 0.015, 1, min_mean_prob=0.9)).tolist()
+        == [0] * 9
+    )
 
 
 def test_cluster_cracks_ids_do_not_depend_on_point_order():
@@ -138,9 +148,11 @@ def test_cluster_cracks_ids_do_not_depend_on_point_order():
     ]
     xyz = np.vstack(blobs)
     probs = rng.uniform(0.6, 1.0, len(xyz))
-    ids = cluster_cracks(xyz, probs, radius=0.05, min_points=20)
+    ids = cluster_cracks(xyz, probs, DetectionParams(radius=0.05, min_points=20))
     perm = rng.permutation(len(xyz))
-    np.testing.assert_array_equal(cluster_cracks(xyz[perm], probs[perm], radius=0.05), ids[perm])
+    np.testing.assert_array_equal(
+        cluster_cracks(xyz[perm], probs[perm], DetectionParams(radius=0.05)), ids[perm]
+    )
     assert np.bincount(ids)[1:].tolist() == [50, 30, 30]
 
 
@@ -149,8 +161,10 @@ def test_cluster_cracks_bad_input():
         cluster_cracks(np.zeros((3, 3)), np.zeros(2))
     with pytest.raises(BadInputError, match="NaN"):
         cluster_cracks(np.zeros((2, 3)), np.array([0.9, np.nan]))
-    with pytest.raises(BadInputError, match="min_points"):
-        cluster_cracks(np.zeros((2, 3)), np.ones(2), min_points=0)
+    with pytest.raises(ConfigError, match="min_points"):
+        cluster_cracks(np.zeros((2, 3)), np.ones(2), DetectionParams(min_points=0))
+    with pytest.raises(BadInputError, match="DetectionParams"):
+        cluster_cracks(np.zeros((2, 3)), np.ones(2), {"threshold": 0.5})
 
 
 def grow_reference(xyz: np.ndarray, labels: np.ndarray, radius: float) -> np.ndarray:
@@ -229,36 +243,45 @@ def test_cluster_cracks_seeds_keep_two_cracks_apart_that_a_faint_bridge_joins():
     xyz = np.column_stack([xs, np.zeros(18), np.zeros(18)])
     probs = np.r_[[0.9] * 5, [0.6] * 5, [0.9] * 5, [0.6] * 3]
     r = 1.01 * h
-    plain = cluster_cracks(xyz, probs, threshold=0.5, radius=r, min_points=1)
+    plain = cluster_cracks(xyz, probs, DetectionParams(threshold=0.5, radius=r, min_points=1))
     assert plain.tolist() == [1] * 15 + [2] * 3
-    seeded = cluster_cracks(xyz, probs, 0.5, r, 1, seed_threshold=0.8)
+    seeded = cluster_cracks(xyz, probs, DetectionParams(0.5, r, 1, seed_threshold=0.8))
     # The bridge is shared by distance (7h is equidistant: the crack with the smaller point, at
     # x = 0, takes it); the faint group alone has no seed and is dropped.
     assert seeded.tolist() == [1] * 8 + [2] * 7 + [0] * 3
-    # Δ_S at or below Δ_H is single linkage; Δ_n and Δ_p apply to the grown clusters.
-    assert cluster_cracks(xyz, probs, 0.5, r, 1, seed_threshold=0.5).tolist() == plain.tolist()
-    assert cluster_cracks(xyz, probs, 0.5, r, 1, seed_threshold=0.0).tolist() == plain.tolist()
-    assert cluster_cracks(xyz, probs, 0.5, r, 8, seed_threshold=0.8).tolist() == (
+    # Δ_S 0 is single linkage, and one at or below Δ_H is refused; Δ_n and Δ_p apply to the
+    # grown clusters.
+    with pytest.raises(ConfigError, match="seed_threshold"):
+        DetectionParams(0.5, r, 1, seed_threshold=0.5)
+    assert (
+        cluster_cracks(xyz, probs, DetectionParams(0.5, r, 1, seed_threshold=0.0)).tolist()
+        == plain.tolist()
+    )
+    assert cluster_cracks(xyz, probs, DetectionParams(0.5, r, 8, seed_threshold=0.8)).tolist() == (
         [1] * 8 + [0] * 10
     )
     # means: first crack (5 * 0.9 + 3 * 0.6) / 8 = 0.7875, second (2 * 0.6 + 5 * 0.9) / 7 ≈ 0.814
-    assert cluster_cracks(xyz, probs, 0.5, r, 1, 0.8, seed_threshold=0.8).tolist() == (
-        [0] * 8 + [1] * 7 + [0] * 3
+    assert cluster_cracks(
+        xyz, probs, DetectionParams(0.5, r, 1, 0.8, seed_threshold=0.8)
+    ).tolist() == ([0] * 8 + [1] * 7 + [0] * 3)
+    assert (
+        cluster_cracks(xyz, probs, DetectionParams(0.5, r, 1, seed_threshold=0.95)).tolist()
+        == [0] * 18
     )
-    assert cluster_cracks(xyz, probs, 0.5, r, 1, seed_threshold=0.95).tolist() == [0] * 18
-    with pytest.raises(BadInputError, match="seed_threshold"):
-        cluster_cracks(xyz, probs, 0.5, seed_threshold=float("nan"))
+    with pytest.raises(ConfigError, match="seed_threshold"):
+        cluster_cracks(xyz, probs, DetectionParams(0.5, seed_threshold=float("nan")))
 
 
 def test_cluster_cracks_seeded_ids_do_not_depend_on_point_order():
     rng = np.random.default_rng(5)
     xyz = rng.uniform(0, 1, (600, 3)) * [1.0, 1.0, 0.05]
     probs = rng.uniform(0.3, 1.0, 600)
-    ids = cluster_cracks(xyz, probs, 0.5, 0.06, 3, seed_threshold=0.9)
+    ids = cluster_cracks(xyz, probs, DetectionParams(0.5, 0.06, 3, seed_threshold=0.9))
     assert ids.max() > 1
     perm = rng.permutation(600)
     np.testing.assert_array_equal(
-        cluster_cracks(xyz[perm], probs[perm], 0.5, 0.06, 3, seed_threshold=0.9), ids[perm]
+        cluster_cracks(xyz[perm], probs[perm], DetectionParams(0.5, 0.06, 3, seed_threshold=0.9)),
+        ids[perm],
     )
 
 
@@ -280,9 +303,9 @@ def _crossing() -> tuple[np.ndarray, np.ndarray]:
 def test_split_traces_separates_crossing_cracks():
     xyz, truth = _crossing()
     probs = np.ones(len(xyz))
-    whole = cluster_cracks(xyz, probs, 0.5, 0.02, 5)
+    whole = cluster_cracks(xyz, probs, DetectionParams(0.5, 0.02, 5))
     assert np.unique(whole).tolist() == [1]  # one cluster for both cracks
-    ids = cluster_cracks(xyz, probs, 0.5, 0.02, 5, split_angle=30.0)
+    ids = cluster_cracks(xyz, probs, DetectionParams(0.5, 0.02, 5, split_angle=30.0))
     # Away from the crossing (where either crack may take a point) each crack is one id,
     # the two halves of crack 1 joined again across crack 2.
     far = np.linalg.norm(xyz[:, :2], axis=1) > 0.05
@@ -296,7 +319,7 @@ def test_split_traces_meeting_at_a_tee():
     one = _trace([-0.3, 0.0, 0.0], [1, 0, 0], 0.6)
     two = _trace([0.0, 0.005, 0.0], [0, 1, 0], 0.3)  # ends on crack 1
     xyz = np.vstack([one, two])
-    ids = cluster_cracks(xyz, np.ones(len(xyz)), 0.5, 0.02, 5, split_angle=30.0)
+    ids = cluster_cracks(xyz, np.ones(len(xyz)), DetectionParams(0.5, 0.02, 5, split_angle=30.0))
     far = np.linalg.norm(xyz[:, :2], axis=1) > 0.05
     assert np.unique(ids[: len(one)][far[: len(one)]]).tolist() == [1]
     assert np.unique(ids[len(one) :][far[len(one) :]]).tolist() == [2]
@@ -312,7 +335,9 @@ def test_split_traces_keeps_single_cracks_whole():
     band = np.c_[band + [5.0, 0.0], np.zeros(len(band))]
     for xyz in (straight, arc, band):
         xyz = xyz + rng.normal(0, 0.0005, xyz.shape)
-        ids = cluster_cracks(xyz, np.ones(len(xyz)), 0.5, 0.02, 5, split_angle=30.0)
+        ids = cluster_cracks(
+            xyz, np.ones(len(xyz)), DetectionParams(0.5, 0.02, 5, split_angle=30.0)
+        )
         assert np.unique(ids).tolist() == [1]
 
 
@@ -323,73 +348,25 @@ def test_split_traces_is_independent_of_point_order():
         0, 0.0005, (len(xyz) + len(extra), 3)
     )
     probs = np.ones(len(xyz))
-    ids = cluster_cracks(xyz, probs, 0.5, 0.02, 5, split_angle=30.0)
+    ids = cluster_cracks(xyz, probs, DetectionParams(0.5, 0.02, 5, split_angle=30.0))
     assert ids.max() == 3
     perm = np.random.default_rng(6).permutation(len(xyz))
     np.testing.assert_array_equal(
-        cluster_cracks(xyz[perm], probs[perm], 0.5, 0.02, 5, split_angle=30.0), ids[perm]
+        cluster_cracks(xyz[perm], probs[perm], DetectionParams(0.5, 0.02, 5, split_angle=30.0)),
+        ids[perm],
     )
-
-
-def test_split_cores_parts_cracks_joined_by_a_faint_bridge(bridged):
-    xyz, probs = bridged
-    x = xyz[:, 0]
-    # Seeds at 0.5 take the bridge in: one cluster
-    assert np.unique(cluster_cracks(xyz, probs, 0.45, 0.02, 5, seed_threshold=0.5)).tolist() == [1]
-    # The level 0.6 leaves two cores; each bridge point joins the nearer along the cluster
-    ids = cluster_cracks(xyz, probs, 0.45, 0.02, 5, seed_threshold=0.5, core_step=0.1)
-    np.testing.assert_array_equal(ids, np.where(x <= 0.02, 1, 2))  # 66 points, then 55
-    # Without seeded growth the levels start at Δ_H: the same two cracks
-    np.testing.assert_array_equal(cluster_cracks(xyz, probs, 0.5, 0.02, 5, core_step=0.1), ids)
-    # split_cores alone, on cluster labels
-    labels = split_cores(xyz, probs, np.zeros(len(xyz), int), 0.5, 0.1, 0.02)
-    np.testing.assert_array_equal(labels, np.where(x <= 0.02, 0, 1))
-    # A core of fewer than CORE_MIN_POINTS points is no core: a bridge to a short crack stays
-    short = x <= 0.04 + CORE_MIN_POINTS * 0.005 - 0.001  # 9 certain points past the bridge
-    ids = cluster_cracks(xyz[short], probs[short], 0.45, 0.02, 5, seed_threshold=0.5, core_step=0.1)
-    assert np.unique(ids).tolist() == [1]
-
-
-def test_split_cores_keeps_a_crack_whose_dips_are_narrower_than_the_radius():
-    # Probabilities alternating 0.95 / 0.65 along one crack: at every level above 0.65 the
-    # points left are 1 cm apart, within Δ_r, so one core.
-    x = np.arange(0.0, 0.5, 0.005)
-    xyz = np.c_[x, np.zeros_like(x), np.zeros_like(x)]
-    probs = np.where(np.arange(len(x)) % 2 == 0, 0.95, 0.65)
-    ids = cluster_cracks(xyz, probs, 0.45, 0.02, 5, seed_threshold=0.5, core_step=0.05)
-    assert np.unique(ids).tolist() == [1]
-
-
-def test_split_cores_is_independent_of_point_order(bridged):
-    xyz, probs = bridged
-    rng = np.random.default_rng(8)
-    xyz = xyz + rng.normal(0, 0.0003, xyz.shape)
-    ids = cluster_cracks(xyz, probs, 0.45, 0.02, 5, seed_threshold=0.5, core_step=0.1)
-    assert ids.max() == 2
-    perm = rng.permutation(len(xyz))
-    got = cluster_cracks(xyz[perm], probs[perm], 0.45, 0.02, 5, seed_threshold=0.5, core_step=0.1)
-    np.testing.assert_array_equal(got, ids[perm])
-
-
-def test_split_cores_bad_steps(bridged):
-    xyz, probs = bridged
-    for bad in (-0.1, 1.0, float("nan")):
-        with pytest.raises(BadInputError, match="core_step"):
-            cluster_cracks(xyz, probs, 0.45, 0.02, 5, core_step=bad)
-    with pytest.raises(BadInputError, match="core step"):
-        split_cores(xyz, probs, np.zeros(len(xyz), int), 0.5, 0.0, 0.02)
 
 
 def test_split_traces_off_and_bad_angles():
     xyz, _ = _crossing()
     probs = np.ones(len(xyz))
     np.testing.assert_array_equal(
-        cluster_cracks(xyz, probs, 0.5, 0.02, 5, split_angle=0.0),
-        cluster_cracks(xyz, probs, 0.5, 0.02, 5),
+        cluster_cracks(xyz, probs, DetectionParams(0.5, 0.02, 5, split_angle=0.0)),
+        cluster_cracks(xyz, probs, DetectionParams(0.5, 0.02, 5)),
     )
     for bad in (-1.0, 90.0, float("nan")):
-        with pytest.raises(BadInputError, match="split_angle"):
-            cluster_cracks(xyz, probs, 0.5, 0.02, 5, split_angle=bad)
+        with pytest.raises(ConfigError, match="split_angle"):
+            cluster_cracks(xyz, probs, DetectionParams(0.5, 0.02, 5, split_angle=bad))
     with pytest.raises(BadInputError, match="split_angle"):
         split_traces(xyz, np.ones(len(xyz)), 0.02, 0.0)
     assert not split_traces(xyz, np.zeros(len(xyz)), 0.02).any()

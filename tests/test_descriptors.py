@@ -7,17 +7,19 @@ import pytest
 from pykdtree.kdtree import KDTree
 
 from pointcrack3d.cloud import PointCloud
-from pointcrack3d.descriptors import (
+from pointcrack3d.features import (
     DENSITY_K,
     DENSITY_NEIGHBOURS,
     DESCRIPTOR_NAMES,
+    FEATURE_COLUMNS,
     SCALES,
+    CloudFeatures,
     LocalShape,
+    cloud_features,
     local_descriptors,
     thin_to_spacing,
 )
 from pointcrack3d.model import feature_channels
-from pointcrack3d.tiling import FEATURE_COLUMNS, CloudFeatures, cloud_features
 
 COL = {name: i for i, name in enumerate(DESCRIPTOR_NAMES)}
 

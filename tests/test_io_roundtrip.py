@@ -136,7 +136,7 @@ def test_outputs_get_the_permissions_of_an_ordinary_new_file(tmp_path, tiny_clou
     from pointcrack3d.config import ModelConfig, TileConfig
     from pointcrack3d.io import write_cloud
     from pointcrack3d.model import PointConvSegNet
-    from pointcrack3d.model_file import ModelBundle, save_model
+    from pointcrack3d.model.file import ModelBundle, save_model
 
     net = PointConvSegNet(0, ModelConfig(width=0.125, n_centroids=(16, 8, 4, 2)))
     bundle = ModelBundle(net, (), None, TileConfig(n_points=16), {})

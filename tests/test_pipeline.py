@@ -12,9 +12,9 @@ import torch
 from pointcrack3d.cli import main
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.cluster import cluster_cracks
-from pointcrack3d.config import Config, apply_overrides, load_config
+from pointcrack3d.config import Config, DetectionParams, apply_overrides, load_config
 from pointcrack3d.io import read_cloud, write_cloud
-from pointcrack3d.model_file import load_model
+from pointcrack3d.model.file import load_model
 
 SMALL = [
     "tile.n_points=256",
@@ -43,7 +43,7 @@ def _set_args(values):
 
 @pytest.fixture(scope="module")
 def scan(tmp_path_factory):
-    from pointcrack3d.synthetic import make_scene
+    from pointcrack3d.synth import make_scene
 
     folder = tmp_path_factory.mktemp("scan")
     scene = make_scene("tiny", seed=3)
@@ -74,8 +74,8 @@ def test_train_writes_the_run_folder(trained):
     assert bundle.meta["epoch"] == int(best["epoch"])
     cal = bundle.meta["calibration"]
     assert cal["tile_threshold"] == float(best["val_threshold"]) and cal["val_cracks"] >= 1
-    h, dp = bundle.meta["threshold"], bundle.meta["min_mean_prob"]
-    ds, r, n = bundle.meta["seed_threshold"], bundle.meta["radius"], bundle.meta["min_points"]
+    d = bundle.detection
+    h, dp, ds, r, n = d.threshold, d.min_mean_prob, d.seed_threshold, d.radius, d.min_points
     if cal["crack_f1"] > 0:
         assert abs(h - cal["tile_threshold"]) <= 0.08 + 1e-9 and (dp == 0 or h < dp <= h + 0.12)
         assert ds == 0 or h < ds <= h + 0.15 + 1e-9
@@ -85,20 +85,24 @@ def test_train_writes_the_run_folder(trained):
 
 
 def test_calibrating_again_keeps_the_tile_threshold_as_centre(scan, trained):
-    from pointcrack3d.train import calibrate_detection, validation_clouds
+    from pointcrack3d.calibrate import calibrate_detection
+    from pointcrack3d.dataset import validation_clouds
 
     bundle = load_model(trained / "model.safetensors")
     first = bundle.meta["calibration"]["tile_threshold"]
-    bundle.meta["threshold"] = 0.9  # as a calibrated model may carry
+    bundle.meta["tile_threshold"] = 0.9  # superseded by the calibration's own centre
     config = apply_overrides(Config(), SMALL)
-    again = calibrate_detection(bundle, validation_clouds([read_cloud(scan)], config), config)
-    assert again["calibration"]["tile_threshold"] == first
-    assert abs(again["threshold"] - first) <= 0.08 + 1e-9
+    params, record = calibrate_detection(
+        bundle, validation_clouds([read_cloud(scan)], config), config
+    )
+    assert record["tile_threshold"] == first
+    assert abs(params.threshold - first) <= 0.08 + 1e-9
 
 
 def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsys):
-    from pointcrack3d.synthetic import make_scene
-    from pointcrack3d.train import calibrate_detection, crack_instances
+    from pointcrack3d.calibrate import calibrate_detection
+    from pointcrack3d.dataset import crack_instances
+    from pointcrack3d.synth import make_scene
 
     # A whole scan the model has not seen, its labels only (the instances come from them).
     other = make_scene("tiny", seed=4).cloud
@@ -120,49 +124,41 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     config = apply_overrides(Config(), SMALL + ["detect.stride=0.25", "detect.n_points=384"])
     reference = read_cloud(held_out)
     reference.instance = crack_instances(reference)
-    want = calibrate_detection(original, [reference], config)
-    keys = ("threshold", "radius", "min_points", "seed_threshold", "min_mean_prob", "stride")
-    keys += ("split_angle", "core_step")
-    for key in (*keys, "n_points"):
-        assert got.meta[key] == want[key], key
+    want, _ = calibrate_detection(original, [reference], config)
+    assert got.detection == want and (want.stride, want.n_points) == (0.25, 384)
     assert got.meta["calibrated_on"] == [str(held_out)]
     assert got.meta["calibration"]["val_cracks"] == len(np.unique(reference.instance)) - 1
     # detect takes Δ_H, Δ_r, Δ_S, Δ_p, the stride and the points per tile from it
     assert _detect(scan, tmp_path / "det", out) == 0
     used = load_config(tmp_path / "det" / "detect.config.yaml").detect
-    assert (used.threshold, used.radius, used.stride) == (want["threshold"], want["radius"], 0.25)
-    assert (used.n_points, used.min_points) == (384, want["min_points"])
-    assert (used.split_angle, used.core_step) == (want["split_angle"], want["core_step"])
+    assert (used.threshold, used.radius, used.stride) == (want.threshold, want.radius, 0.25)
+    assert (used.n_points, used.min_points) == (384, want.min_points)
+    assert (used.split_angle, used.seed_threshold) == (want.split_angle, want.seed_threshold)
     # calibrating the calibrated model again keeps its tiling unless told otherwise
     again = tmp_path / "again.safetensors"
     argv_again = ["calibrate", str(held_out), "--model", str(out), "-o", str(again)]
     assert main(argv_again + _set_args(SMALL)) == 0
     assert "stride 0.25 m, 384 points per tile" in capsys.readouterr().out
-    assert (load_model(again).meta["stride"], load_model(again).meta["n_points"]) == (0.25, 384)
+    assert (load_model(again).detection.stride, load_model(again).detection.n_points) == (0.25, 384)
     assert main(argv_again + ["--tile-points", "256", "--overwrite"] + _set_args(SMALL)) == 0
-    assert (load_model(again).meta["stride"], load_model(again).meta["n_points"]) == (0.25, 256)
+    assert (load_model(again).detection.stride, load_model(again).detection.n_points) == (0.25, 256)
     # --min-points keeps Δ_n fixed instead of choosing it
     assert main(argv_again + ["--min-points", "7", "--overwrite"] + _set_args(SMALL)) == 0
-    assert "Δ_n 7," in capsys.readouterr().out and load_model(again).meta["min_points"] == 7
+    assert "Δ_n 7," in capsys.readouterr().out and load_model(again).detection.min_points == 7
     # --split-angle keeps the trace splitting fixed (0: off) instead of choosing it
     assert main(argv_again + ["--split-angle", "0", "--overwrite"] + _set_args(SMALL)) == 0
     assert "no trace splitting" in capsys.readouterr().out
-    assert load_model(again).meta["split_angle"] == 0.0
-    assert "split_angles" in load_model(again).meta["calibration"]  # core steps still chosen
-    # and with --core-step as well, nothing is left to choose
-    argv_fixed = ["--split-angle", "0", "--core-step", "0", "--overwrite"]
-    assert main(argv_again + argv_fixed + _set_args(SMALL)) == 0
-    assert "no trace splitting, no core splitting" in capsys.readouterr().out
-    assert load_model(again).meta["core_step"] == 0.0
-    assert "split_angles" not in load_model(again).meta["calibration"]
+    assert load_model(again).detection.split_angle == 0.0
+    assert "split_angles" not in load_model(again).meta["calibration"]  # nothing to choose
     # the crack precision and point recall asked for are recorded
-    argv_floors = ["--min-crack-precision", "0.6", "--min-point-recall", "0.9", "--overwrite"]
+    argv_floors = ["--min-crack-precision", "0.6", "--set", "train.min_point_recall=1.01"]
+    argv_floors += ["--overwrite"]
     assert main(argv_again + argv_floors + _set_args(SMALL)) == 0
     asked = load_model(again).meta["calibration"]
-    assert (asked["min_crack_precision"], asked["min_point_recall"]) == (0.6, 0.9)
-    # (the two-epoch network finds little on it): a floor not reached is said
+    assert (asked["min_crack_precision"], asked["min_point_recall"]) == (0.6, 1.01)
+    # a floor no choice can reach is said
     printed = capsys.readouterr().out
-    assert asked["recall"] < 0.9 and "no choice reached the point recall asked for (0.9)" in printed
+    assert "no choice reached the point recall asked for (1.01)" in printed
     # an existing output is not replaced without --overwrite; a scan without labels is an error
     assert main(argv) == 1
     assert "exists" in capsys.readouterr().err
@@ -173,98 +169,38 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     assert "bare.ply" in err and "labels" in err and "Traceback" not in err
 
 
-def test_calibrate_tries_a_point_refiner_and_detect_runs_it(scan, trained, tmp_path, capsys):
-    from pointcrack3d.refine import refine_features
-    from pointcrack3d.synthetic import make_scene
-    from pointcrack3d.tiling import CloudFeatures
-
-    held_out = [
-        write_cloud(make_scene("tiny", seed=s).cloud, tmp_path / f"h{s}.ply") for s in (4, 5)
-    ]
-    source = trained / "model.safetensors"
-    base = ["calibrate", *map(str, held_out), "--model", str(source)] + _set_args(SMALL)
-    base_refine = base + ["--refine", "try"]
-    out = tmp_path / "refined.safetensors"
-    assert main(base_refine + ["-o", str(out)]) == 0
-    printed = capsys.readouterr().out
-    got = load_model(out)
-    cal = got.meta["calibration"]
-    # two labelled scans: a refiner was fitted and kept only if it found more cracks (or as
-    # many at a higher crack precision) on them; the other choice's scores are recorded
-    assert ("without_refiner" in cal) == (cal["refiner"] == "kept")
-    assert ("with_refiner" in cal) == (cal["refiner"] == "not kept")
-    assert (got.refiner is not None) == (cal["refiner"] == "kept")
-    assert f"point refiner {cal['refiner']}" in printed
-    # without --refine: no refiner tried
-    plain = tmp_path / "plain.safetensors"
-    assert main(base + ["-o", str(plain)]) == 0
-    assert load_model(plain).refiner is None
-    assert load_model(plain).meta["calibration"]["refiner"] == "off"
-
-    # detect with a refiner: points below its floor keep the network's probability, the rest
-    # get the refiner's; --no-refine gives the network's alone
-    bundle = load_model(out)
-    if bundle.refiner is None:  # the refiner lost on these scans: fit one to test detection
-        from pointcrack3d.refine import fit_refiner
-
-        gen = np.random.default_rng(0)
-        n_inputs = 3 + 2 * CloudFeatures(read_cloud(scan), bundle.features).n_columns
-        bundle.refiner = fit_refiner(gen.normal(size=(60, n_inputs)), np.arange(60) % 2 == 0)
-        from pointcrack3d.model_file import save_model
-
-        save_model(bundle, out, overwrite=True)
-    assert _detect(scan, tmp_path / "with", out) == 0
-    assert _detect(scan, tmp_path / "without", out, "--no-refine") == 0
-    with_r = read_cloud(tmp_path / "with" / "scan.cracks.ply").fields["crack_prob"]
-    net = read_cloud(tmp_path / "without" / "scan.cracks.ply").fields["crack_prob"]
-    floor = bundle.refiner.floor
-    low = net < floor
-    np.testing.assert_array_equal(with_r[low], net[low])
-    cloud = read_cloud(scan)
-    index = np.flatnonzero(~low)
-    feats = CloudFeatures(cloud, bundle.features, bundle.tile.descriptor_spacing)
-    rows = refine_features(cloud.xyz, net, feats, index, bundle.refiner.k)
-    refined = bundle.refiner.combine(net[index], bundle.refiner.predict(rows))
-    np.testing.assert_allclose(with_r[index], refined, atol=1e-6)
-    # the refiner is not given descriptors at another spacing than it was fitted on
-    assert _detect(scan, tmp_path / "other", out, "--descriptor-spacing", "0.01") == 1
-    err = capsys.readouterr().err
-    assert "point refiner" in err and "--no-refine" in err and "Traceback" not in err
-    args = ["--descriptor-spacing", "0.01", "--no-refine"]
-    assert _detect(scan, tmp_path / "other", out, *args) == 0
-
-
 def test_detection_values_of_a_model_without_its_own_are_the_papers(trained):
-    from pointcrack3d.config import DetectConfig
-    from pointcrack3d.predict import resolve_detect_config
+    from dataclasses import replace
 
-    bundle = load_model(trained / "model.safetensors")
-    for key in ("threshold", "radius", "min_points", "min_mean_prob", "seed_threshold"):
-        del bundle.meta[key]
-    bundle.meta.pop("split_angle", None)  # model files from before trace splitting
-    bundle.meta.pop("core_step", None)  # and before core splitting
-    got = resolve_detect_config(DetectConfig(), bundle)
-    assert (got.threshold, got.radius, got.min_points) == (0.59, 0.04, 20)
+    from pointcrack3d.config import DetectConfig, DetectionParams
+    from pointcrack3d.detect import detection_params
+
+    bundle = replace(load_model(trained / "model.safetensors"), detection=None)
+    got = detection_params(DetectConfig(), bundle)
+    assert got == DetectionParams() and (got.threshold, got.radius, got.min_points) == (
+        0.59,
+        0.04,
+        20,
+    )
     assert (got.min_mean_prob, got.seed_threshold, got.split_angle) == (0.0, 0.0, 0.0)
-    assert got.core_step == 0.0
     # given values win over the model's and the paper's
-    bundle.meta["min_points"] = 15
-    assert resolve_detect_config(DetectConfig(), bundle).min_points == 15
-    assert resolve_detect_config(DetectConfig(min_points=5), bundle).min_points == 5
+    bundle = replace(bundle, detection=DetectionParams(min_points=15))
+    assert detection_params(DetectConfig(), bundle).min_points == 15
+    assert detection_params(DetectConfig(min_points=5), bundle).min_points == 5
 
 
 def test_descriptor_spacing_at_detection_and_calibration(scan, trained, tmp_path, capsys):
     from dataclasses import replace
 
     from pointcrack3d.config import DetectConfig
+    from pointcrack3d.detect import resolved_config, with_descriptor_spacing
     from pointcrack3d.errors import ConfigError
-    from pointcrack3d.model_file import save_model
-    from pointcrack3d.predict import resolve_detect_config, with_descriptor_spacing
+    from pointcrack3d.model.file import save_model
 
     source = trained / "model.safetensors"
     bundle = load_model(source)
     assert bundle.tile.descriptor_spacing is None
-    assert resolve_detect_config(DetectConfig(), bundle).descriptor_spacing == 0.0
+    assert resolved_config(DetectConfig(), bundle).descriptor_spacing == 0.0
     # --descriptor-spacing gives what a model file carrying that spacing gives
     thinned = replace(bundle, tile=replace(bundle.tile, descriptor_spacing=0.02))
     carried = save_model(thinned, tmp_path / "thinned.safetensors")
@@ -324,8 +260,8 @@ def test_fine_tuning_starts_from_the_model_given(scan, trained, tmp_path):
 
 def test_detection_tiles_take_the_points_per_tile_asked_for(scan, trained, monkeypatch):
     import pointcrack3d.tiling as tiling
+    from pointcrack3d.detect import predict_cloud
     from pointcrack3d.errors import ConfigError
-    from pointcrack3d.predict import predict_cloud
 
     bundle = load_model(trained / "model.safetensors")
     cloud = read_cloud(scan)
@@ -381,37 +317,28 @@ def test_detect_labels_every_point_in_order(scan, trained, tmp_path):
     assert (out / "scan.cracks.csv").is_file()
     resolved = load_config(out / "detect.config.yaml").detect
     assert resolved.threshold == 0.3
-    meta = load_model(trained / "model.safetensors").meta
-    assert (resolved.min_mean_prob, resolved.min_points) == (
-        meta["min_mean_prob"],
-        meta["min_points"],
-    )
-    assert (resolved.radius, resolved.seed_threshold) == (meta["radius"], meta["seed_threshold"])
+    own = load_model(trained / "model.safetensors").detection
+    assert (resolved.min_mean_prob, resolved.min_points) == (own.min_mean_prob, own.min_points)
+    assert resolved.radius == own.radius
     # --seed-threshold and --radius reach the clustering: the ids are cluster_cracks' own
     seeded = tmp_path / "seeded"
-    args = ["--threshold", "0.3", "--seed-threshold", "0.6", "--radius", "0.03"]
-    args += ["--split-angle", "30", "--core-step", "0.1"]
+    args = ["--threshold", "0.3", "--set", "detect.seed_threshold=0.6", "--radius", "0.03"]
+    args += ["--set", "detect.split_angle=30"]
     assert _detect(scan, seeded, trained / "model.safetensors", *args) == 0
     used = load_config(seeded / "detect.config.yaml").detect
     assert (used.threshold, used.seed_threshold, used.radius) == (0.3, 0.6, 0.03)
-    assert used.split_angle == 30.0 and resolved.split_angle == meta.get("split_angle", 0.0)
-    assert used.core_step == 0.1 and resolved.core_step == meta.get("core_step", 0.0)
+    assert used.split_angle == 30.0 and resolved.split_angle == own.split_angle
     got = read_cloud(seeded / "scan.cracks.ply").fields
     expect = cluster_cracks(
         cloud.xyz,
         got["crack_prob"],
-        0.3,
-        0.03,
-        used.min_points,
-        used.min_mean_prob,
-        0.6,
-        30.0,
-        core_step=0.1,
+        DetectionParams(0.3, 0.03, used.min_points, used.min_mean_prob, 0.6, 30.0),
     )
     np.testing.assert_array_equal(got["crack_id"], expect)
-    # Δ_H = 0 makes every point a crack point; Δ_p = 1 then keeps no cluster, Δ_p = 0 all
+    # Δ_H = 0.01 makes every point a crack point; Δ_p = 1 then keeps no cluster, Δ_p = 0 all
     for dp, found in (("0", True), ("1.0", False)):
-        args = ["--threshold", "0", "--min-mean-prob", dp]
+        args = ["--threshold", "0.01", "--set", "detect.seed_threshold=0"]
+        args += ["--set", f"detect.min_mean_prob={dp}"]
         assert _detect(scan, tmp_path / dp, trained / "model.safetensors", *args) == 0
         ids = read_cloud(tmp_path / dp / "scan.cracks.ply").fields["crack_id"]
         assert bool(ids.any()) is found
@@ -436,7 +363,8 @@ def test_detect_on_a_scan_without_cracks_gives_an_empty_table(trained, tmp_path)
     plane = PointCloud(xyz=xyz, rgb=np.full((5000, 3), 120), intensity=np.full(5000, 0.5))
     scan = write_cloud(plane, tmp_path / "plane.ply")
     out = tmp_path / "out"
-    assert _detect(scan, out, trained / "model.safetensors", "--threshold", "1.0") == 0
+    args = ["--threshold", "0.999", "--set", "detect.seed_threshold=0"]
+    assert _detect(scan, out, trained / "model.safetensors", *args) == 0
     assert json.loads((out / "plane.cracks.json").read_text()) == []
     rows = list(csv.reader(open(out / "plane.cracks.csv")))
     assert len(rows) == 1  # header only
@@ -454,8 +382,8 @@ def test_bad_model_file_is_a_clear_error(scan, tmp_path, capsys):
 def test_detect_checks_its_detection_values_before_starting(scan, trained, tmp_path, capsys):
     model = trained / "model.safetensors"
     for flag, value, name in (
-        ("--core-step", "1.5", "core_step"),
-        ("--split-angle", "100", "split_angle"),
+        ("--set", "detect.split_angle=100", "split_angle"),
+        ("--threshold", "1.5", "threshold"),
         ("--radius", "0", "radius"),
         ("--min-points", "0", "min_points"),
     ):
@@ -471,58 +399,3 @@ def test_detect_checks_every_scan_before_starting(scan, tmp_path, capsys):
     assert main(["detect", str(scan), str(tmp_path / "missing.ply"), "-o", str(out)]) == 1
     assert "missing.ply: no such file" in capsys.readouterr().err
     assert not (out / "scan.cracks.ply").exists()
-
-
-def test_an_ensemble_averages_its_networks_and_calibrates_and_detects(
-    scan, trained, tmp_path, capsys
-):
-    import copy
-    from dataclasses import replace
-
-    from pointcrack3d.model_file import save_model
-    from pointcrack3d.predict import predict_cloud
-
-    first = trained / "model.safetensors"
-    bundle = load_model(first)
-    other = copy.deepcopy(bundle.model)
-    with torch.no_grad():
-        for p in other.parameters():
-            p.add_(0.05 * torch.randn_like(p, generator=torch.Generator().manual_seed(1)))
-    second = save_model(replace(bundle, model=other), tmp_path / "second.safetensors")
-    out = tmp_path / "ensemble.safetensors"
-    assert main(["ensemble", str(first), str(second), "-o", str(out)]) == 0
-    assert "ensemble of 2 networks" in capsys.readouterr().out
-    got = load_model(out)
-    assert len(got.networks) == 2 and got.meta["ensemble_of"] == [str(first), str(second)]
-    for key, value in other.state_dict().items():
-        assert torch.equal(got.members[0].state_dict()[key], value), key
-    cloud = read_cloud(scan)
-    one, two = (predict_cloud(cloud, load_model(p)) for p in (first, second))
-    np.testing.assert_allclose(predict_cloud(cloud, got), (one + two) / 2, atol=1e-6)
-    # an ensemble joins an ensemble's networks; calibrating and detecting keep them all
-    three = tmp_path / "three.safetensors"
-    assert main(["ensemble", str(out), str(first), "-o", str(three)]) == 0
-    assert len(load_model(three).networks) == 3
-    calibrated = tmp_path / "calibrated.safetensors"
-    argv = ["calibrate", str(scan), "--model", str(out), "-o", str(calibrated)]
-    assert main(argv + _set_args(SMALL)) == 0
-    assert len(load_model(calibrated).networks) == 2
-    assert _detect(scan, tmp_path / "det", calibrated) == 0
-    probs = read_cloud(tmp_path / "det" / "scan.cracks.ply").fields["crack_prob"]
-    np.testing.assert_allclose(probs, (one + two) / 2, atol=1e-6)
-    capsys.readouterr()
-    # networks that take another input, one network alone, an existing output, fine-tuning
-    odd = replace(
-        bundle, normalizer={**bundle.normalizer, "low": [-1.0] * len(bundle.normalizer["low"])}
-    )
-    odd_path = save_model(odd, tmp_path / "odd.safetensors")
-    assert main(["ensemble", str(first), str(odd_path), "-o", str(tmp_path / "x")]) == 1
-    err = capsys.readouterr().err
-    assert "odd.safetensors" in err and "feature normalisation" in err and "Traceback" not in err
-    assert main(["ensemble", str(first), "-o", str(tmp_path / "x")]) == 1
-    assert "two or more networks" in capsys.readouterr().err
-    assert main(["ensemble", str(first), str(second), "-o", str(out)]) == 1
-    assert "exists" in capsys.readouterr().err
-    argv = ["train", str(scan), "-o", str(tmp_path / "ft"), "--init", str(out), "--epochs", "1"]
-    assert main(argv + ["--no-progress"]) == 1
-    assert "an ensemble of 2 networks" in capsys.readouterr().err

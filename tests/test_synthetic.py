@@ -7,10 +7,11 @@ import pytest
 from scipy.spatial import cKDTree
 
 from pointcrack3d.cloud import PointCloud
+from pointcrack3d.dataset import crack_centred, split_by_crack
 from pointcrack3d.errors import BadInputError, ConfigError
+from pointcrack3d.synth import make_scene
 from pointcrack3d.synth.scanner import march_rays
 from pointcrack3d.synth.surface import value_noise
-from pointcrack3d.synthetic import crack_centred, make_scene, split_by_crack
 
 
 @pytest.fixture(scope="module")

@@ -10,17 +10,10 @@ import pytest
 
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.config import TileConfig
+from pointcrack3d.dataset import augment_offsets, jitter
 from pointcrack3d.errors import BadInputError, ConfigError
-from pointcrack3d.tiling import (
-    FeatureNormalizer,
-    augment_offsets,
-    cloud_features,
-    iter_tiles,
-    jitter,
-    random_sample,
-    tile_coordinates,
-    voxel_sample,
-)
+from pointcrack3d.features import FeatureNormalizer, cloud_features
+from pointcrack3d.tiling import iter_tiles, random_sample, tile_coordinates, voxel_sample
 
 
 def _grid_of(points: np.ndarray, n: int, size: float) -> tuple[int, np.ndarray]:

@@ -9,15 +9,15 @@ import pytest
 
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.config import Config, apply_overrides
-from pointcrack3d.errors import BadInputError, ConfigError, ModelFileError
-from pointcrack3d.train import (
-    _loss,
+from pointcrack3d.dataset import (
     build_tiles,
     crack_instances,
     crack_weights,
     prepare_data,
     split_training_points,
 )
+from pointcrack3d.errors import BadInputError, ConfigError, ModelFileError
+from pointcrack3d.train import _loss
 
 
 def _strips(n_cracks: int = 6, seed: int = 0) -> PointCloud:
@@ -158,7 +158,7 @@ def test_model_file_round_trip_and_refusals(tmp_path):
 
     from pointcrack3d.config import ModelConfig, TileConfig
     from pointcrack3d.model import PointConvSegNet
-    from pointcrack3d.model_file import ModelBundle, load_model, save_model
+    from pointcrack3d.model.file import ModelBundle, load_model, save_model
 
     torch.manual_seed(0)
     cfg = ModelConfig(width=0.125, n_centroids=(64, 16, 8, 4))
@@ -170,7 +170,7 @@ def test_model_file_round_trip_and_refusals(tmp_path):
     back = load_model(path)
     assert back.features == ("rgb", "intensity") and back.tile.n_points == 64
     assert back.tile.descriptor_spacing == 0.004
-    assert back.meta["note"] == "test"
+    assert back.meta["note"] == "test" and back.detection is None
     x, f = torch.rand(2, 64, 3), torch.rand(2, 64, 4)
     for name, tensor in net.state_dict().items():  # the weights come back bit for bit
         torch.testing.assert_close(back.model.state_dict()[name], tensor, rtol=0, atol=0)
@@ -189,20 +189,58 @@ def test_model_file_round_trip_and_refusals(tmp_path):
         load_model(tmp_path / "other.safetensors")
 
 
+def test_model_file_carries_typed_detection_values(tmp_path):
+    import json
+
+    from safetensors.torch import load_file, save_file
+
+    from pointcrack3d.config import DetectionParams, ModelConfig, TileConfig
+    from pointcrack3d.model import PointConvSegNet
+    from pointcrack3d.model.file import ModelBundle, load_model, read_header, save_model
+
+    net = PointConvSegNet(0, ModelConfig(features=(), width=0.125, n_centroids=(64, 16, 8, 4)))
+    params = DetectionParams(0.4, 0.03, 7, 0.45, 0.5, 30.0, n_points=128)
+    bundle = ModelBundle(net, (), {}, TileConfig(n_points=64), detection=params)
+    path = save_model(bundle, tmp_path / "d.safetensors")
+    assert load_model(path).detection == params
+    assert read_header(path)["detection"]["min_points"] == 7
+    for key, value, words in (
+        ("radius", "0.03", "radius: expected a number"),
+        ("min_points", 7.5, "min_points: expected a whole number"),
+        ("threshold", 1.5, "threshold must be in"),
+        ("core_step", 0.1, "unknown detection value"),
+    ):
+        header = read_header(path)
+        header["detection"][key] = value
+        bad = tmp_path / f"bad_{key}.safetensors"
+        save_file(load_file(str(path)), str(bad), metadata={"pointcrack3d": json.dumps(header)})
+        with pytest.raises(ModelFileError, match=words) as err:
+            load_model(bad)
+        assert str(bad) in str(err.value) and "\n" not in str(err.value)
+
+
+def _choose(*args, **kwargs) -> dict:
+    """choose_detection_parameters' values and scores as one mapping."""
+    from dataclasses import asdict
+
+    from pointcrack3d.calibrate import choose_detection_parameters
+
+    params, scores = choose_detection_parameters(*args, **kwargs)
+    return {**asdict(params), "scores": scores, "params": params}
+
+
 def _chosen(result: dict) -> tuple:
     return tuple(result[k] for k in ("threshold", "min_mean_prob"))
 
 
 def test_detection_parameters_chosen_for_the_crack_f1():
-    from pointcrack3d.train import choose_detection_parameters
-
     # Two cracks (30 points each, prob 0.6) and a false blob (30 points, prob 0.515), 1 m apart.
     line = np.column_stack([np.arange(30) * 0.01, np.zeros(30), np.zeros(30)])
     xyz = np.vstack([line, line + [1, 0, 0], line + [2, 0, 0]])
     instance = np.repeat([1, 2, 0], 30).astype(np.int32)
     probs = np.repeat([0.6, 0.6, 0.515], 30)
     cloud = PointCloud(xyz=xyz, labels=(instance > 0).astype(np.int32), instance=instance)
-    got = choose_detection_parameters([cloud], [probs], base=0.5)
+    got = _choose([cloud], [probs], base=0.5)
     # Δ_H = 0.42 keeps the blob unless Δ_p > 0.515: the first (lowest) perfect choice, without
     # seeded growth (tried first) and at the one Δ_r given.
     assert _chosen(got) == (0.42, 0.52) and (got["seed_threshold"], got["radius"]) == (0, 0.04)
@@ -214,21 +252,19 @@ def test_detection_parameters_chosen_for_the_crack_f1():
     instance4 = np.concatenate([instance, np.full(30, 3, np.int32)])
     cloud4 = PointCloud(xyz=xyz4, labels=(instance4 > 0).astype(np.int32), instance=instance4)
     probs4 = np.concatenate([probs, np.full(30, 0.515)])
-    got = choose_detection_parameters([cloud4], [probs4], base=0.5)
+    got = _choose([cloud4], [probs4], base=0.5)
     assert _chosen(got) == (0.42, 0.0) and got["scores"]["cr_pre"] == 0.75
     assert got["scores"]["cr_det"] == 1.0 and got["scores"]["recall"] == 1.0
-    got = choose_detection_parameters([cloud4], [probs4], 0.5, min_precision=0.8)
+    got = _choose([cloud4], [probs4], 0.5, min_precision=0.8)
     assert _chosen(got) == (0.42, 0.52) and got["scores"]["cr_pre"] == 1.0
     assert got["scores"]["cr_det"] == 2 / 3 and got["scores"]["recall"] == 2 / 3
     # Nothing found at any choice: the base threshold, the first Δ_r, no Δ_S or Δ_p.
-    got = choose_detection_parameters([cloud], [np.zeros(90)], base=0.5, radii=(0.03, 0.02))
+    got = _choose([cloud], [np.zeros(90)], base=0.5, radii=(0.03, 0.02))
     assert _chosen(got) == (0.5, 0.0) and (got["seed_threshold"], got["radius"]) == (0, 0.03)
     assert got["scores"]["crack_f1"] == 0.0
 
 
 def test_detection_parameters_reach_the_point_recall_asked_for_where_they_can():
-    from pointcrack3d.train import choose_detection_parameters
-
     # Along lines of points 1 cm apart, 1 m apart: crack A (30 points, 0.6); crack B, 15
     # points at 0.6 then 15 at 0.44; a false blob of 30 points at 0.44, every third at 0.9
     # (3 cm apart: single points above 0.44 at Δ_r 0.015, and a mean above B's). No seeded
@@ -241,21 +277,19 @@ def test_detection_parameters_reach_the_point_recall_asked_for_where_they_can():
     cloud = PointCloud(xyz=xyz, labels=(instance > 0).astype(np.int32), instance=instance)
     args = ([cloud], [probs], 0.5, (0.015,), 5, 0.5, (0.0,))
     # From Δ_H 0.45 A and half of B, no blob: both cracks at precision 1, recall 45 / 60.
-    got = choose_detection_parameters(*args)
+    got = _choose(*args)
     assert got["threshold"] == 0.45 and got["min_mean_prob"] == 0.0
     assert got["scores"] == {"cr_det": 1.0, "cr_pre": 1.0, "crack_f1": 1.0, "recall": 0.75}
     # Recall 0.8 only up to Δ_H 0.44, where the blob comes too (precision 2 / 3).
-    got = choose_detection_parameters(*args, min_recall=0.8)
+    got = _choose(*args, min_recall=0.8)
     assert got["threshold"] == 0.42 and got["scores"]["recall"] == 1.0
     assert got["scores"]["cr_det"] == 1.0 and got["scores"]["cr_pre"] == pytest.approx(2 / 3)
     # A recall no choice reaches: as without one.
-    again = choose_detection_parameters(*args, min_recall=1.1)
+    again = _choose(*args, min_recall=1.1)
     assert again["threshold"] == 0.45 and again["scores"]["recall"] == 0.75
 
 
 def test_detection_parameters_choose_the_smallest_crack_size():
-    from pointcrack3d.train import choose_detection_parameters
-
     # Cracks of 30 and 12 points (prob 0.6) and a false blob of 16 points (0.6), 1 m apart.
     line = np.column_stack([np.arange(30) * 0.01, np.zeros(30), np.zeros(30)])
     xyz = np.vstack([line, line[:12] + [1, 0, 0], line[:16] + [2, 0, 0]])
@@ -264,25 +298,23 @@ def test_detection_parameters_choose_the_smallest_crack_size():
     probs = np.full(58, 0.6)
     # Δ_n 20 finds only the first (precision 1); 15 keeps the blob too (1/2); 10 finds both
     # cracks at precision 2/3, the most cracks at the precision asked for.
-    got = choose_detection_parameters([cloud], [probs], 0.5, min_points=(20, 15, 10))
+    got = _choose([cloud], [probs], 0.5, min_points=(20, 15, 10))
     assert got["min_points"] == 10 and got["scores"]["cr_det"] == 1.0
     assert got["scores"]["cr_pre"] == pytest.approx(2 / 3) and got["scores"]["recall"] == 1.0
-    got = choose_detection_parameters(
-        [cloud], [probs], 0.5, min_points=(20, 15, 10), min_precision=0.9
-    )
+    got = _choose([cloud], [probs], 0.5, min_points=(20, 15, 10), min_precision=0.9)
     assert got["min_points"] == 20 and got["scores"]["cr_det"] == 0.5
     # One Δ_n given: that one, as a number or in a sequence.
     for n in (20, [20]):
-        got = choose_detection_parameters([cloud], [probs], 0.5, min_points=n)
+        got = _choose([cloud], [probs], 0.5, min_points=n)
         assert got["min_points"] == 20 and got["scores"]["cr_det"] == 0.5
     with pytest.raises(ConfigError, match="min_points"):
-        choose_detection_parameters([cloud], [probs], 0.5, min_points=(20, 0))
+        _choose([cloud], [probs], 0.5, min_points=(20, 0))
 
 
 def test_calibration_counts_match_the_metrics_on_random_clusterings():
+    from pointcrack3d.calibrate import _cluster_table, _table_counts
     from pointcrack3d.cluster import mean_probabilities
     from pointcrack3d.metrics import crack_metrics, point_metrics
-    from pointcrack3d.train import _cluster_table, _table_counts
 
     rng = np.random.default_rng(5)
     for trial in range(20):
@@ -305,8 +337,6 @@ def test_calibration_counts_match_the_metrics_on_random_clusterings():
 
 
 def test_detection_parameters_choose_the_radius_and_seeds_that_part_two_cracks():
-    from pointcrack3d.train import choose_detection_parameters
-
     # Crack A: 30 points 1 cm apart (prob 0.7). Crack B: 40 points, 5 cm on along the same
     # line, faint (0.45) but for its 5 points nearest A (0.7). One faint surface point (0.45)
     # halfway between the two. B needs Δ_H <= 0.45, which takes the surface point, which at
@@ -318,15 +348,15 @@ def test_detection_parameters_choose_the_radius_and_seeds_that_part_two_cracks()
     instance = np.r_[np.full(30, 1), 0, np.full(40, 2)].astype(np.int32)
     probs = np.r_[np.full(30, 0.7), 0.45, np.full(5, 0.7), np.full(35, 0.45)]
     cloud = PointCloud(xyz=xyz, labels=(instance > 0).astype(np.int32), instance=instance)
-    plain = choose_detection_parameters([cloud], [probs], 0.5, radii=(0.04,), seed_steps=(0,))
+    plain = _choose([cloud], [probs], 0.5, radii=(0.04,), seed_steps=(0,))
     assert plain["scores"]["cr_det"] == 0.5
     # Seeded growth parts them: Δ_H 0.42 and Δ_S 0.47 link only A and B's five strong points;
     # the faint ones join the nearer seeds.
-    seeded = choose_detection_parameters([cloud], [probs], base=0.5, radii=(0.04,))
+    seeded = _choose([cloud], [probs], base=0.5, radii=(0.04,))
     assert (seeded["threshold"], seeded["seed_threshold"], seeded["radius"]) == (0.42, 0.47, 0.04)
     assert seeded["scores"]["cr_det"] == 1.0 and seeded["scores"]["cr_pre"] == 1.0
     # So does a shorter Δ_r, which leaves the surface point alone (and too small to keep).
-    short = choose_detection_parameters([cloud], [probs], 0.5, radii=(0.04, 0.02), seed_steps=(0,))
+    short = _choose([cloud], [probs], 0.5, radii=(0.04, 0.02), seed_steps=(0,))
     assert (short["threshold"], short["seed_threshold"], short["radius"]) == (0.42, 0.0, 0.02)
     assert short["scores"] == {"cr_det": 1.0, "cr_pre": 1.0, "crack_f1": 1.0, "recall": 1.0}
 
@@ -345,7 +375,7 @@ def test_best_threshold_on_a_hand_made_case():
 
 
 def test_calibration_splits_traces_where_that_finds_more_cracks():
-    from pointcrack3d.train import _split_choice, choose_detection_parameters, detection_scores
+    from pointcrack3d.calibrate import _split_choice, detection_scores
 
     # Crack 1, 0.6 m along x, crossed at its middle by crack 2, 0.3 m along y, points 5 mm
     # apart, all certain: one cluster, which hits crack 1 alone (2/3 of its points).
@@ -356,34 +386,18 @@ def test_calibration_splits_traces_where_that_finds_more_cracks():
         xyz=np.vstack([one, two]), labels=(instance > 0).astype(np.int32), instance=instance
     )
     probs = np.ones(len(instance))
-    values = choose_detection_parameters([cloud], [probs], 0.5, (0.02,), 5)
+    values = _choose([cloud], [probs], 0.5, (0.02,), 5)
     assert values["scores"]["cr_det"] == 0.5
     # Scored as choose_detection_parameters scores it
-    unsplit = detection_scores([cloud], [probs], values)
+    unsplit = detection_scores([cloud], [probs], values["params"])
     assert {k: unsplit[k] for k in ("cr_det", "cr_pre", "recall")} == {
         k: values["scores"][k] for k in ("cr_det", "cr_pre", "recall")
     }
-    angle, step, scores = _split_choice([cloud], [probs], values, (0.0, 30.0, 45.0), 0.5, 0.0)
-    assert (angle, step) == (30.0, 0.0)  # the first that finds both; off ranks lower
+    angle, scores = _split_choice([cloud], [probs], values["params"], (0.0, 30.0, 45.0), 0.5, 0.0)
+    assert angle == 30.0  # the first that finds both; off ranks lower
     assert scores["0"]["cr_det"] == 0.5 and scores["30"]["cr_det"] == 1.0
     assert scores["30"]["cr_pre"] == 1.0 and scores["30"]["recall"] == 1.0
     # Where splitting finds nothing more, it stays off
     lone = PointCloud(xyz=one, labels=np.ones(121, np.int32), instance=np.ones(121, np.int32))
-    angle, step, _ = _split_choice([lone], [np.ones(121)], values, (0.0, 30.0), 0.5, 0.0)
-    assert (angle, step) == (0.0, 0.0)
-
-
-def test_calibration_splits_cores_where_that_finds_more_cracks(bridged):
-    from pointcrack3d.train import _split_choice
-
-    # Two cracks in line joined by a faint bridge: above Δ_S = 0.5, so one cluster, which hits
-    # crack 1 alone (66 of its 120 points).
-    xyz, probs = bridged
-    instance = np.where(xyz[:, 0] <= 0.02, 1, 2).astype(np.int32)
-    cloud = PointCloud(xyz=xyz, labels=np.ones(len(xyz), np.int32), instance=instance)
-    values = {"threshold": 0.45, "radius": 0.02, "min_points": 5, "min_mean_prob": 0.0}
-    values["seed_threshold"] = 0.5
-    angle, step, scores = _split_choice([cloud], [probs], values, (0.0, 30.0), 0.5, 0.0, (0.0, 0.1))
-    assert (angle, step) == (0.0, 0.1)  # the first pair that finds both
-    assert scores["0"]["cr_det"] == 0.5 and scores["30"]["cr_det"] == 0.5
-    assert scores["0/core 0.1"]["cr_det"] == 1.0 and scores["0/core 0.1"]["cr_pre"] == 1.0
+    angle, _ = _split_choice([lone], [np.ones(121)], values["params"], (0.0, 30.0), 0.5, 0.0)
+    assert angle == 0.0

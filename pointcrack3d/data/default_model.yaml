@@ -45,7 +45,6 @@ train:
   val_fraction: 0.3333333333333333
   crack_balance: 0.5
   min_crack_precision: 0.5
-  refine: "off"
   seed: 0
   device: auto
   threads: 2

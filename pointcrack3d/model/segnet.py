@@ -24,9 +24,9 @@ from torch import Tensor, nn
 
 from pointcrack3d.config import ModelConfig, config_from_dict, config_to_dict
 from pointcrack3d.errors import BadInputError, ConfigError
+from pointcrack3d.features import FEATURE_COLUMNS
 from pointcrack3d.model import ops
 from pointcrack3d.model.layers import PointConv, PointDeconv, SharedMLP
-from pointcrack3d.tiling import FEATURE_COLUMNS
 
 # PointConv segmentation network (ScanNet model of Wu et al.), before the width multiplier.
 ENCODER_MLPS = ((32, 32, 64), (64, 64, 128), (128, 128, 256), (256, 256, 512))

@@ -1,4 +1,4 @@
-"""Detection: per-point crack probabilities, crack instances and their measurements.
+"""Detection, the path of one scan: probabilities, crack instances and their measurements.
 
 ``predict_cloud`` runs the network over the tiles of a cloud and merges the tile outputs back
 onto every input point (paper §III-C step 1); ``detect_cloud`` then thresholds, clusters and
@@ -7,19 +7,19 @@ measures (steps 2–4) and times each stage.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
 from pointcrack3d.cloud import PointCloud
-from pointcrack3d.config import DetectConfig
+from pointcrack3d.config import DetectConfig, DetectionParams
 from pointcrack3d.errors import BadInputError, ConfigError, PointCrackError
-from pointcrack3d.model_file import ModelBundle
+from pointcrack3d.model.file import ModelBundle
 
 
 def resolve_device(name: str) -> torch.device:
@@ -54,30 +54,26 @@ def predict_cloud(
     device: str | torch.device = "cpu",
     progress: bool = False,
     timings: dict[str, float] | None = None,
-    refine: bool = True,
 ) -> np.ndarray:
     """Crack probability of every point of ``cloud``.
 
     Tiles the cloud with the model's tile size and ``stride`` (default: the tile size), runs
-    the network (an ensemble's networks, their probabilities averaged) on batches of tiles,
-    and gives each input point the mean probability of the samples that stand for it over
-    every tile that holds it; then, where the model has a point refiner and ``refine`` is
-    true, scores its likely crack points again (:mod:`pointcrack3d.refine`).
+    the network on batches of tiles, and gives each input point the mean probability of the
+    samples that stand for it over every tile that holds it.
 
     Args:
         n_points: Points per tile (default: the model's training tiles').
-        timings: If given, seconds spent tiling (with the input features), in the network,
-            merging and refining are added to it under "tile", "network", "merge" and
-            "refine".
-        refine: Run the model's point refiner, if it has one.
+        timings: If given, seconds spent tiling (with the input features), in the network
+            and merging are added to it under "tile", "network" and "merge".
 
     Returns:
         (N,) float32 in [0, 1].
     """
     from tqdm import tqdm
 
+    from pointcrack3d.features import CloudFeatures, FeatureNormalizer
     from pointcrack3d.merge import ProbabilityMerger
-    from pointcrack3d.tiling import CloudFeatures, FeatureNormalizer, iter_tiles, tile_coordinates
+    from pointcrack3d.tiling import iter_tiles, tile_coordinates
 
     device = torch.device(device)
     tile_cfg = bundle.tile
@@ -93,7 +89,7 @@ def predict_cloud(
     merger = ProbabilityMerger(len(cloud))
     tiles = iter_tiles(cloud.xyz, tile_cfg, rng=0, for_training=False, stride=stride)
     bar = tqdm(desc="tiles", unit="tile", disable=not progress, leave=False)
-    networks = [net.to(device).eval() for net in bundle.networks]
+    network = bundle.model.to(device).eval()
     spent = {"tile": 0.0, "network": 0.0, "merge": 0.0}
     with torch.inference_mode():
         for batch in _batches(tiles, max(1, batch_size)):
@@ -108,10 +104,7 @@ def predict_cloud(
             feat_t = None if feats is None else torch.from_numpy(feats.astype(np.float32))
             if feat_t is not None:
                 feat_t = feat_t.to(device)
-            probs = torch.sigmoid(networks[0](xyz_t, feat_t)).float()
-            for net in networks[1:]:  # an ensemble: the mean of its networks' probabilities
-                probs += torch.sigmoid(net(xyz_t, feat_t)).float()
-            probs = (probs / len(networks)).cpu().numpy()
+            probs = torch.sigmoid(network(xyz_t, feat_t)).float().cpu().numpy()
             now = time.perf_counter()
             spent["network"] += now - clock
             clock = now
@@ -123,40 +116,29 @@ def predict_cloud(
             clock = now
     bar.close()
     result = merger.result()
-    now = time.perf_counter()
-    spent["merge"] += now - clock
-    if refine and bundle.refiner is not None:
-        from pointcrack3d.refine import refine_probs
-
-        result = refine_probs(cloud.xyz, result, source, bundle.refiner)
-        spent["refine"] = time.perf_counter() - now
+    spent["merge"] += time.perf_counter() - clock
     if timings is not None:
         for key, value in spent.items():
             timings[key] = timings.get(key, 0.0) + value
     return result
 
 
-def resolve_detect_config(config: DetectConfig, bundle: ModelBundle) -> DetectConfig:
-    """``config`` with Δ_H, Δ_r, Δ_n, Δ_p, Δ_S, the split angle and the core step filled in:
-    the given ones, else the model's, else the paper's Δ_H, Δ_r and Δ_n and neither Δ_p, Δ_S
-    nor splitting; and the tile stride and points per tile, when not given, those the model's
-    values were chosen at (none recorded: its training tiles')."""
+def detection_params(config: DetectConfig, bundle: ModelBundle) -> DetectionParams:
+    """The detection values a scan is run with: ``config``'s where given, else the model's
+    (the paper's Table V for a model without them)."""
+    return config.resolve(bundle.detection)
 
-    from pointcrack3d.config import PAPER_MIN_POINTS, PAPER_RADIUS, PAPER_THRESHOLD
 
-    meta = bundle.meta
-    fill = {
-        "threshold": float(meta.get("threshold", PAPER_THRESHOLD)),
-        "radius": float(meta.get("radius", PAPER_RADIUS)),
-        "min_points": int(meta.get("min_points", PAPER_MIN_POINTS)),
-        "min_mean_prob": float(meta.get("min_mean_prob", 0.0)),
-        "seed_threshold": float(meta.get("seed_threshold", 0.0)),
-        "split_angle": float(meta.get("split_angle", 0.0)),
-        "core_step": float(meta.get("core_step", 0.0)),
-    }
-    fill.update(recorded_tiling(bundle))
-    fill["descriptor_spacing"] = float(bundle.tile.descriptor_spacing or 0.0)
-    return replace(config, **{k: v for k, v in fill.items() if getattr(config, k) is None})
+def resolved_config(config: DetectConfig, bundle: ModelBundle) -> DetectConfig:
+    """``config`` with every value detection will use filled in, as written next to its
+    outputs: the detection values, and the tiling and descriptor spacing of the model."""
+    params = detection_params(config, bundle)
+    filled = {k: v for k, v in dataclasses.asdict(params).items() if v is not None}
+    filled.setdefault("stride", float(bundle.tile.stride))
+    filled.setdefault("n_points", int(bundle.tile.n_points))
+    if config.descriptor_spacing is None:
+        filled["descriptor_spacing"] = float(bundle.tile.descriptor_spacing or 0.0)
+    return replace(config, **filled)
 
 
 def with_descriptor_spacing(bundle: ModelBundle, spacing: float | None) -> ModelBundle:
@@ -170,18 +152,6 @@ def with_descriptor_spacing(bundle: ModelBundle, spacing: float | None) -> Model
     return replace(bundle, tile=tile)
 
 
-def recorded_tiling(bundle: ModelBundle) -> dict[str, Any]:
-    """The tile ``stride`` and ``n_points`` a model's detection values were chosen at, where
-    recorded (``{}`` for a model calibrated at its training tiles)."""
-    meta = bundle.meta
-    tiling: dict[str, Any] = {}
-    if meta.get("stride") is not None:
-        tiling["stride"] = float(meta["stride"])
-    if meta.get("n_points") is not None:
-        tiling["n_points"] = int(meta["n_points"])
-    return tiling
-
-
 @dataclass
 class Detection:
     """What detection found in one cloud.
@@ -190,12 +160,14 @@ class Detection:
         probs: (N,) float32 crack probability per input point.
         crack_ids: (N,) int32, 0 = no crack, 1..K = crack instance.
         cracks: One measurement per crack, in id order.
-        timings: Seconds per stage ("tile", "network", "merge", "refine", "cluster", "measure").
+        params: The detection values used.
+        timings: Seconds per stage ("tile", "network", "merge", "cluster", "measure").
     """
 
     probs: np.ndarray
     crack_ids: np.ndarray
     cracks: list
+    params: DetectionParams = field(default_factory=DetectionParams)
     timings: dict[str, float] = field(default_factory=dict)
 
 
@@ -206,58 +178,37 @@ def detect_cloud(
     *,
     progress: bool = False,
 ) -> Detection:
-    """Probabilities, crack instances (threshold Δ_H, radius Δ_r, size Δ_n, mean probability
-    Δ_p, seed threshold Δ_S, split angle, core step) and measurements.
+    """Probabilities, crack instances and their measurements (paper §III-C).
 
-    A ``config.threshold``, ``radius``, ``min_points``, ``min_mean_prob``, ``seed_threshold``,
-    ``split_angle`` or ``core_step`` of None takes the model's own (see
-    :func:`resolve_detect_config`).
+    The detection values are ``config``'s where given, else the model's
+    (:func:`detection_params`); ``config`` also sets the tiling, batch size and device.
     """
     from pointcrack3d.cluster import cluster_cracks
     from pointcrack3d.measure import measure_cracks, surface_near
 
     if len(cloud) == 0:
         raise BadInputError(cloud.meta.get("path"), "the cloud has no points")
-    config = resolve_detect_config(config, bundle)
-    own = float(bundle.tile.descriptor_spacing or 0.0)
-    if bundle.refiner is not None and config.refine and config.descriptor_spacing != own:
-        raise ConfigError(
-            f"the model's point refiner was fitted on shape descriptors at a spacing of {own:g} m "
-            f"(0 = every point) and would be given others at {config.descriptor_spacing:g} m: "
-            "calibrate the model with --descriptor-spacing and --refine, or detect with "
-            "--no-refine"
-        )
+    params = detection_params(config, bundle)
     bundle = with_descriptor_spacing(bundle, config.descriptor_spacing)
     timings: dict[str, float] = {}
     probs = predict_cloud(
         cloud,
         bundle,
-        stride=config.stride,
-        n_points=config.n_points,
+        stride=params.stride,
+        n_points=params.n_points,
         batch_size=config.batch_size,
         device=resolve_device(config.device),
         progress=progress,
         timings=timings,
-        refine=config.refine,
     )
     t1 = time.perf_counter()
-    crack_ids = cluster_cracks(
-        cloud.xyz,
-        probs,
-        threshold=config.threshold,
-        radius=config.radius,
-        min_points=config.min_points,
-        min_mean_prob=config.min_mean_prob,
-        seed_threshold=config.seed_threshold,
-        split_angle=config.split_angle,
-        core_step=config.core_step,
-    )
+    crack_ids = cluster_cracks(cloud.xyz, probs, params)
     t2 = time.perf_counter()
     surface = surface_near(cloud.xyz, crack_ids > 0)
     cracks = measure_cracks(cloud.xyz, crack_ids, probs, surface_xyz=surface)
     t3 = time.perf_counter()
     timings.update({"cluster": t2 - t1, "measure": t3 - t2})
-    return Detection(probs=probs, crack_ids=crack_ids, cracks=cracks, timings=timings)
+    return Detection(probs, crack_ids, cracks, params, timings)
 
 
 def detection_outputs(out_dir: str | Path, stem: str, suffix: str) -> dict[str, Path]:

@@ -11,8 +11,7 @@ stains or wet patches as dark as crack interiors, so "darkest points" is not a c
 Typical use::
 
     scene = make_scene("train", seed=3)
-    train_ids, val_ids, test_ids = split_by_crack(scene.cloud.instance, seed=3)
-    keep = crack_centred(scene.cloud, train_ids, distance=0.15)   # paper §IV-A
+    scene.cloud, scene.cracks    # labelled cloud, one CrackTruth per crack
 """
 
 from __future__ import annotations
@@ -27,8 +26,9 @@ from typing import Any
 import numpy as np
 
 from pointcrack3d.cloud import PointCloud, concatenate
-from pointcrack3d.errors import BadInputError, ConfigError
+from pointcrack3d.errors import BadInputError
 from pointcrack3d.synth import scanner
+from pointcrack3d.synth.recipes import _panel_sizes, _Recipe, _recipe, _section
 from pointcrack3d.synth.surface import (
     F_ALB,
     F_AO,
@@ -47,9 +47,6 @@ from pointcrack3d.synth.surface import (
     random_trace,
     width_profile,
 )
-
-#: Survey offset used when one is asked for without a value (easting, northing, height).
-DEFAULT_SURVEY_OFFSET = (512000.0, 7010000.0, 100.0)
 
 
 @dataclass(frozen=True)
@@ -135,189 +132,6 @@ def _trend_plunge(points: np.ndarray) -> tuple[float, float]:
     trend = math.degrees(math.atan2(axis[0], axis[1])) % 360.0
     plunge = math.degrees(math.asin(min(1.0, -axis[2])))
     return trend, plunge
-
-
-@dataclass(frozen=True)
-class _Recipe:
-    """Everything :func:`make_scene` needs; presets fill it, overrides replace single values."""
-
-    kind: str
-    size: tuple[float, ...]
-    n_cracks: int
-    spacing: float
-    cell: float
-    n_scans: int
-    distance: tuple[float, float]
-    width_range: tuple[float, float]
-    length_range: tuple[float, float]
-    n_ledges: int
-    n_pits: int
-    relief_rms: float
-    survey_offset: tuple[float, ...]
-    orientation: tuple[float, ...]
-
-
-_CLIFF = {
-    "tiny": dict(
-        size=(1.2, 1.0),
-        n_cracks=3,
-        spacing=0.006,
-        cell=0.003,
-        distance=(2.5, 3.5),
-        width_range=(0.005, 0.10),
-        length_range=(0.35, 0.9),
-        n_ledges=2,
-        n_pits=14,
-    ),
-    "train": dict(
-        size=(3.0, 2.0),
-        n_cracks=15,
-        spacing=0.0035,
-        cell=0.0025,
-        distance=(3.0, 5.0),
-        width_range=(0.005, 0.35),
-        length_range=(0.4, 1.8),
-        n_ledges=5,
-        n_pits=70,
-    ),
-    "benchmark": dict(
-        size=(8.0, 5.0),
-        n_cracks=60,
-        spacing=0.0016,
-        cell=0.00175,
-        distance=(5.0, 6.0),
-        width_range=(0.005, 0.35),
-        length_range=(0.5, 3.0),
-        n_ledges=12,
-        n_pits=400,
-    ),
-}
-_TUNNEL = {
-    "tiny": dict(
-        size=(2.5, 2.5, 0.6),
-        n_cracks=3,
-        spacing=0.012,
-        cell=0.006,
-        width_range=(0.005, 0.10),
-        length_range=(0.3, 0.8),
-        n_ledges=2,
-        n_pits=20,
-    ),
-    "train": dict(
-        size=(4.0, 3.5, 2.0),
-        n_cracks=15,
-        spacing=0.006,
-        cell=0.004,
-        width_range=(0.005, 0.35),
-        length_range=(0.4, 1.8),
-        n_ledges=6,
-        n_pits=120,
-    ),
-    "benchmark": dict(
-        size=(5.0, 4.5, 6.0),
-        n_cracks=60,
-        spacing=0.0035,
-        cell=0.0025,
-        width_range=(0.005, 0.35),
-        length_range=(0.5, 2.5),
-        n_ledges=16,
-        n_pits=500,
-    ),
-}
-PRESETS = ("tiny", "train", "benchmark")
-KINDS = ("cliff", "tunnel")
-OVERRIDES = (
-    "kind",
-    "size",
-    "n_cracks",
-    "spacing",
-    "cell",
-    "n_scans",
-    "distance",
-    "width_range",
-    "length_range",
-    "n_ledges",
-    "n_pits",
-    "survey_offset",
-    "orientation",
-)
-
-
-def _recipe(preset: str, overrides: dict[str, Any]) -> _Recipe:
-    if preset not in PRESETS:
-        raise ConfigError(f"synth preset {preset!r}: expected one of {list(PRESETS)}")
-    unknown = sorted(set(overrides) - set(OVERRIDES))
-    if unknown:
-        raise ConfigError(f"make_scene: unknown override(s) {unknown}; known: {list(OVERRIDES)}")
-    kind = overrides.get("kind") or "cliff"
-    if kind not in KINDS:
-        raise ConfigError(f"synth kind {kind!r}: expected one of {list(KINDS)}")
-    base = dict((_CLIFF if kind == "cliff" else _TUNNEL)[preset])
-    base.update(
-        kind=kind,
-        n_scans=1,
-        distance=base.get("distance", (0.0, 0.0)),
-        relief_rms=0.03,
-        survey_offset=(),
-        orientation=(),
-    )
-    for key, value in overrides.items():
-        if value is None or (
-            isinstance(value, tuple | list) and not value and key != "survey_offset"
-        ):
-            continue
-        base[key] = value
-    offset = base["survey_offset"]
-    if offset is True:
-        offset = DEFAULT_SURVEY_OFFSET
-    base["survey_offset"] = tuple(float(x) for x in (offset or ()))
-    recipe = _Recipe(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in base.items()})
-    _check(recipe)
-    return recipe
-
-
-def _check(r: _Recipe) -> None:
-    dims = 2 if r.kind == "cliff" else 3
-    if len(r.size) != dims or min(r.size) <= 0:
-        raise ConfigError(
-            f"synth size {r.size}: a {r.kind} needs {dims} positive lengths in metres"
-        )
-    if r.n_cracks < 0 or r.n_scans < 1:
-        raise ConfigError(f"synth n_cracks={r.n_cracks}, n_scans={r.n_scans}: need >= 0 and >= 1")
-    if not 0 < r.cell <= 0.05 or not 0 < r.spacing <= 0.2:
-        raise ConfigError(
-            f"synth cell={r.cell}, spacing={r.spacing}: need 0 < cell <= 0.05 m and "
-            "0 < spacing <= 0.2 m"
-        )
-    lo, hi = r.width_range
-    if not 0 < lo <= hi:
-        raise ConfigError(f"synth width_range {r.width_range}: need 0 < min <= max (metres)")
-    if r.survey_offset and len(r.survey_offset) != 3:
-        raise ConfigError(f"synth survey_offset {r.survey_offset}: need three numbers x, y, z")
-    if r.orientation and len(r.orientation) not in (1, 2):
-        raise ConfigError(f"synth orientation {r.orientation}: need (yaw_deg[, tilt_deg])")
-    cells = sum(_panel_cells(s, r.cell) for s in _panel_sizes(r))
-    if cells > 6e7:
-        raise ConfigError(f"synth: {cells:.3g} grid cells is too many; raise cell or shrink size")
-
-
-def _panel_cells(size: tuple[float, float], cell: float) -> int:
-    return (int(round(size[0] / cell)) + 1) * (int(round(size[1] / cell)) + 1)
-
-
-def _section(r: _Recipe) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Tunnel cross-section as consecutive (x, z) vertex pairs: walls, shoulders, roof."""
-    w, h = r.size[0], r.size[1]
-    hw = 0.55 * h
-    pts = [(-w / 2, 0.0), (-w / 2, hw), (-w / 4, h), (w / 4, h), (w / 2, hw), (w / 2, 0.0)]
-    pts = [np.array(p) for p in pts]
-    return list(zip(pts[:-1], pts[1:], strict=True))
-
-
-def _panel_sizes(r: _Recipe) -> list[tuple[float, float]]:
-    if r.kind == "cliff":
-        return [(float(r.size[0]), float(r.size[1]))]
-    return [(float(r.size[2]), float(np.linalg.norm(b - a))) for a, b in _section(r)]
 
 
 def _rotation(yaw_deg: float, tilt_deg: float) -> np.ndarray:
@@ -628,87 +442,14 @@ def scene_from_config(config: Any) -> Scene:
     return make_scene(config.preset, config.seed, **overrides)
 
 
-def split_by_crack(
-    instance: np.ndarray,
-    fractions: tuple[float, float, float] = (2 / 3 * 2 / 3, 2 / 3 * 1 / 3, 1 / 3),
-    seed: int = 0,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Split crack instances into train / val / test ids (paper §IV-A: 2/3 train, 2:1 train:val).
-
-    Every crack goes whole to one part; with at least three cracks no part is empty.
-
-    Args:
-        instance: Per-point instance ids, (N,) (0 = no crack).
-        fractions: Shares of the cracks for train, val and test; they must sum to 1.
-        seed: Seed of the shuffle.
-
-    Returns:
-        Sorted int32 crack ids of train, val and test.
-    """
-    f = np.asarray(fractions, dtype=np.float64)
-    if f.shape != (3,) or (f < 0).any() or abs(f.sum() - 1) > 1e-6:
-        raise BadInputError(
-            None, f"fractions {tuple(fractions)}: need three shares >= 0 summing to 1"
-        )
-    ids = np.unique(np.asarray(instance))
-    ids = ids[ids > 0].astype(np.int32)
-    ids = np.random.default_rng(seed).permutation(ids)
-    k = ids.size
-    counts = np.floor(f * k).astype(int)
-    for j in np.argsort(-(f * k - counts))[: k - counts.sum()]:  # largest remainders
-        counts[j] += 1
-    if k >= 3:
-        for j in range(3):  # no empty part where a share was asked for
-            if counts[j] == 0 and f[j] > 0:
-                counts[j] += 1
-                counts[int(np.argmax(counts))] -= 1
-    a, b = counts[0], counts[0] + counts[1]
-    return np.sort(ids[:a]), np.sort(ids[a:b]), np.sort(ids[b:])
-
-
-def crack_centred(
-    cloud: PointCloud, crack_ids: np.ndarray | None = None, distance: float = 0.15
-) -> np.ndarray:
-    """Indices of a crack-centred training set (paper §IV-A).
-
-    The points of the given cracks plus the surface points (label 0) within ``distance``
-    metres (inclusive) of any of those crack points, i.e. within ``distance`` of a crack edge.
-    Points of other cracks are left out.
-
-    Args:
-        cloud: A cloud with ``instance`` (and ``labels``; without them instance > 0 is a crack).
-        crack_ids: Instance ids to keep (None = every crack).
-        distance: Surface kept within this distance of a crack, metres (>= 0).
-
-    Returns:
-        Sorted int64 point indices.
-    """
-    if cloud.instance is None:
-        raise BadInputError(cloud.meta.get("path"), "crack_centred needs per-point instance ids")
-    if not distance >= 0:
-        raise BadInputError(None, f"distance {distance}: must be >= 0 metres")
-    from scipy.spatial import cKDTree
-
-    inst = cloud.instance
-    crack = inst > 0 if cloud.labels is None else (cloud.labels > 0) | (inst > 0)
-    ids = (
-        np.unique(inst[inst > 0]) if crack_ids is None else np.asarray(crack_ids, dtype=inst.dtype)
-    )
-    chosen = np.flatnonzero(np.isin(inst, ids) & crack)
-    if chosen.size == 0:
-        return chosen.astype(np.int64)
-    centre = cloud.xyz[chosen].mean(axis=0)
-    pts = cloud.xyz[chosen] - centre
-    surface = np.flatnonzero(~crack)
-    lo, hi = pts.min(axis=0) - distance, pts.max(axis=0) + distance
-    near = cloud.xyz[surface] - centre
-    box = np.all((near >= lo) & (near <= hi), axis=1)
-    surface, near = surface[box], near[box]
-    if surface.size:
-        bound = distance * (1 + 1e-9) + 1e-12  # inclusive, forgiving float rounding
-        dist, _ = cKDTree(pts).query(near, distance_upper_bound=bound, workers=-1)
-        surface = surface[dist <= bound]
-    return np.union1d(chosen, surface).astype(np.int64)
+def _plain(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, tuple | list):
+        return [_plain(v) for v in value]
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
 
 
 def write_crack_truth(
@@ -754,112 +495,3 @@ def write_crack_truth(
             Path(tmp).write_text(json.dumps(doc, indent=1))
         written.append(Path(json_path))
     return written
-
-
-def _plain(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, tuple | list):
-        return [_plain(v) for v in value]
-    if isinstance(value, np.generic):
-        return value.item()
-    return value
-
-
-def panorama(
-    cloud: PointCloud, position: np.ndarray, width: int = 1600, values: np.ndarray | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """Render ``cloud`` as seen from ``position``: an azimuth x elevation image, nearest point wins.
-
-    Args:
-        cloud: Points with rgb (or pass ``values``, (N, C) float, to render instead).
-        position: Viewpoint, (3,) in the cloud's coordinates.
-        width: Largest image width in pixels (fewer when points are sparser than pixels);
-            the height follows the angular extent.
-        values: Per-point values to draw, (N, C); default the rgb as 0..1.
-
-    Returns:
-        Image (H, W, C) float and a mask (H, W) of pixels that received a point.
-    """
-    from scipy.ndimage import distance_transform_edt
-
-    rel = cloud.xyz - np.asarray(position, dtype=np.float64)
-    rng_ = np.linalg.norm(rel, axis=1)
-    el = np.arcsin(np.clip(rel[:, 2] / np.maximum(rng_, 1e-12), -1, 1))
-    mean_dir = rel.mean(axis=0)
-    az_c = math.atan2(mean_dir[1], mean_dir[0])
-    az = -((np.arctan2(rel[:, 1], rel[:, 0]) - az_c + np.pi) % (2 * np.pi) - np.pi)
-    lo_a, hi_a = np.quantile(az, [0.001, 0.999])
-    lo_e, hi_e = np.quantile(el, [0.001, 0.999])
-    # about one pixel per point, so the picture has no holes between scan lines
-    dense = math.sqrt(len(cloud) * 0.8 * (hi_a - lo_a) / max(hi_e - lo_e, 1e-9))
-    width = int(max(16, min(width, dense)))
-    scale = (width - 1) / max(hi_a - lo_a, 1e-9)
-    height = max(2, int((hi_e - lo_e) * scale) + 1)
-    px = np.clip(((az - lo_a) * scale).astype(np.int64), 0, width - 1)
-    py = np.clip(((hi_e - el) * scale).astype(np.int64), 0, height - 1)
-    vals = cloud.rgb / 255.0 if values is None else np.asarray(values, dtype=np.float64)
-    order = np.argsort(-rng_, kind="stable")  # far first; near points overwrite
-    image = np.zeros((height, width, vals.shape[1]))
-    filled = np.zeros((height, width), dtype=bool)
-    image[py[order], px[order]] = vals[order]
-    filled[py, px] = True
-    dist, (iy, ix) = distance_transform_edt(~filled, return_indices=True)
-    near = dist <= 2.0
-    image = np.where(near[..., None], image[iy, ix], 1.0)
-    return image, near
-
-
-def render_scene(
-    scene: Scene,
-    path: str | Path,
-    *,
-    width: int = 1400,
-    max_points: int = 3_000_000,
-    seed: int = 0,
-    overwrite: bool = True,
-) -> Path:
-    """Write a PNG of ``scene`` seen from its first scanner: colour above, true cracks below.
-
-    Large scenes are drawn from a random subsample of ``max_points`` points.
-    """
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from pointcrack3d.io.atomic import atomic_path
-
-    cloud = scene.cloud
-    if len(cloud) > max_points:
-        pick = np.sort(np.random.default_rng(seed).choice(len(cloud), max_points, replace=False))
-        cloud = cloud.subset(pick)
-    pos = np.asarray(scene.meta["scanner_positions"][0])
-    colour, _ = panorama(cloud, pos, width)
-    grey = (cloud.rgb @ np.array([0.3, 0.59, 0.11]) / 255.0)[:, None] * np.ones(3) * 0.8 + 0.15
-    palette = np.array(
-        [[0.9, 0.1, 0.1], [0.1, 0.4, 0.95], [0.95, 0.7, 0.0], [0.0, 0.75, 0.3], [0.8, 0.2, 0.9]]
-    )
-    crack = cloud.instance > 0
-    grey[crack] = palette[(cloud.instance[crack] - 1) % len(palette)]
-    truth, _ = panorama(cloud, pos, width, grey)
-    h, w = colour.shape[:2]
-    inches = 12.0
-    fig, axes = plt.subplots(2, 1, figsize=(inches, 2 * inches * h / w + 0.8), dpi=width / inches)
-    m = scene.meta
-    axes[0].imshow(np.clip(colour, 0, 1), interpolation="bilinear")
-    axes[0].set_title(
-        f"synthetic {m['kind']} '{m['preset']}' seed {m['seed']}: {len(scene.cloud):,} points, "
-        f"{len(scene.cracks)} cracks (colour, seen from scanner 1)",
-        fontsize=10,
-    )
-    axes[1].imshow(np.clip(truth, 0, 1), interpolation="bilinear")
-    axes[1].set_title("true crack instances", fontsize=10)
-    for ax in axes:
-        ax.set_axis_off()
-    fig.tight_layout()
-    path = Path(path)
-    with atomic_path(path, overwrite=overwrite) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
-    return path

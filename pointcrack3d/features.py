@@ -1,11 +1,14 @@
-"""Local shape descriptors of every point, computed at the scan's full resolution.
+"""Input features of every point: colour, intensity and local shape descriptors; normalisation.
 
+:class:`CloudFeatures` assembles the columns the network takes beside xyz (paper Table III:
+colour and intensity; and "local", below); :class:`FeatureNormalizer` scales them to [0, 1]
+with statistics fitted on the training data, which travel in the model file (paper §III-A).
+
+**Local shape descriptors** (not in the paper: its network saw xyz, colour and intensity only).
 The network sees each tile down-sampled to ``n_points`` (about 1.6 cm apart for 1024 points in
 a 0.5 m cube), coarser than a 5 mm crack. These descriptors summarise each point's
 neighbourhood in the full-resolution scan, before down-sampling, so that the points the network
-sees still carry what the finer points around them showed. They are feature ``"local"`` of
-:func:`pointcrack3d.tiling.cloud_features` (not in the paper: its network saw xyz, colour and
-intensity only).
+sees still carry what the finer points around them showed.
 
 Columns, for each neighbourhood of the ``k`` nearest points (the point itself included) in
 :data:`SCALES`, from the eigenvalues l0 <= l1 <= l2 of the neighbourhood's covariance:
@@ -24,12 +27,26 @@ scaling of the cloud (down to the 1 µm floor).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from typing import Any
+
 import numba
 import numpy as np
 
-from pointcrack3d.errors import ConfigError
+from pointcrack3d.cloud import PointCloud
+from pointcrack3d.errors import BadInputError, ConfigError
 
-__all__ = ["DESCRIPTOR_NAMES", "SCALES", "LocalShape", "local_descriptors", "thin_to_spacing"]
+__all__ = [
+    "DESCRIPTOR_NAMES",
+    "FEATURE_COLUMNS",
+    "SCALES",
+    "CloudFeatures",
+    "FeatureNormalizer",
+    "LocalShape",
+    "cloud_features",
+    "local_descriptors",
+    "thin_to_spacing",
+]
 
 #: Neighbourhood sizes (k nearest points, the point included) of the shape columns.
 SCALES = (16, 64)
@@ -216,3 +233,118 @@ def local_descriptors(xyz: np.ndarray, spacing: float | None = None) -> np.ndarr
     (``spacing``: see :class:`LocalShape`)."""
     shape = LocalShape(xyz, spacing)
     return shape.at(np.arange(shape.n))
+
+
+#: Feature names understood by :func:`cloud_features`, with their column counts: the scan's
+#: colour and intensity (paper Table III) and the full-resolution shape descriptors.
+FEATURE_COLUMNS = {"rgb": 3, "intensity": 1, "local": len(DESCRIPTOR_NAMES)}
+
+
+class CloudFeatures:
+    """The raw per-point features beside xyz of one cloud, for any of its points on demand.
+
+    Columns come in the order of ``names``: "rgb" gives 3 (0..255), "intensity" 1, "local" the
+    :data:`~pointcrack3d.descriptors.DESCRIPTOR_NAMES` columns, computed from the whole cloud
+    only for the points asked for (detection needs them only at the tiles' samples).
+
+    Raises:
+        ConfigError: A name is not a known feature.
+        BadInputError: The cloud lacks a requested attribute (names the file when known).
+    """
+
+    def __init__(
+        self, cloud: PointCloud, names: Sequence[str], descriptor_spacing: float | None = None
+    ) -> None:
+        self.names = tuple(names)
+        self._columns: list[np.ndarray | None] = []
+        self._shape = None
+        for name in self.names:
+            if name not in FEATURE_COLUMNS:
+                raise ConfigError(f"unknown feature {name!r}; known: {sorted(FEATURE_COLUMNS)}")
+            if name == "local":
+                self._shape = self._shape or LocalShape(cloud.xyz, descriptor_spacing)
+                self._columns.append(None)
+                continue
+            value = getattr(cloud, name)
+            if value is None:
+                raise BadInputError(
+                    cloud.meta.get("path"),
+                    f"the model needs feature '{name}' but the cloud has no {name}; use a scan "
+                    f"with {name} or a model trained without it",
+                )
+            self._columns.append(np.asarray(value).reshape(len(cloud), -1))
+        self.n_columns = sum(FEATURE_COLUMNS[name] for name in self.names)
+
+    def take(self, index: np.ndarray) -> np.ndarray:
+        """(len(index), n_columns) float32 features of the points ``index``."""
+        index = np.asarray(index, dtype=np.int64).reshape(-1)
+        out = np.empty((index.size, self.n_columns), np.float32)
+        col = 0
+        for name, values in zip(self.names, self._columns, strict=True):
+            width = FEATURE_COLUMNS[name]
+            out[:, col : col + width] = self._shape.at(index) if values is None else values[index]
+            col += width
+        return out
+
+
+def cloud_features(
+    cloud: PointCloud, names: Sequence[str], descriptor_spacing: float | None = None
+) -> np.ndarray:
+    """The raw features of every point, (N, C) float32 (see :class:`CloudFeatures`)."""
+    return CloudFeatures(cloud, names, descriptor_spacing).take(np.arange(len(cloud)))
+
+
+class FeatureNormalizer:
+    """Min-max scaling of features to [0, 1], fitted on the training set (paper §III-A).
+
+    The statistics travel inside the model file as :meth:`to_dict`. Values outside the
+    training range are clipped to [0, 1]; a constant column maps to 0.
+
+    Attributes:
+        low: (C,) float64 per-column minimum.
+        high: (C,) float64 per-column maximum.
+    """
+
+    def __init__(self, low: np.ndarray, high: np.ndarray) -> None:
+        self.low = np.asarray(low, dtype=np.float64).reshape(-1)
+        self.high = np.asarray(high, dtype=np.float64).reshape(-1)
+        if self.low.shape != self.high.shape:
+            raise BadInputError(None, f"low {self.low.shape} and high {self.high.shape} differ")
+
+    @classmethod
+    def fit(cls, feats: np.ndarray) -> FeatureNormalizer:
+        """Fit on (N, C) training features (every training cloud concatenated)."""
+        feats = np.asarray(feats, dtype=np.float64)
+        if feats.ndim != 2 or feats.shape[0] == 0:
+            raise BadInputError(None, f"features must be (N, C) with N >= 1, got {feats.shape}")
+        return cls(feats.min(axis=0), feats.max(axis=0))
+
+    def update(self, feats: np.ndarray) -> FeatureNormalizer:
+        """A normaliser whose range also covers ``feats`` (for streaming over clouds)."""
+        other = FeatureNormalizer.fit(feats)
+        return FeatureNormalizer(np.minimum(self.low, other.low), np.maximum(self.high, other.high))
+
+    def transform(self, feats: np.ndarray) -> np.ndarray:
+        """(..., C) features scaled to [0, 1] as float32."""
+        feats = np.asarray(feats, dtype=np.float64)
+        if feats.shape[-1:] != self.low.shape:
+            raise BadInputError(
+                None, f"features have {feats.shape[-1:]} columns, normaliser {self.low.shape}"
+            )
+        span = self.high - self.low
+        span = np.where(span > 0, span, 1.0)
+        return np.clip((feats - self.low) / span, 0.0, 1.0).astype(np.float32)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able statistics."""
+        return {"kind": "minmax", "low": self.low.tolist(), "high": self.high.tolist()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> FeatureNormalizer:
+        """Inverse of :meth:`to_dict`; raises BadInputError on a malformed mapping."""
+        try:
+            if data.get("kind", "minmax") != "minmax":
+                raise ValueError(f"unknown kind {data.get('kind')!r}")
+            return cls(np.asarray(data["low"], float), np.asarray(data["high"], float))
+        except (AttributeError, KeyError, TypeError, ValueError) as exc:
+            raise BadInputError(None, f"bad feature normalisation statistics: {exc}") from None

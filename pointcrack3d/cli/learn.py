@@ -1,0 +1,145 @@
+"""Commands that learn from labelled scans: ``train`` and ``calibrate``."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from pointcrack3d.cli.options import (
+    add_config_arguments,
+    add_config_option,
+    add_input_arguments,
+    check_outputs,
+    read_input,
+    resolve_config,
+)
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from pointcrack3d.config import load_config
+    from pointcrack3d.train import train_model
+
+    saved = Path(args.out) / "config.yaml"
+    if args.resume and args.config is None and saved.is_file():
+        args.config = str(saved)
+    config = resolve_config(args)
+    if args.resume and args.config != str(saved) and saved.is_file():
+        if load_config(saved) != config:
+            print(
+                "note: resuming with a configuration that differs from the run's config.yaml",
+                file=sys.stderr,
+            )
+    clouds = [read_input(path, args) for path in args.data]
+
+    def show(row: dict) -> None:
+        print(
+            f"epoch {row['epoch']:>4}  loss {row['train_loss']:.4f}  val loss {row['val_loss']:.4f}"
+            f"  P {row['val_precision']:.3f}  R {row['val_recall']:.3f}  F1 {row['val_f1']:.3f}"
+            f"  {row['seconds']:.1f}s",
+            flush=True,
+        )
+
+    if args.init and args.resume:
+        print("note: --resume continues from the run's own copy of the model it started from")
+    best = train_model(
+        clouds,
+        config,
+        args.out,
+        resume=args.resume,
+        init=None if args.resume else args.init,
+        progress=not args.no_progress,
+        on_epoch=show,
+    )
+    print(f"best model: {best}")
+    return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from pointcrack3d.calibrate import calibrate_model
+    from pointcrack3d.detect import resolve_device
+    from pointcrack3d.model.file import load_model, save_model
+
+    config = resolve_config(args)
+    out = Path(args.out)
+    check_outputs([out], args.overwrite)
+    bundle = load_model(args.model, device=resolve_device(config.detect.device))
+    clouds = [read_input(path, args) for path in args.data]
+    calibrated = calibrate_model(bundle, clouds, config)
+    save_model(calibrated, out, overwrite=args.overwrite)
+    p, scores = calibrated.detection, calibrated.meta["calibration"]
+    split = f"traces split at {p.split_angle:g}°" if p.split_angle else "no trace splitting"
+    print(
+        f"Δ_H {p.threshold:.2f}, Δ_r {p.radius:.2f} m, Δ_n {p.min_points}, "
+        f"Δ_S {p.seed_threshold:.2f}, Δ_p {p.min_mean_prob:.2f}, {split} at stride "
+        f"{p.stride or bundle.tile.size:g} m, {p.n_points or bundle.tile.n_points} points per "
+        f"tile: cr_det {scores['cr_det']:.3f}, cr_pre {scores['cr_pre']:.3f}, point recall "
+        f"{scores['recall']:.3f} on {scores['val_cracks']} cracks"
+    )
+    for name, key, got in (
+        ("crack precision", "min_crack_precision", scores["cr_pre"]),
+        ("point recall", "min_point_recall", scores["recall"]),
+    ):
+        if got < scores.get(key, 0.0):
+            print(f"no choice reached the {name} asked for ({scores[key]:g})")
+    print(f"calibrated model: {out}")
+    return 0
+
+
+def add_parsers(sub) -> None:
+    """The ``train`` and ``calibrate`` subcommands."""
+    p = sub.add_parser(
+        "train",
+        help="train a crack detector on labelled scans",
+        description="Train on labelled scans (labels from a field or --labels-file). Writes "
+        "model.safetensors (best validation F1), last.ckpt, log.csv, tb/ and config.yaml "
+        "into the run folder.",
+    )
+    p.add_argument("data", nargs="+", metavar="SCAN", help="labelled scans, any supported format")
+    p.add_argument("-o", "--out", required=True, metavar="RUNDIR", help="run folder")
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run in RUNDIR")
+    p.add_argument(
+        "--init",
+        metavar="MODEL",
+        help="fine-tune this model file (e.g. the shipped one) instead of starting from random "
+        "weights; its tile, network and feature settings replace the config's",
+    )
+    add_config_option(p, "train.epochs", metavar="N")
+    add_config_option(p, "train.device", choices=("cpu", "cuda", "auto"))
+    add_config_option(p, "train.seed", metavar="N")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_config_arguments(p)
+    add_input_arguments(p)
+    p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser(
+        "calibrate",
+        help="choose a model's detection values on labelled scans",
+        description="Run a trained model over labelled scans it was not trained on and choose "
+        "Δ_H, Δ_r, Δ_n, Δ_S, Δ_p and the trace splitting angle that find the most cracks at the "
+        "crack precision asked for; write a copy of the model that detect then uses them from. "
+        "The network is unchanged. A value given below is kept fixed.",
+    )
+    p.add_argument("data", nargs="+", metavar="SCAN", help="labelled scans, any supported format")
+    p.add_argument("-o", "--out", required=True, metavar="FILE", help="calibrated model file")
+    p.add_argument("--model", metavar="FILE", help="model file (default: the shipped model)")
+    add_config_option(
+        p,
+        "detect.radius",
+        metavar="M",
+        help="Δ_r to keep fixed (default: choose among 0.04, 0.03, 0.02)",
+    )
+    add_config_option(p, "detect.min_points", metavar="N",
+                      help="Δ_n to keep fixed (default: choose among 20, 15, 10, 5)")  # fmt: skip
+    add_config_option(p, "detect.split_angle", metavar="DEG",
+                      help="trace splitting angle to keep fixed, 0 = off (default: choose among "
+                      "off, 30, 45 and 60 degrees)")  # fmt: skip
+    add_config_option(p, "detect.stride", metavar="M")
+    add_config_option(p, "detect.n_points", "--tile-points", metavar="N")
+    add_config_option(p, "detect.descriptor_spacing", metavar="M")
+    add_config_option(p, "train.min_crack_precision", metavar="P")
+    add_config_option(p, "detect.device", choices=("cpu", "cuda", "auto"))
+    p.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
+    add_config_arguments(p)
+    add_input_arguments(p)
+    p.set_defaults(func=_cmd_calibrate)

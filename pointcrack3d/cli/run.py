@@ -1,0 +1,228 @@
+"""Commands that run a model and score it: ``detect``, ``evaluate`` and ``demo``."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from pointcrack3d.cli.options import (
+    add_config_arguments,
+    add_config_option,
+    add_input_arguments,
+    check_outputs,
+    read_input,
+    resolve_config,
+)
+
+
+def _plan(args: argparse.Namespace) -> list:
+    """(scan, its outputs) for every scan, each checked before any work starts."""
+    from pointcrack3d.detect import detection_outputs
+    from pointcrack3d.io import format_of
+    from pointcrack3d.io._common import check_input_path
+
+    plans = []
+    for scan in args.scans:
+        src = check_input_path(scan)
+        format_of(src)
+        suffix = "." + args.format.lstrip(".") if args.format else src.suffix.lower()
+        if suffix == ".e57":  # E57 is read-only: write the labelled cloud as PLY
+            suffix = ".ply"
+        outputs = detection_outputs(Path(args.out), src.stem, suffix)
+        check_outputs(outputs.values(), args.overwrite)
+        plans.append((scan, outputs))
+    return plans
+
+
+def _report(scan: str, cloud, detection, outputs, timings: dict) -> None:
+    n_crack = int((detection.crack_ids > 0).sum())
+    print(
+        f"{scan}: {len(cloud)} points, {len(detection.cracks)} cracks "
+        f"({n_crack} crack points) -> {outputs['cloud']}"
+    )
+    print("  seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in timings.items()))
+    for crack in detection.cracks[:10]:
+        print(
+            f"  crack {crack.id}: {crack.n_points} points, length {crack.length_m:.2f} m, "
+            f"width mean {crack.width_mean_m * 100:.1f} cm, max {crack.width_max_m * 100:.1f}"
+            f" cm, trend {crack.trend_deg:.0f}°, plunge {crack.plunge_deg:.0f}°"
+        )
+    if len(detection.cracks) > 10:
+        print(f"  ... {len(detection.cracks) - 10} more in {outputs['csv']}")
+
+
+def _cmd_detect(args: argparse.Namespace) -> int:
+    from pointcrack3d.config import save_config
+    from pointcrack3d.detect import detect_cloud, resolve_device, resolved_config, write_detection
+    from pointcrack3d.model.file import default_model_path, load_model
+
+    config = resolve_config(args)
+    plans = _plan(args)
+    model_path = Path(args.model) if args.model else default_model_path()
+    bundle = load_model(model_path, device=resolve_device(config.detect.device))
+    # Bad detection values are refused here, before any network time or file.
+    config = replace(config, detect=resolved_config(config.detect, bundle))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    resolved = out / "detect.config.yaml"
+    save_config(config, resolved)
+    for scan, outputs in plans:
+        t0 = time.perf_counter()
+        cloud = read_input(scan, args)
+        t_read = time.perf_counter() - t0
+        detection = detect_cloud(cloud, bundle, config.detect, progress=not args.no_progress)
+        t0 = time.perf_counter()
+        write_detection(cloud, detection, outputs, overwrite=args.overwrite)
+        timings = {"read": t_read, **detection.timings, "write": time.perf_counter() - t0}
+        _report(scan, cloud, detection, outputs, timings)
+    print(f"model: {model_path}; configuration: {resolved}")
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from pointcrack3d.config import DetectionParams, load_config
+    from pointcrack3d.errors import BadInputError
+    from pointcrack3d.evaluate import evaluate_clouds, metrics_markdown, read_true_widths
+
+    threshold = resolve_config(args).detect.threshold
+    if threshold is None:  # the Δ_H detect used, from the configuration it wrote
+        beside = Path(args.clouds[0]).parent / "detect.config.yaml"
+        threshold = load_config(beside).detect.threshold if beside.is_file() else None
+    tables_given = args.true_widths
+    if tables_given is not None and len(tables_given) != len(args.clouds):
+        raise BadInputError(
+            None, f"--true-widths: {len(tables_given)} table(s) for {len(args.clouds)} cloud(s)"
+        )
+    true_widths = [read_true_widths(t) for t in tables_given] if tables_given else None
+    clouds = [read_input(path, args) for path in args.clouds]
+    rows, tables = evaluate_clouds(
+        clouds,
+        alpha=args.alpha,
+        wide=args.wide,
+        threshold=threshold or DetectionParams().threshold,
+        true_widths=true_widths,
+    )
+    print(metrics_markdown(rows))
+    if args.out:
+        _write_scores(args, rows, tables)
+    return 0
+
+
+def _write_scores(args: argparse.Namespace, rows: list, tables: list) -> None:
+    from pointcrack3d.evaluate import write_real_cracks
+    from pointcrack3d.metrics import write_metrics
+
+    many = len(rows) > 1
+    stems = [f"{args.out}-{Path(r['cloud']).stem}" if many else args.out for r in rows]
+    targets = []  # every target checked before anything is written
+    for i, stem in enumerate(stems):
+        suffixes = [".md", ".csv", ".json"] + [".real-cracks.csv"] * (i < len(tables))
+        targets += [Path(stem + s) for s in suffixes]
+    check_outputs(targets, args.overwrite)
+    written = []
+    for row, stem in zip(rows, stems, strict=True):
+        written += write_metrics(row, stem, overwrite=args.overwrite)
+    for table, stem in zip(tables, stems, strict=False):  # no table for the pooled row
+        written.append(
+            write_real_cracks(table, stem + ".real-cracks.csv", overwrite=args.overwrite)
+        )
+    print("wrote " + ", ".join(str(w) for w in written))
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    from pointcrack3d.demo import run_demo
+
+    summary = run_demo(
+        args.out,
+        preset=args.preset,
+        seed=args.seed,
+        model=args.model,
+        overwrite=args.overwrite,
+        progress=not args.no_progress,
+    )
+    print(summary)
+    return 0
+
+
+def _add_detect(sub) -> None:
+    p = sub.add_parser(
+        "detect",
+        help="find and measure cracks in scans",
+        description="Label every point of each scan with crack_prob and crack_id and measure "
+        "each crack. Writes OUTDIR/NAME.cracks.<format>, NAME.cracks.csv, NAME.cracks.json and "
+        "detect.config.yaml. Detection values not given are the model's; the others (Δ_p, Δ_S, "
+        "the split angle, ...) are set with --set detect.KEY=VALUE.",
+    )
+    p.add_argument("scans", nargs="+", metavar="SCAN", help="scans, any supported format")
+    p.add_argument("-o", "--out", required=True, metavar="OUTDIR", help="output folder")
+    p.add_argument("--model", metavar="FILE", help="model file (default: the shipped model)")
+    p.add_argument("--format", metavar="SUFFIX", help="output cloud format, e.g. ply, laz, npz")
+    add_config_option(p, "detect.threshold", metavar="P")
+    add_config_option(p, "detect.radius", metavar="M")
+    add_config_option(p, "detect.min_points", metavar="N")
+    add_config_option(p, "detect.stride", metavar="M")
+    add_config_option(p, "detect.n_points", "--tile-points", metavar="N")
+    add_config_option(p, "detect.descriptor_spacing", metavar="M")
+    add_config_option(p, "detect.device", choices=("cpu", "cuda", "auto"))
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_config_arguments(p)
+    add_input_arguments(p)
+    p.set_defaults(func=_cmd_detect)
+
+
+def _add_evaluate(sub) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="score detect's outputs against truth labels",
+        description="Point-wise precision / recall / specificity / F1 and the crack-wise "
+        "metrics of the paper (cr_det with its overlap α, cr_con, cr_pre, cr_det for wide "
+        "cracks) of detect's labelled clouds. Truth comes from the cloud's own label / "
+        "instance fields or --labels-file.",
+    )
+    p.add_argument("clouds", nargs="+", metavar="CLOUD", help="NAME.cracks.* written by detect")
+    p.add_argument("--alpha", type=float, default=0.5, help="overlap α of a hit (default 0.5)")
+    p.add_argument("--wide", type=float, default=0.03, help="'wide' crack width in m (0.03)")
+    p.add_argument(
+        "--true-widths",
+        nargs="+",
+        metavar="TABLE",
+        help="judge which real cracks are wide by these crack tables' width_max_m (CSV or "
+        "JSON with id and width_max_m; one per CLOUD, in order: e.g. widths measured by hand, "
+        "or synth's STEM.truth.cracks.csv) in place of the widths measured on their points",
+    )
+    add_config_option(p, "detect.threshold", metavar="P",
+                      help="Δ_H for the raw point-wise scores (default: detect.config.yaml "
+                      "beside the cloud)")  # fmt: skip
+    p.add_argument(
+        "-o",
+        "--out",
+        metavar="STEM",
+        help="write STEM.md, STEM.csv, STEM.json and STEM.real-cracks.csv, one row per real "
+        "crack: found or not, points per metre of trace (STEM-NAME.* and STEM-all.* for several)",
+    )
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    add_config_arguments(p)
+    add_input_arguments(p)
+    p.set_defaults(func=_cmd_evaluate)
+
+
+def add_parsers(sub) -> None:
+    """The ``detect``, ``evaluate`` and ``demo`` subcommands."""
+    _add_detect(sub)
+    _add_evaluate(sub)
+    p = sub.add_parser(
+        "demo",
+        help="simulate a scan, detect its cracks, score and picture the result",
+        description="Make a synthetic cracked-rock scan, run detect with the shipped model, "
+        "evaluate against the known cracks and draw the result (TP blue, FN red, FP cyan).",
+    )
+    p.add_argument("out", metavar="OUTDIR", help="output folder")
+    p.add_argument("--preset", default="tiny", help="synthetic preset (tiny, train, benchmark)")
+    p.add_argument("--seed", type=int, default=2026, help="seed of the synthetic scan")
+    p.add_argument("--model", metavar="FILE", help="model file (default: the shipped model)")
+    p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_demo)
