@@ -30,3 +30,4 @@ for scan in "${scans[@]}"; do
 done
 pointcrack3d evaluate "${outs[@]}" -o "$work/metrics" --overwrite
 pointcrack3d evaluate "${outs[@]}" --true-widths "${tables[@]}" -o "$work/true-widths" --overwrite
+echo "model card: python scripts/model_card.py $work [the other sets' workdirs]"

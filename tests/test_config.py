@@ -46,3 +46,101 @@ def test_shipped_default_config_is_the_defaults():
 
     path = Path(__file__).parent.parent / "configs" / "default.yaml"
     assert load_config(path) == Config()
+
+
+def test_shipped_default_config_is_generated_from_the_dataclasses():
+    """configs/default.yaml lists every key of every stage, and nothing else."""
+    from dataclasses import fields
+    from pathlib import Path
+
+    import yaml
+
+    from pointcrack3d.config import default_yaml
+
+    path = Path(__file__).parent.parent / "configs" / "default.yaml"
+    assert path.read_text() == default_yaml(), "run: python scripts/default_config.py"
+    shipped = yaml.safe_load(path.read_text())
+    assert set(shipped) == {f.name for f in fields(Config)}
+    for stage in fields(Config):
+        assert set(shipped[stage.name]) == {f.name for f in fields(stage.type)}, stage.name
+
+
+def test_detection_params_refuse_bad_values_by_name():
+    from pointcrack3d.config import DetectionParams
+
+    assert DetectionParams() == DetectionParams(0.59, 0.04, 20, 0.0, 0.0, 0.0)
+    ok = DetectionParams(0.4, 0.02, 5, 0.45, 0.5, 45, n_points=2048)
+    assert isinstance(ok.split_angle, float) and ok.seeded
+    assert not DetectionParams().seeded
+    for kwargs, name in (
+        ({"threshold": 0.0}, "threshold"),
+        ({"threshold": 1.0}, "threshold"),
+        ({"threshold": "0.5"}, "threshold"),
+        ({"radius": 0.0}, "radius"),
+        ({"radius": float("inf")}, "radius"),
+        ({"min_points": 0}, "min_points"),
+        ({"min_points": 2.5}, "min_points"),
+        ({"min_points": True}, "min_points"),
+        ({"min_mean_prob": 1.5}, "min_mean_prob"),
+        ({"min_mean_prob": -0.1}, "min_mean_prob"),
+        ({"seed_threshold": 0.5}, "seed_threshold"),  # at or below Δ_H 0.59
+        ({"seed_threshold": 1.2}, "seed_threshold"),
+        ({"split_angle": 90.0}, "split_angle"),
+        ({"split_angle": float("nan")}, "split_angle"),
+        ({"stride": 0.0}, "stride"),
+        ({"n_points": 0}, "n_points"),
+    ):
+        with pytest.raises(ConfigError, match=name):
+            DetectionParams(**kwargs)
+
+
+def test_detect_config_overrides_every_detection_value():
+    """Each detection value can be set in the detect stage (None = the model's own)."""
+    from dataclasses import fields
+
+    from pointcrack3d.config import DetectConfig, DetectionParams
+
+    names = [f.name for f in fields(DetectionParams)]
+    assert set(names) <= {f.name for f in fields(DetectConfig)}
+    assert all(getattr(DetectConfig(), n) is None for n in names)
+    model = DetectionParams(0.4, 0.02, 5, seed_threshold=0.5)
+    assert DetectConfig().resolve(model) == model
+    assert DetectConfig(radius=0.05).resolve(model).radius == 0.05
+    assert DetectConfig().resolve(None) == DetectionParams()
+    with pytest.raises(ConfigError, match="seed_threshold"):
+        DetectConfig(threshold=0.6).resolve(model)  # Δ_S 0.5 is then below Δ_H
+
+
+def test_every_config_option_of_the_cli_names_a_real_key():
+    """Options are made from the dataclass fields: their keys exist and their help says which."""
+    import argparse
+
+    from pointcrack3d.cli import build_parser
+    from pointcrack3d.cli.options import config_field
+
+    parser = build_parser()
+    subs = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    seen = 0
+    for name, sub in subs.choices.items():
+        for action in sub._actions:
+            if action.dest.startswith("config:"):
+                key = action.dest.removeprefix("config:")
+                config_field(key)  # raises for a key that does not exist
+                assert f"[{key}]" in action.help, (name, action.option_strings)
+                assert action.default is None
+                seen += 1
+    assert seen >= 20
+    with pytest.raises(ConfigError, match="detect.bogus"):
+        config_field("detect.bogus")
+
+
+def test_cli_option_values_land_on_their_keys():
+    from pointcrack3d.cli import build_parser
+    from pointcrack3d.cli.options import resolve_config
+
+    args = build_parser().parse_args(
+        ["detect", "scan.ply", "-o", "out", "--radius", "0.05", "--tile-points", "512"]
+    )
+    config = resolve_config(args)
+    assert (config.detect.radius, config.detect.n_points) == (0.05, 512)
+    assert config.detect.threshold is None
