@@ -19,14 +19,17 @@ import numpy as np
 from cluster import crack_points
 
 from pointcrack3d.cluster import cluster_cracks
+from pointcrack3d.config import DetectionParams
 
 
-def _time(repeats: int, *args, **kwargs) -> tuple[float, np.ndarray]:
-    """Median seconds of ``cluster_cracks(*args, **kwargs)`` and its result."""
+def _time(repeats: int, xyz, probs, *values, **named) -> tuple[float, np.ndarray]:
+    """Median seconds of ``cluster_cracks`` with ``DetectionParams(*values, **named)`` and its
+    result."""
     times, out = [], None
+    params = DetectionParams(*values, **named)
     for _ in range(repeats):
         t0 = time.perf_counter()
-        out = cluster_cracks(*args, **kwargs)
+        out = cluster_cracks(xyz, probs, params)
         times.append(time.perf_counter() - t0)
     return statistics.median(times), out
 
@@ -38,7 +41,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
 
-    cluster_cracks(np.zeros((3, 3)), np.ones(3), DetectionParams(0.5, 0.1, 1, seed_threshold=0.75))  # compile
+    _time(1, np.zeros((3, 3)), np.ones(3), 0.5, 0.1, 1, seed_threshold=0.75)  # compile
     rows = []
     for n in args.points:
         xyz = crack_points(n)

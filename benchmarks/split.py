@@ -16,8 +16,6 @@ import numpy as np
 from cluster import crack_points
 from seeded import _time, print_table
 
-from pointcrack3d.cluster import cluster_cracks
-
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -27,7 +25,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     args = ap.parse_args()
 
-    cluster_cracks(np.random.default_rng(0).random((50, 3)), np.ones(50), DetectionParams(0.5, 0.5, 1, split_angle=30))
+    _time(1, np.random.default_rng(0).random((50, 3)), np.ones(50), 0.5, 0.5, 1, split_angle=30)
     rows = []
     for n in args.points:
         xyz = crack_points(n)

@@ -1,4 +1,7 @@
-"""Write configs/default.yaml from the configuration dataclasses: python scripts/default_config.py"""
+"""Write configs/default.yaml from the configuration dataclasses.
+
+python scripts/default_config.py
+"""
 
 from pathlib import Path
 

@@ -52,6 +52,7 @@ def test_shipped_default_config_is_generated_from_the_dataclasses():
     """configs/default.yaml lists every key of every stage, and nothing else."""
     from dataclasses import fields
     from pathlib import Path
+    from typing import get_type_hints
 
     import yaml
 
@@ -61,8 +62,8 @@ def test_shipped_default_config_is_generated_from_the_dataclasses():
     assert path.read_text() == default_yaml(), "run: python scripts/default_config.py"
     shipped = yaml.safe_load(path.read_text())
     assert set(shipped) == {f.name for f in fields(Config)}
-    for stage in fields(Config):
-        assert set(shipped[stage.name]) == {f.name for f in fields(stage.type)}, stage.name
+    for name, cls in get_type_hints(Config).items():
+        assert set(shipped[name]) == {f.name for f in fields(cls)}, name
 
 
 def test_detection_params_refuse_bad_values_by_name():
