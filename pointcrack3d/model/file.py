@@ -53,9 +53,9 @@ class ModelBundle:
     detection: DetectionParams | None = None
 
 
-def _tensors(module: torch.nn.Module, prefix: str = "") -> dict[str, torch.Tensor]:
-    """A module's state as contiguous CPU tensors, its keys under ``prefix``."""
-    return {prefix + k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}
+def _tensors(module: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """A module's state as contiguous CPU tensors."""
+    return {k: v.detach().cpu().contiguous() for k, v in module.state_dict().items()}
 
 
 def save_model(bundle: ModelBundle, path: str | Path, *, overwrite: bool = False) -> Path:
