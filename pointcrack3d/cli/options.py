@@ -112,7 +112,11 @@ def add_config_arguments(p: argparse.ArgumentParser) -> None:
 
 def resolve_config(args: argparse.Namespace) -> Config:
     """The configuration file, then ``--set``, then the command's own options."""
-    config = apply_overrides(load_config(args.config), args.set)
+    return apply_options(apply_overrides(load_config(args.config), args.set), args)
+
+
+def apply_options(config: Config, args: argparse.Namespace) -> Config:
+    """``config`` with the values of the command's configuration options."""
     by_stage: dict[str, dict[str, Any]] = {}
     for key, value in config_options(args).items():
         stage, _, name = key.partition(".")

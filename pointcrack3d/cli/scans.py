@@ -80,13 +80,12 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
-    from pointcrack3d.cli.options import resolve_config
-    from pointcrack3d.config import save_config
+    from pointcrack3d.cli.options import apply_options
+    from pointcrack3d.config import Config, save_config
     from pointcrack3d.io import write_cloud
     from pointcrack3d.synth import scene_from_config, write_crack_truth
 
-    args.config, args.set = None, []
-    config = resolve_config(args).synth
+    config = apply_options(Config(), args).synth
     out = Path(args.output)
     stem = out.with_suffix("")
     tables = [Path(f"{stem}.truth.cracks.csv"), Path(f"{stem}.truth.cracks.json")]
