@@ -1,0 +1,346 @@
+"""Single linkage and geodesic growth of points, exactly, in a grid of cells.
+
+The radius rule is **inclusive**: two points exactly ``radius`` apart are neighbours
+(``dx² + dy² + dz² <= radius²`` in float64). The partition is the connected components of that
+graph, which is single linkage cut at ``radius`` and ``DBSCAN(eps=radius, min_samples=1)``.
+
+The fast path hashes points into a grid of cubic cells a hair larger than ``radius``; all
+neighbours of a point then lie in its own or the 26 surrounding cells. Points are sorted by cell
+key, and a numba kernel scans each cell against itself and its 13 "forward" neighbour cells,
+joining pairs within ``radius`` in a union-find forest. Memory is O(N): a few arrays of N
+integers and one sorted copy of the coordinates, never a list of pairs.
+"""
+
+from __future__ import annotations
+
+import heapq
+
+import numba
+import numpy as np
+
+from pointcrack3d.errors import BadInputError
+
+__all__ = ["euclidean_clusters", "grow_clusters"]
+
+# Cells slightly larger than the radius, so rounding in (x - min) / cell never puts two points
+# that are within the radius more than one cell apart.
+_CELL_SLACK = 1.0 + 1e-9
+
+
+@numba.njit(cache=True, inline="always")
+def _find(parent: np.ndarray, i: int) -> int:
+    root = i
+    while parent[root] != root:
+        root = parent[root]
+    while parent[i] != root:  # path compression
+        nxt = parent[i]
+        parent[i] = root
+        i = nxt
+    return root
+
+
+@numba.njit(cache=True)
+def _union_cells(
+    xyz: np.ndarray,
+    cell_keys: np.ndarray,
+    cell_start: np.ndarray,
+    offsets: np.ndarray,
+    r2: float,
+    parent: np.ndarray,
+) -> None:
+    """Join every pair of points within ``sqrt(r2)``; points sorted by cell, (M, 3)."""
+    n_cells = cell_keys.shape[0]
+    for c in range(n_cells):
+        a0 = cell_start[c]
+        a1 = cell_start[c + 1]
+        # Pairs inside the cell.
+        for i in range(a0, a1):
+            xi = xyz[i, 0]
+            yi = xyz[i, 1]
+            zi = xyz[i, 2]
+            for j in range(i + 1, a1):
+                dx = xyz[j, 0] - xi
+                dy = xyz[j, 1] - yi
+                dz = xyz[j, 2] - zi
+                if dx * dx + dy * dy + dz * dz <= r2:
+                    _union(parent, i, j)
+        # Pairs with the 13 forward neighbour cells.
+        for k in range(offsets.shape[0]):
+            target = cell_keys[c] + offsets[k]
+            nb = np.searchsorted(cell_keys, target)
+            if nb >= n_cells or cell_keys[nb] != target:
+                continue
+            b0 = cell_start[nb]
+            b1 = cell_start[nb + 1]
+            for i in range(a0, a1):
+                xi = xyz[i, 0]
+                yi = xyz[i, 1]
+                zi = xyz[i, 2]
+                for j in range(b0, b1):
+                    dx = xyz[j, 0] - xi
+                    dy = xyz[j, 1] - yi
+                    dz = xyz[j, 2] - zi
+                    if dx * dx + dy * dy + dz * dz <= r2:
+                        _union(parent, i, j)
+
+
+@numba.njit(cache=True, inline="always")
+def _union(parent: np.ndarray, i: int, j: int) -> None:
+    """Join the sets of i and j; the smaller root index becomes the root."""
+    ri = _find(parent, i)
+    rj = _find(parent, j)
+    if ri < rj:
+        parent[rj] = ri
+    elif rj < ri:
+        parent[ri] = rj
+
+
+@numba.njit(cache=True)
+def _roots(parent: np.ndarray) -> None:
+    for i in range(parent.shape[0]):
+        parent[i] = _find(parent, i)
+
+
+@numba.njit(cache=True)
+def _grow_cells(
+    xyz: np.ndarray,
+    cell_keys: np.ndarray,
+    cell_start: np.ndarray,
+    offsets: np.ndarray,
+    r2: float,
+    label: np.ndarray,
+) -> None:
+    """Multi-source Dijkstra over the "distance <= sqrt(r2)" graph, in place on ``label``.
+
+    Points sorted by cell, (M, 3); ``label >= 0`` marks seeds, -1 the points to be reached.
+    Each reached point takes the label of its nearest seed by path length (ties: smaller label).
+    Seeds keep their labels and paths may pass through them.
+    """
+    m = xyz.shape[0]
+    n_cells = cell_keys.shape[0]
+    n_off = offsets.shape[0]
+    cell_of = np.empty(m, dtype=np.int64)
+    for c in range(n_cells):
+        for i in range(cell_start[c], cell_start[c + 1]):
+            cell_of[i] = c
+    # Each cell's neighbour cells, looked up once rather than at every point taken off the heap.
+    neighbours = np.empty((n_cells, n_off), dtype=np.int32)
+    for c in range(n_cells):
+        for k in range(n_off):
+            target = cell_keys[c] + offsets[k]
+            nb = np.searchsorted(cell_keys, target)
+            neighbours[c, k] = nb if nb < n_cells and cell_keys[nb] == target else -1
+    is_seed = label >= 0
+    dist = np.full(m, np.inf)
+    heap = [(0.0, np.int64(0), np.int64(0))]
+    heap.pop()
+    for i in range(m):
+        if is_seed[i]:
+            dist[i] = 0.0
+            heap.append((0.0, np.int64(label[i]), np.int64(i)))
+    heapq.heapify(heap)
+    while len(heap) > 0:
+        d, lab, i = heapq.heappop(heap)
+        if d != dist[i] or lab != label[i]:
+            continue  # superseded by a shorter path (or an equal one from a smaller label)
+        xi = xyz[i, 0]
+        yi = xyz[i, 1]
+        zi = xyz[i, 2]
+        for k in range(n_off):
+            nb = neighbours[cell_of[i], k]
+            if nb < 0:
+                continue
+            for j in range(cell_start[nb], cell_start[nb + 1]):
+                if is_seed[j]:
+                    continue
+                dx = xyz[j, 0] - xi
+                dy = xyz[j, 1] - yi
+                dz = xyz[j, 2] - zi
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 > r2:
+                    continue
+                nd = d + np.sqrt(d2)
+                if nd < dist[j] or (nd == dist[j] and lab < label[j]):
+                    dist[j] = nd
+                    label[j] = lab
+                    heapq.heappush(heap, (nd, lab, j))
+
+
+def _check_xyz(xyz: np.ndarray) -> np.ndarray:
+    xyz = np.asarray(xyz)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise BadInputError(None, f"xyz must have shape (M, 3), got {xyz.shape}")
+    xyz = np.ascontiguousarray(xyz, dtype=np.float64)
+    if not np.isfinite(xyz).all():
+        bad = int((~np.isfinite(xyz)).any(axis=1).sum())
+        raise BadInputError(None, f"xyz holds {bad} point(s) with NaN or infinite coordinates")
+    return xyz
+
+
+def _grid(xyz: np.ndarray, radius: float):
+    """Points sorted into cubic cells a hair larger than ``radius``.
+
+    Returns ``(order, sorted_xyz, cell_keys, cell_start, dims)``: ``sorted_xyz = xyz[order]``,
+    the sorted distinct cell keys, the start of each cell's run in ``sorted_xyz`` (plus the end),
+    and the grid's dimensions (with a padding ring, so neighbour keys never wrap).
+    """
+    m = xyz.shape[0]
+    lo = xyz.min(axis=0)
+    cell = radius * _CELL_SLACK
+    ijk = np.floor((xyz - lo) / cell).astype(np.int64) + 1  # +1: a padding ring of cells
+    dims = ijk.max(axis=0) + 2
+    if float(dims[0]) * float(dims[1]) * float(dims[2]) > 2.0**62:
+        raise BadInputError(
+            None,
+            f"radius {radius!r} is too small for the extent {np.ptp(xyz, axis=0)} of the points "
+            "(more than 2**62 grid cells); use a larger radius or split the cloud",
+        )
+    keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
+    del ijk
+    order = np.argsort(keys, kind="stable")
+    keys = keys[order]
+    sorted_xyz = xyz[order]
+    first = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
+    cell_keys = keys[first]
+    cell_start = np.append(first, m).astype(np.int64)
+    return order, sorted_xyz, cell_keys, cell_start, dims
+
+
+def _offsets(dims: np.ndarray, forward_only: bool) -> np.ndarray:
+    """Key offsets of the 13 forward neighbour cells, or of all 27 cells (itself included)."""
+    steps = [
+        (dx, dy, dz)
+        for dx in (-1, 0, 1)
+        for dy in (-1, 0, 1)
+        for dz in (-1, 0, 1)
+        if not forward_only or (dx, dy, dz) > (0, 0, 0)
+    ]
+    return np.array([(dx * dims[1] + dy) * dims[2] + dz for dx, dy, dz in steps], dtype=np.int64)
+
+
+def _per_point(xyz: np.ndarray, values, name: str) -> np.ndarray:
+    """``values`` as an array, checked to hold one value per point of ``xyz``."""
+    values = np.asarray(values)
+    if values.shape != (xyz.shape[0],):
+        raise BadInputError(
+            None, f"{name} must have shape ({xyz.shape[0]},) to match xyz, got {values.shape}"
+        )
+    return values
+
+
+def _check_radius(radius: float) -> float:
+    radius = float(radius)
+    if not np.isfinite(radius) or radius <= 0:
+        raise BadInputError(None, f"radius must be a finite number > 0, got {radius!r}")
+    return radius
+
+
+def euclidean_clusters(xyz: np.ndarray, radius: float) -> np.ndarray:
+    """Connected components of the graph "distance <= radius" (inclusive), exactly.
+
+    Same partition as single linkage cut at ``radius`` or ``DBSCAN(eps=radius, min_samples=1)``.
+    Labels are numbered by each cluster's first point in input order (point 0 is in cluster 0).
+
+    Args:
+        xyz: Coordinates, (M, 3), float64 (survey coordinates are fine).
+        radius: Linking distance in metres, > 0.
+
+    Returns:
+        Labels 0..K-1, (M,) int64.
+    """
+    xyz = _check_xyz(xyz)
+    radius = _check_radius(radius)
+    m = xyz.shape[0]
+    if m == 0:
+        return np.zeros(0, dtype=np.int64)
+
+    order, sorted_xyz, cell_keys, cell_start, dims = _grid(xyz, radius)
+    offsets = _offsets(dims, forward_only=True)
+    parent = np.arange(m, dtype=np.int64)
+    _union_cells(sorted_xyz, cell_keys, cell_start, offsets, radius * radius, parent)
+    _roots(parent)
+    del sorted_xyz
+
+    roots = np.empty(m, dtype=np.int64)
+    roots[order] = order[parent]  # root of each point, as an input index
+    del parent, order
+    # Number clusters by their first point in input order.
+    uniq, first_idx, inverse = np.unique(roots, return_index=True, return_inverse=True)
+    rank = np.empty(uniq.size, dtype=np.int64)
+    rank[np.argsort(first_idx, kind="stable")] = np.arange(uniq.size)
+    return rank[inverse.ravel()]
+
+
+def grow_clusters(xyz: np.ndarray, labels: np.ndarray, radius: float) -> np.ndarray:
+    """Grow labelled seed points into unlabelled ones along chains of short steps, exactly.
+
+    Every unlabelled point (-1) that a chain of points with steps of at most ``radius``
+    (inclusive) links to a seed takes the label of the seed nearest to it along such chains
+    (shortest path length; equal lengths go to the smaller label); points no chain reaches stay
+    -1. Seeds keep their labels, and chains may pass through seeds of any label.
+
+    Args:
+        xyz: Coordinates, (M, 3).
+        labels: Seed label per point, (M,) integers: >= 0 seed, -1 to be assigned.
+        radius: Longest step in metres, > 0.
+
+    Returns:
+        Labels, (M,) int64: the seeds' own, the grown ones, and -1 where none reached.
+    """
+    xyz = _check_xyz(xyz)
+    radius = _check_radius(radius)
+    labels = _per_point(xyz, labels, "labels")
+    labels = labels.astype(np.int64)
+    if (labels < -1).any():
+        raise BadInputError(None, "labels must be >= 0 for seeds and -1 for points to assign")
+    if xyz.shape[0] == 0 or not (labels >= 0).any() or (labels >= 0).all():
+        return labels
+    order, sorted_xyz, cell_keys, cell_start, dims = _grid(xyz, radius)
+    sorted_labels = labels[order]
+    _grow_cells(
+        sorted_xyz,
+        cell_keys,
+        cell_start,
+        _offsets(dims, forward_only=False),
+        radius**2,
+        sorted_labels,
+    )
+    out = np.empty_like(labels)
+    out[order] = sorted_labels
+    return out
+
+
+def _lex_first(pts: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
+    """Per cluster 0..n-1, the lexicographic (x, y, z) rank of its smallest point."""
+    lex = np.lexsort((pts[:, 2], pts[:, 1], pts[:, 0]))
+    first_pos = np.full(n, lex.size, dtype=np.int64)
+    np.minimum.at(first_pos, labels[lex], np.arange(lex.size))
+    return first_pos
+
+
+def _grow_ranked(
+    pts: np.ndarray, seed_at: np.ndarray, seed_labels: np.ndarray, radius: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`grow_clusters` over ``pts`` from the seeds at ``seed_at`` with labels 0..C-1,
+    renumbered by each label's lexicographically smallest seed point, so that equal-length
+    ties do not depend on the order of the points. Returns the grown labels (-1 where no
+    chain reaches) and the renumbering (C,)."""
+    first = _lex_first(pts[seed_at], seed_labels, int(seed_labels.max()) + 1)
+    rank = np.empty_like(first)
+    rank[np.argsort(first)] = np.arange(first.size)
+    grown = np.full(pts.shape[0], -1, dtype=np.int64)
+    grown[seed_at] = rank[seed_labels]
+    return grow_clusters(pts, grown, radius), rank
+
+
+def _ids_by_size(pts: np.ndarray, labels: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Crack id per point of clusters ``labels`` 0..K-1, 0 where ``keep`` (K,) is false: ids
+    1.. by size, largest first, ties to the cluster with the lexicographically smaller
+    smallest point, so that they do not depend on the order of the points."""
+    sizes = np.bincount(labels, minlength=keep.size)
+    first_pos = _lex_first(pts, labels, sizes.size)  # tie-break key
+    kept = np.flatnonzero(keep)
+    kept = kept[np.lexsort((first_pos[kept], -sizes[kept]))]
+    new_id = np.zeros(sizes.size, dtype=np.int32)
+    new_id[kept] = np.arange(1, kept.size + 1, dtype=np.int32)
+    return new_id[labels]
