@@ -251,7 +251,7 @@ def test_surface_near_matches_a_cell_by_cell_reference():
 def test_slab_widths_match_a_station_by_station_reference():
     from scipy.spatial import cKDTree
 
-    from pointcrack3d.measure import STATION_BLOCK, _slab_widths
+    from pointcrack3d.opening import STATION_BLOCK, _slab_widths
 
     rng = np.random.default_rng(3)
     for trial in range(10):
