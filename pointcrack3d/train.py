@@ -226,7 +226,6 @@ def train_model(
         stop_after: Stop after this many epochs in this call (for tests of ``resume``).
         on_epoch: Called with each epoch's log row.
     """
-    from tqdm import tqdm
 
     from pointcrack3d.detect import resolve_device
     from pointcrack3d.features import FeatureNormalizer
@@ -245,49 +244,27 @@ def train_model(
     train_tiles, val_tiles, normalizer, val_clouds = prepare_data(clouds, config, given)
     pos = float(train_tiles.labels.mean())
     torch.manual_seed(tc.seed)
-    model = (
-        start_from.model
-        if start_from is not None
-        else PointConvSegNet(
-            feature_channels(config.model.features), config.model, pos_fraction=pos
-        )
-    )
-    model = model.to(device)
+    if start_from is not None:
+        model = start_from.model.to(device)
+    else:
+        channels = feature_channels(config.model.features)
+        model = PointConvSegNet(channels, config.model, pos_fraction=pos).to(device)
     optim, sched, start, best_f1 = _optimiser(model, config, out, resume, device)
     log_path, best_path = out / "log.csv", out / "model.safetensors"
-    meta = {
-        "trained_on": [str(c.meta.get("path", "<memory>")) for c in clouds],
-        "train_tiles": len(train_tiles),
-        "val_tiles": len(val_tiles),
-        "pos_fraction": pos,
-        "config": config_to_dict(config),
-    }
-    if start_from is not None:
-        meta["init"] = {"path": str(init or out / "init.safetensors"), "meta": start_from.meta}
+    meta = _run_meta(
+        clouds, (train_tiles, val_tiles), pos, config, start_from, init or out / "init.safetensors"
+    )
     norm = normalizer.to_dict() if normalizer is not None else {}
     writer = _tensorboard(out / "tb")
     end = tc.epochs if stop_after is None else min(tc.epochs, start + stop_after)
     for epoch in range(start, end):
-        t0 = time.perf_counter()
-        rng = np.random.default_rng([tc.seed, 1000 + epoch])
-        torch.manual_seed(tc.seed * 100_003 + epoch)
-
-        def bar(steps, epoch=epoch):
-            label = f"epoch {epoch + 1}/{tc.epochs}"
-            return tqdm(steps, desc=label, disable=not progress, leave=False)
-
-        train_loss = _train_epoch(model, optim, train_tiles, config, rng, device, bar)
-        lr = optim.param_groups[0]["lr"]
-        sched.step()
-        val = _evaluate(model, val_tiles, config, device)
-        row = {"epoch": epoch + 1, "lr": lr, "train_loss": train_loss, "val_loss": val["val_loss"],
-               "val_precision": val["precision"], "val_recall": val["recall"], "val_f1": val["f1"],
-               "val_threshold": val["threshold"], "val_best_f1": val["best_f1"],
-               "seconds": time.perf_counter() - t0}  # fmt: skip
+        row, val = _run_epoch(
+            model, optim, sched, (train_tiles, val_tiles), config, epoch, progress
+        )
         _log_row(log_path, writer, row)
         # The best model is the one with the best F1 at its own best threshold, which detect
         # then uses (the F1 at 0.5 ranks models by a threshold they will not be run at).
-        f1 = val["best_f1"] if not math.isnan(val["best_f1"]) else -train_loss
+        f1 = val["best_f1"] if not math.isnan(val["best_f1"]) else -row["train_loss"]
         extra = {"epoch": epoch + 1, "val": val}
         if not math.isnan(val["threshold"]):
             extra.update(tile_threshold=val["threshold"], threshold_val_f1=val["best_f1"])
@@ -311,6 +288,48 @@ def train_model(
     if end == tc.epochs and val_clouds:
         _calibrate_best(best_path, val_clouds, config)
     return best_path
+
+
+def _run_meta(clouds, tiles, pos: float, config: Config, start_from, init: Path) -> dict:
+    """The model file's metadata that every epoch of a run shares."""
+    meta = {
+        "trained_on": [str(c.meta.get("path", "<memory>")) for c in clouds],
+        "train_tiles": len(tiles[0]),
+        "val_tiles": len(tiles[1]),
+        "pos_fraction": pos,
+        "config": config_to_dict(config),
+    }
+    if start_from is not None:
+        meta["init"] = {"path": str(init), "meta": start_from.meta}
+    return meta
+
+
+def _run_epoch(model, optim, sched, tiles, config: Config, epoch: int, progress: bool):
+    """One epoch of training on ``tiles[0]`` and validation on ``tiles[1]``: its log row
+    and the validation scores."""
+    from tqdm import tqdm
+
+    from pointcrack3d.detect import resolve_device
+
+    tc = config.train
+    device = resolve_device(tc.device)
+    t0 = time.perf_counter()
+    rng = np.random.default_rng([tc.seed, 1000 + epoch])
+    torch.manual_seed(tc.seed * 100_003 + epoch)
+
+    def bar(steps):
+        label = f"epoch {epoch + 1}/{tc.epochs}"
+        return tqdm(steps, desc=label, disable=not progress, leave=False)
+
+    train_loss = _train_epoch(model, optim, tiles[0], config, rng, device, bar)
+    lr = optim.param_groups[0]["lr"]
+    sched.step()
+    val = _evaluate(model, tiles[1], config, device)
+    row = {"epoch": epoch + 1, "lr": lr, "train_loss": train_loss, "val_loss": val["val_loss"],
+           "val_precision": val["precision"], "val_recall": val["recall"], "val_f1": val["f1"],
+           "val_threshold": val["threshold"], "val_best_f1": val["best_f1"],
+           "seconds": time.perf_counter() - t0}  # fmt: skip
+    return row, val
 
 
 def _calibrate_best(path: Path, val_clouds: Sequence[PointCloud], config: Config) -> None:
