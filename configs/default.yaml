@@ -55,6 +55,8 @@ detect:
   min_mean_prob: null
   seed_threshold: null
   split_angle: null
+  join_gap: null
+  join_angle: null
   stride: null
   n_points: null
   descriptor_spacing: null

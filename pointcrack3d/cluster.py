@@ -4,8 +4,9 @@ Points with ``prob >= threshold`` (Δ_H) are crack points; two crack points belo
 when a chain of crack points links them with every step at most ``radius`` (Δ_r) long; cracks
 with fewer than ``min_points`` (Δ_n) points are dropped.
 
-The partition is exact (:mod:`pointcrack3d.linkage`); trace splitting is in
-:mod:`pointcrack3d.splitting`.
+The partition is exact (:mod:`pointcrack3d.linkage`). Gap joining, which joins pieces of a
+crack across gaps, is in :mod:`pointcrack3d.joining`; trace splitting, which cuts crossing
+cracks apart, in :mod:`pointcrack3d.splitting`.
 
 **Seeded growth** (``seed_threshold``, Δ_S, not in the paper): single linkage joins two cracks
 through any bridge of points above Δ_H, and a cluster shared by several cracks hits none of them
@@ -24,6 +25,7 @@ import numpy as np
 
 from pointcrack3d.config import DetectionParams
 from pointcrack3d.errors import BadInputError
+from pointcrack3d.joining import join_gaps
 from pointcrack3d.linkage import (
     _check_xyz,
     _grow_ranked,
@@ -57,8 +59,9 @@ def cluster_cracks(
 
     Points with ``probs >= params.threshold`` are clustered by :func:`euclidean_clusters`; or,
     with seeded growth, the points at or above ``params.seed_threshold`` are, and the others
-    join them by :func:`grow_clusters` (module docstring). Clusters with fewer than
-    ``params.min_points`` points, or whose points' mean probability is below
+    join them by :func:`grow_clusters` (module docstring). With a ``params.join_gap``, pieces
+    whose ends face each other across a gap are joined (:mod:`pointcrack3d.joining`). Clusters
+    with fewer than ``params.min_points`` points, or whose points' mean probability is below
     ``params.min_mean_prob``, become 0; with a ``params.split_angle``, the clusters left are
     split where traces meet (module docstring). Ids run 1..K by size, largest first; ties go to
     the cluster whose lexicographically smallest (x, y, z) point is smaller, so the ids do not
@@ -67,7 +70,7 @@ def cluster_cracks(
     Args:
         xyz: Coordinates, (N, 3).
         probs: Crack probability per point, (N,); NaN is an error.
-        params: Δ_H, Δ_r, Δ_n, Δ_p, Δ_S and the split angle (the paper's Table V by default).
+        params: The detection values (the paper's Table V by default).
 
     Returns:
         Crack ids, (N,) int32: 0 = no crack, 1..K = crack instance.
@@ -94,6 +97,8 @@ def cluster_cracks(
         labels = _grow_ranked(pts, np.flatnonzero(seed), seed_labels, radius)[0]
         reached = labels >= 0
         idx, pts, labels = idx[reached], pts[reached], labels[reached]
+    if params.join_gap > 0:
+        labels = join_gaps(pts, labels, params.join_gap, params.join_angle)
     sizes = np.bincount(labels)
     big = sizes >= params.min_points
     if params.min_mean_prob > 0:

@@ -159,6 +159,10 @@ class DetectionParams:
             the other crack points join the nearest (seeded growth); 0 = off.
         split_angle: Degrees in (0, 90): cracks are split where traces cross or meet at more
             than this angle (trace splitting); 0 = off.
+        join_gap: Metres, >= 0: pieces of a crack whose ends face each other across a gap at
+            most this wide are joined (gap joining); 0 = off.
+        join_angle: Degrees in (0, 90): the most that each end's direction may differ from the
+            step across the gap for the pieces to be joined.
         stride: Tile stride in metres at detection; None = the model's tile size.
         n_points: Points per tile at detection; None = the model's training tiles'.
     """
@@ -169,6 +173,8 @@ class DetectionParams:
     min_mean_prob: float = 0.0
     seed_threshold: float = 0.0
     split_angle: float = 0.0
+    join_gap: float = 0.0
+    join_angle: float = 30.0
     stride: float | None = None
     n_points: int | None = None
 
@@ -188,6 +194,8 @@ class DetectionParams:
               f"0 (off) or in (threshold {h:g}, 1]")  # fmt: skip
         angle = _number(self.split_angle, "split_angle")
         check("split_angle", angle == 0 or 0 < angle < 90, "0 (off) or in (0, 90) degrees")
+        check("join_gap", _number(self.join_gap, "join_gap") >= 0, ">= 0 metres (0 = off)")
+        check("join_angle", 0 < _number(self.join_angle, "join_angle") < 90, "in (0, 90) degrees")
         if self.stride is not None:
             check("stride", _number(self.stride, "stride") > 0, "> 0 metres or None")
         if self.n_points is not None:
@@ -197,7 +205,9 @@ class DetectionParams:
             value = getattr(self, name)
             if value is not None:
                 object.__setattr__(self, name, kind(value))
-        for name in ("threshold", "radius", "min_mean_prob", "seed_threshold", "split_angle"):
+        floats = ("threshold", "radius", "min_mean_prob", "seed_threshold", "split_angle",
+                  "join_gap", "join_angle")  # fmt: skip
+        for name in floats:
             object.__setattr__(self, name, float(getattr(self, name)))
         if self.stride is not None:
             object.__setattr__(self, "stride", float(self.stride))
@@ -239,6 +249,8 @@ class DetectConfig:
             model's).
         seed_threshold: Δ_S, seeded growth threshold, 0 = off (default: the model's).
         split_angle: Trace splitting angle in degrees, 0 = off (default: the model's).
+        join_gap: Widest gap in metres that gap joining bridges, 0 = off (default: the model's).
+        join_angle: Gap joining's largest angle in degrees (default: the model's).
         stride: Tile stride in metres (default: the model's, else its tile size).
         n_points: Points per tile seen by the network; more show it finer cracks, for more
             network time (default: the model's).
@@ -255,6 +267,8 @@ class DetectConfig:
     min_mean_prob: float | None = None
     seed_threshold: float | None = None
     split_angle: float | None = None
+    join_gap: float | None = None
+    join_angle: float | None = None
     stride: float | None = None
     n_points: int | None = None
     descriptor_spacing: float | None = None

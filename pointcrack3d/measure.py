@@ -49,11 +49,10 @@ The crack points are taken to be the points inside the crack's opening. For each
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
@@ -86,6 +85,8 @@ LIP_REACH = 0.2
 SURFACE_REACH = 0.3
 
 
+#: Crack points whose median height off the plane gives a trace vertex's.
+LIFT_NEIGHBOURS = 8
 #: Side in metres of the cells that gather the points around a crack for its lips.
 LIP_CELL = 0.05
 
@@ -98,12 +99,16 @@ class CrackMeasure:
         id: Crack id (1..K).
         n_points: Points in the crack.
         centroid_x: Mean x of the crack's points (likewise y, z).
-        length_m: Length along the trace, tip to tip.
-        width_mean_m: Mean opening width across the trace.
-        width_max_m: Largest opening width across the trace.
+        length_m: Length along the main trace, tip to tip.
+        total_length_m: Length of the main trace and its branches.
+        n_branches: Branches of the main trace.
+        width_mean_m: Mean opening width across the traces.
+        width_max_m: Largest opening width across the traces.
         trend_deg: Azimuth of the trace, clockwise from north (+y), 0–360.
         plunge_deg: Angle of the trace below the horizontal, 0–90.
         mean_prob: Mean crack probability of its points (NaN when unknown).
+        traces: The main trace, then each branch, in the scan's coordinates, (m, 3) each; not
+            a column of the table.
     """
 
     id: int
@@ -112,11 +117,18 @@ class CrackMeasure:
     centroid_y: float
     centroid_z: float
     length_m: float
+    total_length_m: float
+    n_branches: int
     width_mean_m: float
     width_max_m: float
     trend_deg: float
     plunge_deg: float
     mean_prob: float
+    traces: tuple[np.ndarray, ...] = field(default=(), repr=False, compare=False)
+
+
+#: The crack table's columns: every field of :class:`CrackMeasure` but its traces.
+TABLE_COLUMNS = tuple(f.name for f in fields(CrackMeasure) if f.name != "traces")
 
 
 def _pca_axes(pts: np.ndarray) -> np.ndarray:
@@ -226,6 +238,22 @@ class _Surroundings:
         return (rel - np.outer(rel @ normal, normal)) @ in_plane, self.lip_id[near] == 0, reach
 
 
+class _Lift:
+    """Trace vertices in the crack's plane back into the scan's coordinates, each at the
+    median height off the plane of the crack points nearest to it there: through the middle
+    of the opening."""
+
+    def __init__(self, q, height, centroid, normal, in_plane) -> None:
+        self.tree, self.height = cKDTree(q), height
+        self.centroid, self.normal, self.in_plane = centroid, normal, in_plane
+
+    def __call__(self, trace: np.ndarray) -> np.ndarray:
+        k = min(LIFT_NEIGHBOURS, self.tree.n)
+        nearest = self.tree.query(trace, k=k)[1].reshape(len(trace), k)
+        up = np.median(self.height[nearest], axis=1)
+        return self.centroid + trace @ self.in_plane.T + np.outer(up, self.normal)
+
+
 def _measure_one(
     cid: int, pts: np.ndarray, probs: np.ndarray | None, env: _Surroundings | None
 ) -> CrackMeasure:
@@ -240,8 +268,9 @@ def _measure_one(
     q = flat @ in_plane
     spacing = float(np.median(cKDTree(pts).query(pts, k=2)[0][:, 1])) if len(pts) >= 2 else 0.0
     around = None if env is None else env.around(cid, pts, q, (centroid, normal, in_plane))
-    length, widths, trace = trace_2d(q, spacing, around)
-    trace3 = trace @ in_plane.T
+    traces = trace_2d(q, spacing, around)
+    lift = _Lift(q, local @ normal, centroid, normal, in_plane)
+    trace3 = traces.main @ in_plane.T
     direction = _pca_axes(trace3)[:, 0] if len(trace3) >= 2 else in_plane[:, 0]
     trend, plunge = _trend_plunge(direction)
     return CrackMeasure(
@@ -250,12 +279,15 @@ def _measure_one(
         centroid_x=float(centroid[0]),
         centroid_y=float(centroid[1]),
         centroid_z=float(centroid[2]),
-        length_m=float(length),
-        width_mean_m=float(widths.mean()),
-        width_max_m=float(widths.max()),
+        length_m=float(traces.length),
+        total_length_m=float(traces.total_length),
+        n_branches=len(traces.branches),
+        width_mean_m=float(traces.widths.mean()),
+        width_max_m=float(traces.widths.max()),
         trend_deg=float(trend),
         plunge_deg=float(plunge),
         mean_prob=float(probs.mean()) if probs is not None else math.nan,
+        traces=tuple(lift(t) for t in (traces.main, *traces.branches)),
     )
 
 
@@ -319,6 +351,12 @@ def measure_cracks(
     return rows
 
 
+def table_record(row: CrackMeasure) -> dict:
+    """A row's table columns as a mapping, NaN as None."""
+    rec = {k: getattr(row, k) for k in TABLE_COLUMNS}
+    return {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in rec.items()}
+
+
 def write_crack_table(
     rows: Sequence[CrackMeasure],
     csv_path: str | Path,
@@ -328,25 +366,22 @@ def write_crack_table(
 ) -> None:
     """Write the crack table as CSV and JSON, atomically.
 
-    CSV columns follow :class:`CrackMeasure`'s fields; NaN is written as ``nan`` in CSV and
+    The columns are :data:`TABLE_COLUMNS` (the traces are written by
+    :mod:`pointcrack3d.io.traces`); NaN is written as ``nan`` in CSV and
     ``null`` in JSON. An empty list gives a header-only CSV and ``[]``. Both targets are
     checked before either is written.
 
     Raises:
         OutputExistsError: A target exists and ``overwrite`` is False.
     """
-    names = [f.name for f in dataclasses.fields(CrackMeasure)]
+    names = list(TABLE_COLUMNS)
     if not overwrite:
         for p in (csv_path, json_path):
             if Path(p).exists():
                 raise OutputExistsError(p)
     cells = ([repr(getattr(row, k)) for k in names] for row in rows)
     write_csv(csv_path, names, cells, overwrite=overwrite)
-    records = []
-    for row in rows:
-        rec = dataclasses.asdict(row)
-        finite = {k: v for k, v in rec.items() if not isinstance(v, float) or math.isfinite(v)}
-        records.append({k: finite.get(k) for k in rec})
+    records = [table_record(row) for row in rows]
     with atomic_path(json_path, overwrite=overwrite) as tmp:
         Path(tmp).write_text(json.dumps(records, indent=2) + "\n")
 

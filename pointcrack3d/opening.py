@@ -1,7 +1,7 @@
-"""A crack's opening in its own plane: the mask, the mid-line trace and the widths along it.
+"""A crack's traces in its own plane and the opening widths along them.
 
-Steps 2–4 of :mod:`pointcrack3d.measure` (the method is described there), on a crack's points
-projected onto its plane, (n, 2).
+Steps 3–4 of :mod:`pointcrack3d.measure` (the method is described there), on a crack's points
+projected onto its plane, (n, 2), and its skeleton (:mod:`pointcrack3d.skeleton`).
 """
 
 from __future__ import annotations
@@ -12,46 +12,20 @@ from typing import NamedTuple
 
 import numpy as np
 from scipy.ndimage import minimum_filter1d
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-__all__ = ["trace_2d"]
+from pointcrack3d.skeleton import _smooth, skeleton_2d
 
-#: Pixels per crack above which the raster is made coarser (bounds time and memory).
-MAX_PIXELS = 400_000
-
-
-#: Projected points closer than this (metres) are merged before measuring.
-DEDUPE = 1e-4
+__all__ = ["Traces", "trace_2d"]
 
 
 #: Trace stations whose neighbourhoods are gathered at once (bounds memory on huge cracks).
 STATION_BLOCK = 256
 
 
-#: Tree queries of at least this many points run on every core (smaller ones are not worth it).
-PARALLEL_QUERY = 20_000
-
-
 #: An unseen stretch counts at a station only where the UNSEEN_RUN stations on either side
 #: (about a point spacing apart) see one as well.
 UNSEEN_RUN = 4
-
-
-def _workers(n: int) -> int:
-    return -1 if n >= PARALLEL_QUERY else 1
-
-
-def _smooth(path: np.ndarray, half: int) -> np.ndarray:
-    """Moving average over +-half samples, shrinking symmetrically at the ends, (n, 2)."""
-    n = path.shape[0]
-    if n < 3 or half < 1:
-        return path
-    i = np.arange(n)
-    k = np.minimum(np.minimum(i, n - 1 - i), half)
-    s = np.vstack([np.zeros((1, 2)), np.cumsum(path, axis=0)])
-    return (s[i + k + 1] - s[i - k]) / (2 * k + 1)[:, None]
 
 
 class _Lips(NamedTuple):
@@ -160,120 +134,6 @@ def _unseen(lips: _Lips, centre: np.ndarray, normal: np.ndarray, edge: np.ndarra
     return np.where(lip & (t[j] > 2 * s), t[j] - s, 0.0)
 
 
-class _Mask(NamedTuple):
-    """Open pixels of side ``h`` of a projected crack: their keys (row * ``width`` + column,
-    sorted) and centres (m, 2), in coordinates shifted by ``shift`` from the projections'."""
-
-    keys: np.ndarray
-    xy: np.ndarray
-    width: int
-    h: float
-    shift: np.ndarray
-
-    def lookup(self, target: np.ndarray) -> np.ndarray:
-        """Index of each key of ``target`` among the open pixels, -1 where it is not open."""
-        pos = np.minimum(np.searchsorted(self.keys, target), self.keys.size - 1)
-        return np.where(self.keys[pos] == target, pos, -1)
-
-    def centres(self, keys: np.ndarray) -> np.ndarray:
-        return _centres(keys, self.width, self.h)
-
-
-def _centres(keys: np.ndarray, width: int, h: float) -> np.ndarray:
-    """Centres (m, 2) of the pixels of side ``h`` with keys row * ``width`` + column."""
-    return np.column_stack(((keys // width + 0.5) * h, (keys % width + 0.5) * h))
-
-
-def _dedupe(q: np.ndarray) -> np.ndarray:
-    """``q`` with points that project within :data:`DEDUPE` of each other (deep cracks) once,
-    in row order."""
-    grid = np.round(q / DEDUPE).astype(np.int64)
-    grid -= grid.min(axis=0) if len(grid) else 0
-    key = grid[:, 0] * (int(grid[:, 1].max(initial=0)) + 1) + grid[:, 1]
-    return q[np.unique(key, return_index=True)[1]]
-
-
-def _open_mask(q: np.ndarray, h: float, rho: float) -> tuple[_Mask, cKDTree]:
-    """Pixels of side ``h`` whose centre lies within ``rho`` of a point of ``q``, and the tree
-    of the shifted points (which also gathers the width stations' points)."""
-    # Candidate pixels around each point's pixel: only offsets whose centre can come within
-    # rho of some point of the home pixel.
-    k = int(math.ceil(rho / h)) + 1
-    ij = np.floor(q / h).astype(np.int64)
-    lo = ij.min(axis=0) - k - 2
-    ij -= lo
-    width = int(ij[:, 1].max()) + k + 3
-    di, dj = np.meshgrid(np.arange(-k, k + 1), np.arange(-k, k + 1), indexing="ij")
-    gap = np.maximum(np.abs(di) - 0.5, 0.0) ** 2 + np.maximum(np.abs(dj) - 0.5, 0.0) ** 2
-    offsets = (di * width + dj)[gap * h * h <= (rho * (1 + 1e-6)) ** 2]
-    base = np.unique(ij[:, 0] * width + ij[:, 1])
-    cand = np.unique((base[:, None] + offsets[None, :]).ravel())
-    shift = lo * h
-    centres = _centres(cand, width, h)
-    tree = cKDTree(q - shift)
-    near = tree.query(centres, distance_upper_bound=rho * (1 + 1e-9), workers=_workers(cand.size))[
-        0
-    ]
-    keep = np.isfinite(near)
-    return _Mask(cand[keep], centres[keep], width, h, shift), tree
-
-
-def _edge_distance(mask: _Mask) -> np.ndarray:
-    """Distance of each open pixel's centre to the mask edge: to the nearest closed pixel
-    next to an open one, less half a pixel."""
-    four = np.array([1, -1, mask.width, -mask.width])
-    ring = (mask.keys[:, None] + four[None, :]).ravel()
-    ring = np.unique(ring[mask.lookup(ring) < 0])
-    return (
-        cKDTree(mask.centres(ring)).query(mask.xy, workers=_workers(mask.keys.size))[0]
-        - 0.5 * mask.h
-    )
-
-
-def _pixel_graph(mask: _Mask) -> csr_matrix:
-    """8-neighbour graph of the open pixels, edges weighted by length, plus a bridge from every
-    other component to the largest one (from the pixel nearest to it, the first of equals)."""
-    m, h, width = mask.keys.size, mask.h, mask.width
-    rows, cols, lens = [], [], []
-    for off, length in ((1, h), (width, h), (width + 1, h * math.sqrt(2)), (width - 1, h * 2**0.5)):
-        nb = mask.lookup(mask.keys + off)
-        ok = nb >= 0
-        rows.append(np.flatnonzero(ok))
-        cols.append(nb[ok])
-        lens.append(np.full(int(ok.sum()), length))
-    r, c, ln = np.concatenate(rows), np.concatenate(cols), np.concatenate(lens)
-    graph = csr_matrix((ln, (r, c)), shape=(m, m))
-    n_comp, comp = connected_components(graph, directed=False)
-    if n_comp == 1:
-        return graph
-    main = np.argmax(np.bincount(comp))
-    in_main = np.flatnonzero(comp == main)
-    others = np.flatnonzero(comp != main)
-    d_o, j_o = cKDTree(mask.xy[in_main]).query(mask.xy[others])
-    by = np.lexsort((d_o, comp[others]))
-    sel = by[np.r_[True, np.diff(comp[others][by]) != 0]]
-    r = np.concatenate([r, others[sel]])
-    c = np.concatenate([c, in_main[j_o[sel]]])
-    ln = np.concatenate([ln, d_o[sel]])
-    return csr_matrix((ln, (r, c)), shape=(m, m))
-
-
-def _mid_path(graph: csr_matrix, dist: np.ndarray) -> np.ndarray:
-    """Pixels of the cheapest path between the ends of the geodesic diameter (two Dijkstra
-    sweeps), each edge costing its length / D², D its ends' mean distance to the edge."""
-    d0 = dijkstra(graph, directed=False, indices=0)
-    a = int(np.argmax(d0))
-    b = int(np.argmax(dijkstra(graph, directed=False, indices=a)))
-    cost = graph.copy()
-    ends = np.repeat(np.arange(graph.shape[0]), np.diff(graph.indptr))
-    cost.data = graph.data / (0.5 * (dist[ends] + dist[graph.indices])) ** 2
-    _, pred = dijkstra(cost, directed=False, indices=a, return_predecessors=True)
-    path = [b]
-    while path[-1] != a:
-        path.append(int(pred[path[-1]]))
-    return np.array(path[::-1])
-
-
 def _lips(
     q: np.ndarray,
     around: tuple[np.ndarray, np.ndarray, float],
@@ -294,38 +154,64 @@ def _lips(
     return _Lips(both, is_lip, max(delta, gap), reach)
 
 
+class Traces(NamedTuple):
+    """A crack's traces in its plane, in the projections' coordinates, lengths in metres.
+
+    Attributes:
+        main: The main trace, smoothed, (m, 2).
+        branches: Each branch, smoothed, from where it joins, (k, 2).
+        length: The main trace's length, tip to tip (less δ: the mask reaches δ/2 past a tip).
+        total_length: ``length`` and every branch's (less δ/2 each, at its tip).
+        widths: The opening widths at the stations along the main trace and the branches.
+    """
+
+    main: np.ndarray
+    branches: list[np.ndarray]
+    length: float
+    total_length: float
+    widths: np.ndarray
+
+
+def _length(trace: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(trace, axis=0), axis=1).sum())
+
+
 def trace_2d(
     q: np.ndarray,
     spacing: float = 0.0,
     around: tuple[np.ndarray, np.ndarray, float] | None = None,
-) -> tuple[float, np.ndarray, np.ndarray]:
-    """Trace length, widths along the trace (end caps removed) and the trace polyline (m, 2)
-    of projected points ``q``; ``spacing``: the crack points' own spacing in 3D (0: unknown);
-    ``around``: the projections of the points around the crack, which of them are the
-    surface's, and how far to look for a lip (:mod:`pointcrack3d.measure`, step 4), or None."""
-    q = _dedupe(q)
-    n = q.shape[0]
-    if n < 2:
-        return 0.0, np.zeros(1), q.copy()
-    nn = cKDTree(q).query(q, k=2)[0][:, 1]
-    cell = float(np.median(nn))  # what one point stands for across the crack, seen from above
-    delta = max(cell, spacing)
-    h = min(delta, 0.5 * delta * math.sqrt(max(1.0, 4.0 * n / MAX_PIXELS)))
-    mask, tree = _open_mask(q, h, delta)
-    dist = _edge_distance(mask)
-    path_idx = _mid_path(_pixel_graph(mask), dist)
-
-    d_path = dist[path_idx]
-    half = max(1, int(round(max(2 * h, float(np.median(d_path))) / h)))
-    trace = _smooth(mask.xy[path_idx], half)
-    length = max(0.0, float(np.linalg.norm(np.diff(trace, axis=0), axis=1).sum()) - delta)
-    steps = np.linalg.norm(np.diff(mask.xy[path_idx], axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(steps)])
-    inner = (s >= d_path) & (s[-1] - s >= d_path)
-    if not inner.any():
-        inner[:] = True
+    branches: bool = True,
+) -> Traces:
+    """The traces and widths of projected points ``q`` (n, 2) (:mod:`pointcrack3d.skeleton`,
+    :mod:`pointcrack3d.measure` steps 3–4); ``spacing``: the crack points' own spacing in 3D
+    (0: unknown); ``around``: the projections of the points around the crack, which of them
+    are the surface's, and how far to look for a lip, or None; ``branches``: look for
+    branches."""
+    sk = skeleton_2d(q, spacing, branches)
+    if sk is None:
+        return Traces(np.asarray(q, dtype=np.float64)[:1].copy(), [], 0.0, 0.0, np.zeros(1))
+    mask, dist, delta = sk.mask, sk.dist, sk.delta
     lips = None
     if around is not None and len(around[0]) >= 2:
-        lips = _lips(q, around, mask.shift, delta)
-    widths = _slab_widths(tree, trace, d_path, inner, delta, max(1, int(delta / h)), cell, lips)
-    return length, widths, trace + mask.shift
+        lips = _lips(sk.tree.data + mask.shift, around, mask.shift, delta)
+    step = max(1, int(delta / mask.h))
+    traces, widths = [], []
+    for k, path in enumerate(sk.paths):
+        d_path = dist[path]
+        half = max(1, int(round(max(2 * mask.h, float(np.median(d_path))) / mask.h)))
+        trace = _smooth(mask.xy[path], half)
+        s = np.concatenate(
+            [[0.0], np.cumsum(np.linalg.norm(np.diff(mask.xy[path], axis=0), axis=1))]
+        )
+        # End caps: no station closer to a tip than D; a branch's none inside the opening it
+        # joins either.
+        start = d_path if k == 0 else d_path + d_path[0]
+        inner = (s >= start) & (s[-1] - s >= d_path)
+        if k == 0 and not inner.any():
+            inner[:] = True
+        if inner.any():
+            widths.append(_slab_widths(sk.tree, trace, d_path, inner, delta, step, sk.cell, lips))
+        traces.append(trace + mask.shift)
+    length = max(0.0, _length(traces[0]) - delta)
+    total = length + sum(max(0.0, _length(t) - 0.5 * delta) for t in traces[1:])
+    return Traces(traces[0], traces[1:], length, total, np.concatenate(widths))

@@ -315,14 +315,12 @@ def test_split_traces_separates_crossing_cracks():
     np.testing.assert_array_equal(split_traces(xyz, whole, 0.02, 30.0, 5), ids)
 
 
-def test_split_traces_meeting_at_a_tee():
+def test_split_traces_keeps_a_tee_whole_a_branch_stays_with_its_crack():
     one = _trace([-0.3, 0.0, 0.0], [1, 0, 0], 0.6)
-    two = _trace([0.0, 0.005, 0.0], [0, 1, 0], 0.3)  # ends on crack 1
+    two = _trace([0.0, 0.005, 0.0], [0, 1, 0], 0.3)  # ends on crack 1: a branch of it
     xyz = np.vstack([one, two])
     ids = cluster_cracks(xyz, np.ones(len(xyz)), DetectionParams(0.5, 0.02, 5, split_angle=30.0))
-    far = np.linalg.norm(xyz[:, :2], axis=1) > 0.05
-    assert np.unique(ids[: len(one)][far[: len(one)]]).tolist() == [1]
-    assert np.unique(ids[len(one) :][far[len(one) :]]).tolist() == [2]
+    assert np.unique(ids).tolist() == [1]
 
 
 def test_split_traces_keeps_single_cracks_whole():

@@ -187,17 +187,19 @@ def test_bad_input():
 
 def test_write_crack_table_round_trip(tmp_path):
     rows = [
-        CrackMeasure(1, 20, 5e5 + 0.125, 7e6, 3.5, 1.0, 0.01, 0.02, 45.0, 10.0, 0.7),
-        CrackMeasure(2, 21, 1.0, 2.0, 3.0, 0.5, 0.03, 0.04, 350.0, 80.0, math.nan),
+        CrackMeasure(1, 20, 5e5 + 0.125, 7e6, 3.5, 1.0, 1.4, 1, 0.01, 0.02, 45.0, 10.0, 0.7),
+        CrackMeasure(2, 21, 1.0, 2.0, 3.0, 0.5, 0.5, 0, 0.03, 0.04, 350.0, 80.0, math.nan),
     ]
     csv_path, json_path = tmp_path / "cracks.csv", tmp_path / "cracks.json"
     write_crack_table(rows, csv_path, json_path)
     table = list(csv.DictReader(csv_path.open()))
     assert list(table[0]) == [
         "id", "n_points", "centroid_x", "centroid_y", "centroid_z", "length_m",
-        "width_mean_m", "width_max_m", "trend_deg", "plunge_deg", "mean_prob",
+        "total_length_m", "n_branches", "width_mean_m", "width_max_m", "trend_deg", "plunge_deg",
+        "mean_prob",
     ]  # fmt: skip
     assert float(table[0]["centroid_x"]) == 5e5 + 0.125 and table[1]["mean_prob"] == "nan"
+    assert table[0]["n_branches"] == "1" and float(table[0]["total_length_m"]) == 1.4
     data = json.loads(json_path.read_text())
     assert data[0]["id"] == 1 and data[0]["centroid_y"] == 7e6 and data[1]["mean_prob"] is None
     with pytest.raises(OutputExistsError):

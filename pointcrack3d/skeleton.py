@@ -1,0 +1,361 @@
+"""A crack's skeleton in its own plane: the opening mask, the main trace and its branches, and
+how the traces run on through the junctions.
+
+The crack's points, projected onto its plane (n, 2), are rasterised into an *opening mask*
+(:mod:`pointcrack3d.measure`, step 2). The **main trace** is the cheapest path between the ends of
+the mask's geodesic diameter where a step costs its length / D², D being the distance to the
+mask edge, so it follows the mid-line (step 3). **Branches** are added one at a time: the open
+pixel farthest from the skeleton so far along the mask (geodesic distance) starts one when it
+lies more than max(:data:`BRANCH_MIN`, 2 D + δ) beyond the opening where it would join (D at
+that point), and the branch is the cheapest path from it back to the skeleton; at most
+:data:`MAX_BRANCHES`. Bulges of a wide crack are not branches.
+
+**Junctions** are the points where branches join; junctions closer than max(2 D, 2 δ) are one.
+Each *arm* leaving a junction has a direction: towards its point :data:`DIRECTION_REACH` (at
+most its length) away along it. At a junction, arms are paired greedily, the most nearly
+continuing pair first, when one continues the other to within an angle: a paired pair is one
+trace running on through the junction. :func:`crack_groups` then gives two traces that cross at
+a junction (two pairs there) their own cracks, and joins every unpaired arm (a branch, or the
+other arm of a bend) to the longest trace it meets; where no arm at a junction is paired, its
+arms are one crack.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.spatial import cKDTree
+
+__all__ = ["Skeleton", "crack_groups", "skeleton_2d"]
+
+#: Shortest branch in metres beyond the opening it joins.
+BRANCH_MIN = 0.05
+#: Most branches per crack.
+MAX_BRANCHES = 16
+#: Farthest in metres along an arm that its direction at a junction looks.
+DIRECTION_REACH = 0.08
+
+#: Pixels per crack above which the raster is made coarser (bounds time and memory).
+MAX_PIXELS = 400_000
+
+
+#: Projected points closer than this (metres) are merged before measuring.
+DEDUPE = 1e-4
+
+
+#: Tree queries of at least this many points run on every core (smaller ones are not worth it).
+PARALLEL_QUERY = 20_000
+
+
+def _workers(n: int) -> int:
+    return -1 if n >= PARALLEL_QUERY else 1
+
+
+def _smooth(path: np.ndarray, half: int) -> np.ndarray:
+    """Moving average over +-half samples, shrinking symmetrically at the ends, (n, 2)."""
+    n = path.shape[0]
+    if n < 3 or half < 1:
+        return path
+    i = np.arange(n)
+    k = np.minimum(np.minimum(i, n - 1 - i), half)
+    s = np.vstack([np.zeros((1, 2)), np.cumsum(path, axis=0)])
+    return (s[i + k + 1] - s[i - k]) / (2 * k + 1)[:, None]
+
+
+class _Mask(NamedTuple):
+    """Open pixels of side ``h`` of a projected crack: their keys (row * ``width`` + column,
+    sorted) and centres (m, 2), in coordinates shifted by ``shift`` from the projections'."""
+
+    keys: np.ndarray
+    xy: np.ndarray
+    width: int
+    h: float
+    shift: np.ndarray
+
+    def lookup(self, target: np.ndarray) -> np.ndarray:
+        """Index of each key of ``target`` among the open pixels, -1 where it is not open."""
+        pos = np.minimum(np.searchsorted(self.keys, target), self.keys.size - 1)
+        return np.where(self.keys[pos] == target, pos, -1)
+
+    def centres(self, keys: np.ndarray) -> np.ndarray:
+        return _centres(keys, self.width, self.h)
+
+
+def _centres(keys: np.ndarray, width: int, h: float) -> np.ndarray:
+    """Centres (m, 2) of the pixels of side ``h`` with keys row * ``width`` + column."""
+    return np.column_stack(((keys // width + 0.5) * h, (keys % width + 0.5) * h))
+
+
+def _dedupe(q: np.ndarray) -> np.ndarray:
+    """``q`` with points that project within :data:`DEDUPE` of each other (deep cracks) once,
+    in row order."""
+    grid = np.round(q / DEDUPE).astype(np.int64)
+    grid -= grid.min(axis=0) if len(grid) else 0
+    key = grid[:, 0] * (int(grid[:, 1].max(initial=0)) + 1) + grid[:, 1]
+    return q[np.unique(key, return_index=True)[1]]
+
+
+def _open_mask(q: np.ndarray, h: float, rho: float) -> tuple[_Mask, cKDTree]:
+    """Pixels of side ``h`` whose centre lies within ``rho`` of a point of ``q``, and the tree
+    of the shifted points (which also gathers the width stations' points)."""
+    # Candidate pixels around each point's pixel: only offsets whose centre can come within
+    # rho of some point of the home pixel.
+    k = int(math.ceil(rho / h)) + 1
+    ij = np.floor(q / h).astype(np.int64)
+    lo = ij.min(axis=0) - k - 2
+    ij -= lo
+    width = int(ij[:, 1].max()) + k + 3
+    di, dj = np.meshgrid(np.arange(-k, k + 1), np.arange(-k, k + 1), indexing="ij")
+    gap = np.maximum(np.abs(di) - 0.5, 0.0) ** 2 + np.maximum(np.abs(dj) - 0.5, 0.0) ** 2
+    offsets = (di * width + dj)[gap * h * h <= (rho * (1 + 1e-6)) ** 2]
+    base = np.unique(ij[:, 0] * width + ij[:, 1])
+    cand = np.unique((base[:, None] + offsets[None, :]).ravel())
+    shift = lo * h
+    centres = _centres(cand, width, h)
+    tree = cKDTree(q - shift)
+    near = tree.query(centres, distance_upper_bound=rho * (1 + 1e-9), workers=_workers(cand.size))[
+        0
+    ]
+    keep = np.isfinite(near)
+    return _Mask(cand[keep], centres[keep], width, h, shift), tree
+
+
+def _edge_distance(mask: _Mask) -> np.ndarray:
+    """Distance of each open pixel's centre to the mask edge: to the nearest closed pixel
+    next to an open one, less half a pixel."""
+    four = np.array([1, -1, mask.width, -mask.width])
+    ring = (mask.keys[:, None] + four[None, :]).ravel()
+    ring = np.unique(ring[mask.lookup(ring) < 0])
+    return (
+        cKDTree(mask.centres(ring)).query(mask.xy, workers=_workers(mask.keys.size))[0]
+        - 0.5 * mask.h
+    )
+
+
+def _pixel_graph(mask: _Mask) -> csr_matrix:
+    """8-neighbour graph of the open pixels, edges weighted by length, plus a bridge from every
+    other component to the largest one (from the pixel nearest to it, the first of equals)."""
+    m, h, width = mask.keys.size, mask.h, mask.width
+    rows, cols, lens = [], [], []
+    for off, length in ((1, h), (width, h), (width + 1, h * math.sqrt(2)), (width - 1, h * 2**0.5)):
+        nb = mask.lookup(mask.keys + off)
+        ok = nb >= 0
+        rows.append(np.flatnonzero(ok))
+        cols.append(nb[ok])
+        lens.append(np.full(int(ok.sum()), length))
+    r, c, ln = np.concatenate(rows), np.concatenate(cols), np.concatenate(lens)
+    graph = csr_matrix((ln, (r, c)), shape=(m, m))
+    n_comp, comp = connected_components(graph, directed=False)
+    if n_comp == 1:
+        return graph
+    main = np.argmax(np.bincount(comp))
+    in_main = np.flatnonzero(comp == main)
+    others = np.flatnonzero(comp != main)
+    d_o, j_o = cKDTree(mask.xy[in_main]).query(mask.xy[others])
+    by = np.lexsort((d_o, comp[others]))
+    sel = by[np.r_[True, np.diff(comp[others][by]) != 0]]
+    r = np.concatenate([r, others[sel]])
+    c = np.concatenate([c, in_main[j_o[sel]]])
+    ln = np.concatenate([ln, d_o[sel]])
+    return csr_matrix((ln, (r, c)), shape=(m, m))
+
+
+def _mid_path(graph: csr_matrix, cost: csr_matrix) -> np.ndarray:
+    """Pixels of the cheapest path by ``cost`` between the ends of the geodesic diameter of
+    ``graph`` (two Dijkstra sweeps)."""
+    d0 = dijkstra(graph, directed=False, indices=0)
+    a = int(np.argmax(d0))
+    b = int(np.argmax(dijkstra(graph, directed=False, indices=a)))
+    _, pred = dijkstra(cost, directed=False, indices=a, return_predecessors=True)
+    path = [b]
+    while path[-1] != a:
+        path.append(int(pred[path[-1]]))
+    return np.array(path[::-1])
+
+
+class Skeleton(NamedTuple):
+    """A crack's skeleton (module docstring), in the shifted coordinates of its ``mask``.
+
+    Attributes:
+        mask: The open pixels.
+        dist: Each open pixel's distance to the mask edge (D).
+        tree: The crack's (deduplicated, shifted) projected points.
+        delta: δ, the larger of the projections' and the points' own spacing.
+        cell: The projections' median nearest-neighbour distance.
+        paths: Pixel indices of the main trace, then of each branch, which starts at the
+            pixel where it joins.
+        attach: For each branch, the path it joins and the position on that path.
+    """
+
+    mask: _Mask
+    dist: np.ndarray
+    tree: cKDTree
+    delta: float
+    cell: float
+    paths: list[np.ndarray]
+    attach: list[tuple[int, int]]
+
+
+def _branches(
+    graph: csr_matrix, cost: csr_matrix, dist: np.ndarray, main: np.ndarray, delta: float
+):
+    """Branch paths (each from the pixel where it joins) and where each joins (module
+    docstring)."""
+    paths, attach = [main], []
+    on = np.full(graph.shape[0], -1, dtype=np.int64)  # path of each skeleton pixel
+    pos = np.zeros(graph.shape[0], dtype=np.int64)
+    on[main], pos[main] = 0, np.arange(main.size)
+    for _ in range(MAX_BRANCHES):
+        skel = np.flatnonzero(on >= 0)
+        far = dijkstra(graph, directed=False, indices=skel, min_only=True)
+        far[~np.isfinite(far)] = -1.0
+        tip = int(np.argmax(far))
+        _, pred, _ = dijkstra(
+            cost, directed=False, indices=skel, min_only=True, return_predecessors=True
+        )
+        path = [tip]
+        while on[path[-1]] < 0 and pred[path[-1]] >= 0:
+            path.append(int(pred[path[-1]]))
+        join = path[-1]
+        if on[join] < 0 or far[tip] - dist[join] < max(BRANCH_MIN, 2 * dist[join] + delta):
+            break
+        branch = np.array(path[::-1])
+        attach.append((int(on[join]), int(pos[join])))
+        on[branch[1:]], pos[branch[1:]] = len(paths), np.arange(1, branch.size)
+        paths.append(branch)
+    return paths, attach
+
+
+def skeleton_2d(q: np.ndarray, spacing: float = 0.0, branches: bool = True) -> Skeleton | None:
+    """The skeleton of projected crack points ``q`` (n, 2) (module docstring); ``spacing``:
+    the points' own spacing in 3D (0: unknown); ``branches``: look for branches. None for
+    fewer than two distinct points."""
+    q = _dedupe(q)
+    n = q.shape[0]
+    if n < 2:
+        return None
+    nn = cKDTree(q).query(q, k=2)[0][:, 1]
+    cell = float(np.median(nn))  # what one point stands for across the crack, seen from above
+    delta = max(cell, spacing)
+    h = min(delta, 0.5 * delta * math.sqrt(max(1.0, 4.0 * n / MAX_PIXELS)))
+    mask, tree = _open_mask(q, h, delta)
+    dist = _edge_distance(mask)
+    graph = _pixel_graph(mask)
+    cost = graph.copy()
+    ends = np.repeat(np.arange(graph.shape[0]), np.diff(graph.indptr))
+    cost.data = graph.data / (0.5 * (dist[ends] + dist[graph.indices])) ** 2
+    main = _mid_path(graph, cost)
+    paths, attach = [main], []
+    if branches:
+        paths, attach = _branches(graph, cost, dist, main, delta)
+    return Skeleton(mask, dist, tree, delta, cell, paths, attach)
+
+
+def _arc(xy: np.ndarray) -> np.ndarray:
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+
+
+def _junctions(sk: Skeleton) -> tuple[list[list[int]], np.ndarray, np.ndarray]:
+    """Per path the positions it is cut at (its ends and where branches join it), and per
+    junction (one per branch) its node (junctions closer than max(2 D, 2 δ) are one) and
+    centre."""
+    cuts = [[0, p.size - 1] for p in sk.paths]
+    points = []
+    for parent, at in sk.attach:
+        cuts[parent].append(at)
+        points.append(sk.mask.xy[sk.paths[parent][at]])
+    cuts = [sorted(set(c)) for c in cuts]
+    if not points:
+        return cuts, np.zeros(0, np.int64), np.zeros((0, 2))
+    points = np.array(points)
+    reach = np.array([max(2 * sk.dist[sk.paths[p][a]], 2 * sk.delta) for p, a in sk.attach])
+    d = np.linalg.norm(points[:, None] - points[None], axis=2)
+    close = csr_matrix(d <= np.maximum(reach[:, None], reach[None]))
+    node = connected_components(close, directed=False)[1]
+    centre = np.array([points[node == j].mean(axis=0) for j in range(node.max() + 1)])
+    return cuts, node, centre
+
+
+def crack_groups(sk: Skeleton, angle: float) -> list[tuple[np.ndarray, int]]:
+    """Pixels of the skeleton and the crack group of each, 0..G-1 (module docstring): traces
+    continuing to within ``angle`` degrees through a junction are one, crossing traces apart,
+    unpaired arms with the longest trace they meet. Returns (pixel indices, group) per arm."""
+    cuts, node, centre = _junctions(sk)
+    xy = sk.mask.xy
+    arms, ends = [], {}  # ends: node -> [(arm, direction)]
+    node_at = {}
+    for k, (parent, at) in enumerate(sk.attach):
+        node_at[(parent, at)] = node[k]
+        node_at[(k + 1, 0)] = node[k]
+    for k, c in enumerate(cuts):
+        for a, b in zip(c[:-1], c[1:], strict=True):
+            pix = sk.paths[k][a : b + 1]
+            arm = len(arms)
+            arms.append(pix)
+            s = _arc(xy[pix])
+            for at, sign in ((a, 1), (b, -1)):
+                j = node_at.get((k, at))
+                if j is None:
+                    continue
+                reach = min(DIRECTION_REACH, s[-1])
+                far = (
+                    pix[np.searchsorted(s, reach)]
+                    if sign > 0
+                    else pix[np.searchsorted(s, s[-1] - reach)]
+                )
+                v = xy[far] - centre[j]
+                ends.setdefault(j, []).append((arm, v / max(float(np.linalg.norm(v)), 1e-12)))
+    length = np.array([_arc(xy[p])[-1] for p in arms])
+    parent = np.arange(len(arms))
+
+    def root(i: int) -> int:
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    def union(i: int, j: int) -> None:
+        ri, rj = root(i), root(j)
+        parent[max(ri, rj)] = min(ri, rj)
+
+    cos = math.cos(math.radians(angle))
+    paired = {}
+    for j, incident in ends.items():
+        pairs = sorted(
+            ((-float(u @ v), a, b) for (a, u), (b, v) in _pairs(incident) if a != b),
+            reverse=True,
+        )
+        taken = set()
+        for c, a, b in pairs:
+            if c >= cos and a not in taken and b not in taken:
+                taken |= {a, b}
+                union(a, b)
+        paired[j] = taken
+    for j, incident in ends.items():
+        arms_here = sorted({a for a, _ in incident})
+        if not paired[j]:
+            for a in arms_here[1:]:
+                union(arms_here[0], a)
+    # Unpaired arms join the longest trace they meet (trace length: its arms' total).
+    total = np.zeros(len(arms))
+    for i in range(len(arms)):
+        total[root(i)] += length[i]
+    for j, incident in ends.items():
+        if not paired[j]:
+            continue
+        best = max(paired[j], key=lambda a: (total[root(a)], -root(a)))
+        for a, _ in incident:
+            if a not in paired[j]:
+                union(best, a)
+    roots = np.array([root(i) for i in range(len(arms))])
+    group = np.unique(roots, return_inverse=True)[1].ravel()
+    return [(pix, int(g)) for pix, g in zip(arms, group, strict=True)]
+
+
+def _pairs(items):
+    for i in range(len(items)):
+        for j in range(i + 1, len(items)):
+            yield items[i], items[j]
