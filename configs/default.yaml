@@ -43,8 +43,7 @@ train:
   negatives: 0.0
   val_fraction: 0.3333333333333333
   crack_balance: 0.0
-  min_crack_precision: 0.5
-  min_point_recall: 0.0
+  point_f1_slack: 0.05
   seed: 0
   device: auto
   threads: 0

@@ -2,11 +2,18 @@
 
 The paper fixed Δ_H, Δ_r and Δ_n by hand (Table V). ``calibrate`` runs the network over whole
 labelled scans it was not trained on and searches Δ_H (within ±0.08 of the model's own, 0.01
-steps), Δ_r, Δ_n, Δ_S and Δ_p, then the trace splitting angle, for the most real cracks found
-(cr_det, α = 0.5, pooled over the scans) at a crack precision of at least
-``train.min_crack_precision`` (then the higher cr_pre); choices that reach none are ranked by
-the harmonic mean of the two. Off (0) is tried first for every rule, so a rule is switched on
-only where it ranks higher. The result is a :class:`~pointcrack3d.config.DetectionParams`.
+steps), Δ_r, the gap joining's widest gap, Δ_S, Δ_n and Δ_p, then the trace splitting angle.
+
+**Objective.** Let F* be the best point F1 that a single threshold on the probabilities gives on
+the scans (0.01 steps). A choice is *admissible* when its point F1 (a point is predicted a crack
+point when it lies in a kept crack) is at least F* − ``train.point_f1_slack``: the crack
+instances may not cost much more point accuracy than that. Admissible choices are ranked by
+the **crack score**, the harmonic mean of cr_det, cr_con and cr_pre (α = 0.5, pooled over the
+scans): it is high only when most real cracks are found, each as one instance, and few
+instances are false, so that the crack count is near the real one. Choices that are not
+admissible rank below, by point F1. Off (0) is tried first for every rule, so a rule is
+switched on only where it ranks higher. The result is a
+:class:`~pointcrack3d.config.DetectionParams`.
 """
 
 from __future__ import annotations
@@ -22,18 +29,23 @@ from pointcrack3d.cloud import PointCloud
 from pointcrack3d.config import Config, DetectionParams
 from pointcrack3d.dataset import with_instances
 from pointcrack3d.errors import BadInputError, ConfigError
+from pointcrack3d.metrics import best_threshold
 from pointcrack3d.model.file import ModelBundle
 
 #: Δ_r tried when a model's detection parameters are chosen and ``detect.radius`` is not set:
 #: the paper's first, so it wins ties.
 CALIBRATION_RADII = (0.04, 0.03, 0.02)
+#: Gap joining's widest gap in metres (0 = off, tried first).
+CALIBRATION_GAPS = (0.0, 0.1, 0.2)
 #: Δ_S - Δ_H tried (0 = no seeded growth, tried first).
-CALIBRATION_SEED_STEPS = (0.0, 0.05, 0.1, 0.15)
+CALIBRATION_SEED_STEPS = (0.0, 0.05)
 #: Δ_n tried when ``detect.min_points`` is not set: the paper's first, so it wins ties.
-CALIBRATION_MIN_POINTS = (20, 15, 10, 5)
+CALIBRATION_MIN_POINTS = (20, 10, 5, 50, 100)
 #: Trace splitting angles ``calibrate`` tries with the values it chose (0 = off; tried first,
 #: so it stays off unless splitting ranks higher).
 CALIBRATION_SPLIT_ANGLES = (0.0, 30.0, 45.0, 60.0)
+#: Names of :func:`_table_counts`' counts, in order.
+COUNTS = ("n_true", "n_detected", "n_pred", "n_pred_hit", "tp", "con_sum", "n_kept_points")
 
 
 def _cluster_table(truth: np.ndarray, ids: np.ndarray, means: np.ndarray) -> dict[str, Any]:
@@ -57,49 +69,66 @@ def _cluster_table(truth: np.ndarray, ids: np.ndarray, means: np.ndarray) -> dic
 
 
 def _table_counts(table: dict[str, Any], min_mean_prob: float, min_points: int = 1) -> np.ndarray:
-    """n_true, n_detected, n_pred, n_pred_hit and crack points kept, with clusters of fewer
-    than ``min_points`` points or whose mean probability is below ``min_mean_prob`` (> 0)
-    dropped: the counts :func:`crack_metrics` and :func:`point_metrics` give on the kept ids,
-    from one table for every Δ_n at or above the clustering's and every Δ_p."""
+    """The :data:`COUNTS` with clusters of fewer than ``min_points`` points or whose mean
+    probability is below ``min_mean_prob`` (> 0) dropped: the counts :func:`crack_metrics`
+    and :func:`point_metrics` give on the kept ids (``con_sum``: the sum over detected cracks
+    of 1 / the instances hitting each), from one table for every Δ_n at or above the
+    clustering's and every Δ_p."""
     kept = table["sizes"] >= max(int(min_points), 1)
     kept[0] = False
     if min_mean_prob > 0:
         kept &= table["means"] >= min_mean_prob
     hit = kept[table["hit_cluster"]]
+    _, per_crack = np.unique(table["hit_crack"][hit], return_counts=True)
     return np.array(
         [
             table["n_true"],
-            np.unique(table["hit_crack"][hit]).size,
+            per_crack.size,
             np.count_nonzero(kept),
             np.unique(table["hit_cluster"][hit]).size,
             table["overlap"][kept[table["cluster"]]].sum(),
+            (1.0 / per_crack).sum(),
+            table["sizes"][kept].sum(),
         ],
         dtype=np.float64,
     )
 
 
-def _rank(
-    det: float, pre: float, f1: float, recall: float, min_precision: float, min_recall: float
-) -> tuple:
-    """How a choice of detection values ranks (higher is better): those reaching
-    ``min_precision`` and a point recall of ``min_recall`` by cr_det, then cr_pre; then those
-    reaching ``min_precision`` alone, the same way; last those that do not, by crack F1."""
-    if pre >= min_precision and det > 0:
-        return (2 if recall >= min_recall else 1, det, pre)
-    return (0, f1, 0.0)
+def _harmonic(*values: float) -> float:
+    return len(values) / sum(1.0 / v for v in values) if min(values) > 0 else 0.0
 
 
 def _scores(counts: np.ndarray, n_crack_points: int) -> dict[str, float]:
-    """cr_det, cr_pre, crack F1 and point recall from :func:`_table_counts`' counts."""
-    det = float(counts[1] / counts[0]) if counts[0] else 0.0
-    pre = float(counts[3] / counts[2]) if counts[2] else 0.0
-    f1 = 2 * det * pre / (det + pre) if det + pre > 0 else 0.0
-    recall = float(counts[4] / n_crack_points) if n_crack_points else 0.0
-    return {"cr_det": det, "cr_pre": pre, "crack_f1": f1, "recall": recall}
+    """cr_det, cr_con, cr_pre, the crack score, and point recall and F1 from
+    :func:`_table_counts`' counts."""
+    c = dict(zip(COUNTS, counts, strict=True))
+    det = float(c["n_detected"] / c["n_true"]) if c["n_true"] else 0.0
+    con = float(c["con_sum"] / c["n_detected"]) if c["n_detected"] else 0.0
+    pre = float(c["n_pred_hit"] / c["n_pred"]) if c["n_pred"] else 0.0
+    tp, predicted = float(c["tp"]), float(c["n_kept_points"])
+    return {
+        "cr_det": det,
+        "cr_con": con,
+        "cr_pre": pre,
+        "crack_score": _harmonic(det, con, pre),
+        "recall": tp / n_crack_points if n_crack_points else 0.0,
+        "point_f1": 2 * tp / (predicted + n_crack_points) if predicted + n_crack_points else 0.0,
+    }
 
 
-def _key(s: dict[str, float], min_precision: float, min_recall: float) -> tuple:
-    return _rank(s["cr_det"], s["cr_pre"], s["crack_f1"], s["recall"], min_precision, min_recall)
+def _key(s: dict[str, float], floor: float) -> tuple:
+    """How scores rank (higher is better; module docstring): admissible ones (point F1 at
+    least ``floor``) by the crack score, then the others by point F1."""
+    if s["point_f1"] >= floor:
+        return (1, s["crack_score"], s["point_f1"])
+    return (0, s["point_f1"], s["crack_score"])
+
+
+def point_f1_floor(clouds: Sequence[PointCloud], probs: Sequence[np.ndarray], slack: float):
+    """F* (the best single-threshold point F1 over the clouds, pooled) and F* - ``slack``."""
+    truth = np.concatenate([c.instance > 0 for c in clouds])
+    best = best_threshold(truth, np.concatenate(probs))[1]
+    return best, best - slack
 
 
 def _candidate_parts(clouds, probs, lowest: float) -> list[tuple]:
@@ -112,47 +141,62 @@ def _candidate_parts(clouds, probs, lowest: float) -> list[tuple]:
     return parts
 
 
+class Grid(dict):
+    """The values a search tries: ``radii``, ``gaps``, ``seed_steps`` and ``min_points``
+    (sequences, tried in that order; the first of equals wins), with the defaults of this
+    module for those not given."""
+
+    def __init__(self, **given: Any) -> None:
+        super().__init__(
+            radii=(0.04,), gaps=(0.0,), seed_steps=CALIBRATION_SEED_STEPS, min_points=(20,)
+        )
+        unknown = set(given) - set(self)
+        if unknown:
+            raise ConfigError(f"unknown search values {sorted(unknown)}")
+        self.update({k: tuple(np.atleast_1d(v).tolist()) for k, v in given.items()})
+        if not self["min_points"] or min(self["min_points"]) < 1:
+            raise ConfigError(f"min_points must be integers >= 1, got {given.get('min_points')!r}")
+
+
 def choose_detection_parameters(
     clouds: Sequence[PointCloud],
     probs: Sequence[np.ndarray],
     base: float,
-    radii: Sequence[float] = (0.04,),
-    min_points: int | Sequence[int] = 20,
-    min_precision: float = 0.5,
-    seed_steps: Sequence[float] = CALIBRATION_SEED_STEPS,
-    min_recall: float = 0.0,
+    grid: Grid | None = None,
+    slack: float = 0.05,
 ) -> tuple[DetectionParams, dict[str, float]]:
-    """The Δ_H, Δ_r, Δ_n, Δ_S and Δ_p that find the most cracks at a crack precision of
-    ``min_precision``.
+    """The Δ_H, Δ_r, gap, Δ_S, Δ_n and Δ_p that rank highest (module docstring).
 
-    Tries every Δ_r in ``radii``, Δ_S = Δ_H + each of ``seed_steps`` (a step of 0: no seeded
-    growth), Δ_H within ±0.08 of ``base`` (0.01 steps), every Δ_n in ``min_points`` (one
-    number or several) and Δ_p = 0 (off) or Δ_H + 0.01 ... Δ_H + 0.12, on clouds with known
-    crack instances, ranked as the module docstring says (and by point recall reaching
-    ``min_recall`` first). Remaining ties go to the earlier Δ_r and Δ_S step as given, then
-    the lower Δ_H, then the earlier Δ_n, then the lower Δ_p; where no choice finds a crack,
-    ``base`` with the first Δ_r and Δ_n and neither Δ_S nor Δ_p.
+    Tries every Δ_r, gap and Δ_S = Δ_H + step of ``grid`` (a step of 0: no seeded growth), Δ_H
+    within ±0.08 of ``base`` (0.01 steps), every Δ_n of ``grid`` and Δ_p = 0 (off) or Δ_H +
+    0.01 ... Δ_H + 0.12, on clouds with known crack instances. Remaining ties go to the
+    earlier Δ_r, gap and Δ_S step, then the lower Δ_H, then the earlier Δ_n, then the lower
+    Δ_p; where no choice finds a crack, ``base`` with the first of each and no Δ_S or Δ_p.
 
     Returns:
-        The values, and their ``cr_det``, ``cr_pre``, ``crack_f1`` and point ``recall``.
+        The values, and their scores (:func:`_scores`) with ``best_threshold_f1`` (F*).
     """
     from pointcrack3d.cluster import cluster_cracks, mean_probabilities
 
+    grid = grid if grid is not None else Grid()
+    best_f1, floor = point_f1_floor(clouds, probs, slack)
     thresholds = [h for h in np.round(np.arange(base - 0.08, base + 0.081, 0.01), 2) if 0 < h < 1]
     parts = _candidate_parts(clouds, probs, min(thresholds, default=1.0))
-    n_crack_points = sum(int(np.count_nonzero(t > 0)) for _, _, t in parts)
-    sizes = [int(min_points)] if np.ndim(min_points) == 0 else [int(n) for n in min_points]
-    if not sizes or min(sizes) < 1:
-        raise ConfigError(f"min_points must be integers >= 1, got {min_points!r}")
-    best_key = (0, 0.0, 0.0)
-    best = DetectionParams(float(base), float(radii[0]), sizes[0])
-    best_scores = {"cr_det": 0.0, "cr_pre": 0.0, "crack_f1": 0.0, "recall": 0.0}
-    for radius, step, h in itertools.product(radii, seed_steps, thresholds):
+    n_crack_points = sum(int(np.count_nonzero(c.instance > 0)) for c in clouds)
+    sizes = [int(n) for n in grid["min_points"]]
+    best_key = (-1,)
+    best = DetectionParams(float(base), float(grid["radii"][0]), sizes[0])
+    best_scores = _scores(np.zeros(len(COUNTS)), n_crack_points)
+    for radius, gap, step, h in itertools.product(
+        grid["radii"], grid["gaps"], grid["seed_steps"], thresholds
+    ):
         seed = float(round(h + step, 2)) if step > 0 else 0.0
         if seed > 1:  # no point could be a seed: nothing found
             continue
         # Clusters at the smallest Δ_n; a larger one drops the small ones in the table.
-        params = DetectionParams(float(h), float(radius), min(sizes), seed_threshold=seed)
+        params = DetectionParams(
+            float(h), float(radius), min(sizes), seed_threshold=seed, join_gap=float(gap)
+        )
         tables = [
             _cluster_table(truth, ids, mean_probabilities(ids, p))
             for xyz, p, truth in parts
@@ -161,37 +205,30 @@ def choose_detection_parameters(
         for n, dp in itertools.product(
             sizes, [0.0, *np.round(h + np.arange(0.01, 0.121, 0.01), 2)]
         ):
-            counts = sum((_table_counts(t, dp, n) for t in tables), np.zeros(5))
+            if dp > 1:
+                continue
+            counts = sum((_table_counts(t, dp, n) for t in tables), np.zeros(len(COUNTS)))
             scores = _scores(counts, n_crack_points)
-            key = _key(scores, min_precision, min_recall)
-            if key > best_key and dp <= 1:
+            key = _key(scores, floor) if counts[2] else (-1,)
+            if key > best_key:
                 best_key, best_scores = key, scores
                 best = replace(params, min_points=n, min_mean_prob=float(dp))
-    return best, best_scores
+    return best, {**best_scores, "best_threshold_f1": best_f1}
 
 
 def detection_scores(
     clouds: Sequence[PointCloud], probs: Sequence[np.ndarray], params: DetectionParams
 ) -> dict[str, float]:
-    """``cr_det``, ``cr_pre``, ``crack_f1`` and point ``recall`` of detection values on clouds
-    with known crack instances (α = 0.5, pooled over the clouds), as
-    :func:`choose_detection_parameters` scores them."""
-    from pointcrack3d.cluster import cluster_cracks
-    from pointcrack3d.metrics import crack_metrics, pool_instances
+    """The scores of detection values on clouds with known crack instances (α = 0.5, pooled
+    over the clouds), as :func:`choose_detection_parameters` scores them."""
+    from pointcrack3d.cluster import cluster_cracks, mean_probabilities
 
-    pred_all, _ = pool_instances(
-        [cluster_cracks(c.xyz, p, params) for c, p in zip(clouds, probs, strict=True)]
-    )
-    truth_all, _ = pool_instances([cloud.instance for cloud in clouds])
-    m = crack_metrics(truth_all, pred_all)
-    det, pre = float(np.nan_to_num(m["cr_det"])), float(np.nan_to_num(m["cr_pre"]))
-    crack = truth_all > 0
-    return {
-        "cr_det": det,
-        "cr_pre": pre,
-        "crack_f1": 2 * det * pre / (det + pre) if det + pre > 0 else 0.0,
-        "recall": float(np.count_nonzero(pred_all[crack])) / max(1, int(crack.sum())),
-    }
+    counts = np.zeros(len(COUNTS))
+    for c, p in zip(clouds, probs, strict=True):
+        ids = cluster_cracks(c.xyz, p, params).astype(np.int64)
+        truth = c.instance.astype(np.int64)
+        counts += _table_counts(_cluster_table(truth, ids, mean_probabilities(ids, p)), 0.0)
+    return _scores(counts, sum(int(np.count_nonzero(c.instance > 0)) for c in clouds))
 
 
 def _split_choice(
@@ -199,8 +236,7 @@ def _split_choice(
     probs: Sequence[np.ndarray],
     params: DetectionParams,
     angles: Sequence[float],
-    min_precision: float,
-    min_recall: float,
+    floor: float,
 ) -> tuple[float, dict[str, dict[str, float]]]:
     """The trace splitting angle among ``angles`` that ranks highest with ``params`` (ties:
     the earlier angle), and every angle's scores keyed by the angle."""
@@ -208,7 +244,7 @@ def _split_choice(
     for angle in angles:
         s = detection_scores(clouds, probs, replace(params, split_angle=float(angle)))
         scores[f"{float(angle):g}"] = s
-        key = _key(s, min_precision, min_recall)
+        key = _key(s, floor)
         if best_key is None or key > best_key:
             best, best_key = float(angle), key
     return best, scores
@@ -229,15 +265,16 @@ def calibrate_detection(
 
     Runs the network over each cloud (crack instances known) and keeps the
     :func:`choose_detection_parameters` around the model's threshold, with ``config.detect``'s
-    Δ_r and Δ_n where given (else each of :data:`CALIBRATION_RADII` and
-    :data:`CALIBRATION_MIN_POINTS`), then the trace splitting angle that ranks highest with
-    them (``config.detect.split_angle``, or each of :data:`CALIBRATION_SPLIT_ANGLES`). The
-    values are chosen at ``config.detect``'s stride and points per tile, which they keep.
+    Δ_r, gap and Δ_n where given (else each of :data:`CALIBRATION_RADII`,
+    :data:`CALIBRATION_GAPS` and :data:`CALIBRATION_MIN_POINTS`), then the trace splitting
+    angle that ranks highest with them (``config.detect.split_angle``, or each of
+    :data:`CALIBRATION_SPLIT_ANGLES`). The values are chosen at ``config.detect``'s stride
+    and points per tile, which they keep.
 
     Returns:
         The values, and the calibration record: their scores (every angle's under
-        ``split_angles`` where several were tried), the centre, the number of real cracks and
-        the crack precision and point recall asked for.
+        ``split_angles`` where several were tried), F*, the slack, the centre and the number
+        of real cracks.
     """
     from pointcrack3d.detect import predict_cloud, resolve_device
 
@@ -246,28 +283,27 @@ def calibrate_detection(
     device = resolve_device(dc.device)
     probs = [predict_cloud(c, bundle, device=device, **tiles) for c in clouds]
     base = _centre(bundle)
-    radii = CALIBRATION_RADII if dc.radius is None else (dc.radius,)
-    sizes = CALIBRATION_MIN_POINTS if dc.min_points is None else (dc.min_points,)
-    min_precision, min_recall = config.train.min_crack_precision, config.train.min_point_recall
-    params, scores = choose_detection_parameters(
-        clouds, probs, base, radii, sizes, min_precision, min_recall=min_recall
+    grid = Grid(
+        radii=CALIBRATION_RADII if dc.radius is None else dc.radius,
+        gaps=CALIBRATION_GAPS if dc.join_gap is None else dc.join_gap,
+        min_points=CALIBRATION_MIN_POINTS if dc.min_points is None else dc.min_points,
     )
+    slack = config.train.point_f1_slack
+    params, scores = choose_detection_parameters(clouds, probs, base, grid, slack)
+    if dc.join_angle is not None:
+        params = replace(params, join_angle=dc.join_angle)
+    floor = scores["best_threshold_f1"] - slack
     angles = CALIBRATION_SPLIT_ANGLES if dc.split_angle is None else (float(dc.split_angle),)
     if angles != (0.0,):  # off, as asked: nothing more to score
-        angle, by_angle = _split_choice(clouds, probs, params, angles, min_precision, min_recall)
+        angle, by_angle = _split_choice(clouds, probs, params, angles, floor)
         params = replace(params, split_angle=angle)
-        scores = dict(by_angle[f"{angle:g}"])
+        scores = {**by_angle[f"{angle:g}"], "best_threshold_f1": scores["best_threshold_f1"]}
         if len(angles) > 1:
             scores["split_angles"] = by_angle
     params = replace(params, stride=dc.stride, n_points=dc.n_points)
     n_cracks = int(sum(np.unique(c.instance[c.instance > 0]).size for c in clouds))
-    record = {
-        **scores,
-        "tile_threshold": base,
-        "val_cracks": n_cracks,
-        "min_crack_precision": float(min_precision),
-        "min_point_recall": float(min_recall),
-    }
+    record = {**scores, "point_f1_slack": float(slack), "tile_threshold": base}
+    record["val_cracks"] = n_cracks
     return params, record
 
 

@@ -95,10 +95,9 @@ class TrainConfig:
             :data:`MAX_CRACK_WEIGHT`], n_median being the median crack size of the training
             scans, so thin, short cracks count for more than their few points; surface points
             weigh 1. 0 = every point alike (the paper).
-        min_crack_precision: After training, Δ_H and Δ_p are chosen on the validation scans
-            to find the most cracks with at least this crack precision (not in the paper).
-        min_point_recall: ... and, where some choice reaches it as well, at least this point
-            recall (share of the crack points in a predicted crack; 0 = any).
+        point_f1_slack: The detection values are chosen (``calibrate``, and after training on
+            the validation scans) among those whose point F1 is at least the best
+            single-threshold point F1 less this (not in the paper).
         seed: Seed of every random choice in training.
         device: "cpu", "cuda" or "auto".
         threads: Torch threads (0 = leave torch's default).
@@ -119,8 +118,7 @@ class TrainConfig:
     negatives: float = 0.0
     val_fraction: float = 1 / 3
     crack_balance: float = 0.0
-    min_crack_precision: float = 0.5
-    min_point_recall: float = 0.0
+    point_f1_slack: float = 0.05
     seed: int = 0
     device: str = "auto"
     threads: int = 0

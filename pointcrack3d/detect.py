@@ -212,12 +212,15 @@ def detect_cloud(
 
 
 def detection_outputs(out_dir: str | Path, stem: str, suffix: str) -> dict[str, Path]:
-    """The files ``detect`` writes for one scan: labelled cloud, crack table CSV and JSON."""
+    """The files ``detect`` writes for one scan: labelled cloud, crack table CSV and JSON, and
+    the traces as GeoJSON and DXF."""
     out = Path(out_dir)
     return {
         "cloud": out / f"{stem}.cracks{suffix}",
         "csv": out / f"{stem}.cracks.csv",
         "json": out / f"{stem}.cracks.json",
+        "geojson": out / f"{stem}.cracks.geojson",
+        "dxf": out / f"{stem}.cracks.dxf",
     }
 
 
@@ -228,9 +231,10 @@ def write_detection(
     *,
     overwrite: bool = False,
 ) -> PointCloud:
-    """Write the labelled cloud (every input point and attribute + crack_prob, crack_id) and
-    the crack table; return the labelled cloud."""
+    """Write the labelled cloud (every input point and attribute + crack_prob, crack_id), the
+    crack table and the traces (those of ``outputs`` given); return the labelled cloud."""
     from pointcrack3d.io import write_cloud
+    from pointcrack3d.io.traces import write_dxf, write_geojson
     from pointcrack3d.measure import write_crack_table
 
     labelled = cloud.with_fields(
@@ -239,4 +243,8 @@ def write_detection(
     )
     write_cloud(labelled, outputs["cloud"], overwrite=overwrite)
     write_crack_table(detection.cracks, outputs["csv"], outputs["json"], overwrite=overwrite)
+    if "geojson" in outputs:
+        write_geojson(detection.cracks, outputs["geojson"], overwrite=overwrite)
+    if "dxf" in outputs:
+        write_dxf(detection.cracks, outputs["dxf"], overwrite=overwrite)
     return labelled

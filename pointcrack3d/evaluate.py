@@ -63,6 +63,17 @@ def read_true_widths(path: str | Path) -> dict[int, float]:
         BadInputError: The file is missing or unreadable, lacks a column, or holds an id or
             width that is not a number (negative widths and repeated ids included).
     """
+    return _read_column(path, "width_max_m", required=True)
+
+
+def read_true_lengths(path: str | Path) -> dict[int, float]:
+    """Length in metres of each real crack (branches included), by crack id, from the
+    ``length_m`` column of a crack table as :func:`read_true_widths` reads it; empty when the
+    table has no such column."""
+    return _read_column(path, "length_m", required=False)
+
+
+def _read_column(path: str | Path, column: str, required: bool) -> dict[int, float]:
     import csv
     import json
 
@@ -77,20 +88,22 @@ def read_true_widths(path: str | Path) -> dict[int, float]:
             records = list(csv.DictReader(text.splitlines()))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, csv.Error) as exc:
         raise BadInputError(path, f"cannot read the crack table: {exc}") from exc
+    if not required and records and column not in records[0]:
+        return {}
     out: dict[int, float] = {}
     for n, rec in enumerate(records, start=1):
-        missing = [k for k in ("id", "width_max_m") if rec.get(k) in (None, "")]
+        missing = [k for k in ("id", column) if rec.get(k) in (None, "")]
         if missing:
             raise BadInputError(path, f"row {n} has no {' or '.join(missing)}")
         try:
-            cid, width = float(rec["id"]), float(rec["width_max_m"])
+            cid, value = float(rec["id"]), float(rec[column])
         except (TypeError, ValueError):
-            raise BadInputError(path, f"row {n}: id and width_max_m must be numbers") from None
-        if cid != int(cid) or not np.isfinite(width) or width < 0:
-            raise BadInputError(path, f"row {n}: bad id {rec['id']!r} or width {width!r}")
+            raise BadInputError(path, f"row {n}: id and {column} must be numbers") from None
+        if cid != int(cid) or not np.isfinite(value) or value < 0:
+            raise BadInputError(path, f"row {n}: bad id {rec['id']!r} or {column} {value!r}")
         if int(cid) in out:
             raise BadInputError(path, f"crack id {int(cid)} appears twice")
-        out[int(cid)] = width
+        out[int(cid)] = value
     return out
 
 

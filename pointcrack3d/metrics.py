@@ -32,7 +32,14 @@ import numpy as np
 from pointcrack3d.errors import BadInputError
 from pointcrack3d.io.atomic import atomic_path
 
-__all__ = ["crack_metrics", "point_metrics", "pool_instances", "real_crack_hits", "write_metrics"]
+__all__ = [
+    "best_threshold",
+    "crack_metrics",
+    "point_metrics",
+    "pool_instances",
+    "real_crack_hits",
+    "write_metrics",
+]
 
 
 def _ratio(num: float, den: float) -> float:
@@ -93,6 +100,25 @@ def point_metrics(truth: np.ndarray, pred: np.ndarray) -> dict[str, float]:
         "fn": fn,
         "tn": tn,
     }
+
+
+def best_threshold(truth: np.ndarray, probs: np.ndarray) -> tuple[float, float]:
+    """The probability threshold (0.01 steps) with the best point F1, and that F1.
+
+    Ties go to the lowest threshold (more recall), as missed cracks cost more than false ones.
+    """
+    truth = np.asarray(truth).reshape(-1) > 0
+    probs = np.asarray(probs, dtype=np.float64).reshape(-1)
+    grid = np.round(np.arange(0.01, 1.0, 0.01), 2)
+    bins = np.clip(np.floor(probs * 100 + 1e-9).astype(np.int64), 0, 100)
+    pos = np.bincount(bins[truth], minlength=101)[::-1].cumsum()[::-1]  # count of >= bin
+    neg = np.bincount(bins[~truth], minlength=101)[::-1].cumsum()[::-1]
+    k = np.arange(1, 100)
+    tp, fp = pos[k], neg[k]
+    fn = truth.sum() - tp
+    f1 = np.where(tp > 0, 2 * tp / np.maximum(2 * tp + fp + fn, 1), 0.0)
+    i = int(np.argmax(f1))
+    return float(grid[i]), float(f1[i])
 
 
 def _checked(true_instance, pred_ids, alpha) -> tuple[np.ndarray, np.ndarray, float]:

@@ -26,6 +26,7 @@ from pointcrack3d.cloud import PointCloud
 from pointcrack3d.config import Config, DetectionParams, config_to_dict, save_config
 from pointcrack3d.dataset import TileSet, prepare_data
 from pointcrack3d.errors import BadInputError, PointCrackError
+from pointcrack3d.metrics import best_threshold
 from pointcrack3d.model.file import ModelBundle, save_model
 
 LOG_COLUMNS = (
@@ -98,25 +99,6 @@ def _evaluate(model, tiles: TileSet, config: Config, device) -> dict[str, float]
         "threshold": threshold,
         "best_f1": best_f1,
     }
-
-
-def best_threshold(truth: np.ndarray, probs: np.ndarray) -> tuple[float, float]:
-    """The probability threshold (0.01 steps) with the best point F1, and that F1.
-
-    Ties go to the lowest threshold (more recall), as missed cracks cost more than false ones.
-    """
-    truth = np.asarray(truth).reshape(-1) > 0
-    probs = np.asarray(probs, dtype=np.float64).reshape(-1)
-    grid = np.round(np.arange(0.01, 1.0, 0.01), 2)
-    bins = np.clip(np.floor(probs * 100 + 1e-9).astype(np.int64), 0, 100)
-    pos = np.bincount(bins[truth], minlength=101)[::-1].cumsum()[::-1]  # count of >= bin
-    neg = np.bincount(bins[~truth], minlength=101)[::-1].cumsum()[::-1]
-    k = np.arange(1, 100)
-    tp, fp = pos[k], neg[k]
-    fn = truth.sum() - tp
-    f1 = np.where(tp > 0, 2 * tp / np.maximum(2 * tp + fp + fn, 1), 0.0)
-    i = int(np.argmax(f1))
-    return float(grid[i]), float(f1[i])
 
 
 def _open_run(out: Path, resume: bool, init, config: Config):

@@ -76,10 +76,11 @@ def test_train_writes_the_run_folder(trained):
     assert cal["tile_threshold"] == float(best["val_threshold"]) and cal["val_cracks"] >= 1
     d = bundle.detection
     h, dp, ds, r, n = d.threshold, d.min_mean_prob, d.seed_threshold, d.radius, d.min_points
-    if cal["crack_f1"] > 0:
+    if cal["crack_score"] > 0:
         assert abs(h - cal["tile_threshold"]) <= 0.08 + 1e-9 and (dp == 0 or h < dp <= h + 0.12)
-        assert ds == 0 or h < ds <= h + 0.15 + 1e-9
-        assert r in (0.04, 0.03, 0.02) and n in (20, 15, 10, 5)
+        assert ds == 0 or h < ds <= h + 0.05 + 1e-9
+        assert r in (0.04, 0.03, 0.02) and n in (20, 10, 5, 50, 100)
+        assert d.join_gap in (0.0, 0.1, 0.2)
     else:  # nothing found on validation: the tile threshold, the paper's Δ_r and Δ_n, no Δ_S
         assert (h, dp, ds, r, n) == (cal["tile_threshold"], 0.0, 0.0, 0.04, 20)
 
@@ -150,15 +151,14 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     assert "no trace splitting" in capsys.readouterr().out
     assert load_model(again).detection.split_angle == 0.0
     assert "split_angles" not in load_model(again).meta["calibration"]  # nothing to choose
-    # the crack precision and point recall asked for are recorded
-    argv_floors = ["--min-crack-precision", "0.6", "--set", "train.min_point_recall=1.01"]
-    argv_floors += ["--overwrite"]
-    assert main(argv_again + argv_floors + _set_args(SMALL)) == 0
+    # the point F1 slack asked for is recorded; a floor no choice reaches is said
+    argv_slack = ["--point-f1-slack", "0", "--join-gap", "0.1", "--overwrite"]
+    assert main(argv_again + argv_slack + _set_args(SMALL)) == 0
     asked = load_model(again).meta["calibration"]
-    assert (asked["min_crack_precision"], asked["min_point_recall"]) == (0.6, 1.01)
-    # a floor no choice can reach is said
+    assert asked["point_f1_slack"] == 0.0 and load_model(again).detection.join_gap == 0.1
     printed = capsys.readouterr().out
-    assert "no choice reached the point recall asked for (1.01)" in printed
+    missed = asked["point_f1"] < asked["best_threshold_f1"]
+    assert ("no choice kept the point F1 within 0 of the best" in printed) == missed
     # an existing output is not replaced without --overwrite; a scan without labels is an error
     assert main(argv) == 1
     assert "exists" in capsys.readouterr().err

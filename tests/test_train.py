@@ -219,13 +219,13 @@ def test_model_file_carries_typed_detection_values(tmp_path):
         assert str(bad) in str(err.value) and "\n" not in str(err.value)
 
 
-def _choose(*args, **kwargs) -> dict:
+def _choose(clouds, probs, base, slack=0.05, **grid) -> dict:
     """choose_detection_parameters' values and scores as one mapping."""
     from dataclasses import asdict
 
-    from pointcrack3d.calibrate import choose_detection_parameters
+    from pointcrack3d.calibrate import Grid, choose_detection_parameters
 
-    params, scores = choose_detection_parameters(*args, **kwargs)
+    params, scores = choose_detection_parameters(clouds, probs, base, Grid(**grid), slack)
     return {**asdict(params), "scores": scores, "params": params}
 
 
@@ -233,82 +233,94 @@ def _chosen(result: dict) -> tuple:
     return tuple(result[k] for k in ("threshold", "min_mean_prob"))
 
 
-def test_detection_parameters_chosen_for_the_crack_f1():
+def _cloud(xyz: np.ndarray, instance) -> PointCloud:
+    instance = np.asarray(instance, dtype=np.int32)
+    return PointCloud(xyz=xyz, labels=(instance > 0).astype(np.int32), instance=instance)
+
+
+LINE = np.column_stack([np.arange(30) * 0.01, np.zeros(30), np.zeros(30)])
+
+
+def test_detection_parameters_chosen_for_the_crack_score():
     # Two cracks (30 points each, prob 0.6) and a false blob (30 points, prob 0.515), 1 m apart.
-    line = np.column_stack([np.arange(30) * 0.01, np.zeros(30), np.zeros(30)])
-    xyz = np.vstack([line, line + [1, 0, 0], line + [2, 0, 0]])
-    instance = np.repeat([1, 2, 0], 30).astype(np.int32)
+    xyz = np.vstack([LINE, LINE + [1, 0, 0], LINE + [2, 0, 0]])
+    cloud = _cloud(xyz, np.repeat([1, 2, 0], 30))
     probs = np.repeat([0.6, 0.6, 0.515], 30)
-    cloud = PointCloud(xyz=xyz, labels=(instance > 0).astype(np.int32), instance=instance)
     got = _choose([cloud], [probs], base=0.5)
     # Δ_H = 0.42 keeps the blob unless Δ_p > 0.515: the first (lowest) perfect choice, without
     # seeded growth (tried first) and at the one Δ_r given.
     assert _chosen(got) == (0.42, 0.52) and (got["seed_threshold"], got["radius"]) == (0, 0.04)
-    assert got["scores"] == {"cr_det": 1.0, "cr_pre": 1.0, "crack_f1": 1.0, "recall": 1.0}
+    assert got["scores"] == {
+        "cr_det": 1.0, "cr_con": 1.0, "cr_pre": 1.0, "crack_score": 1.0, "recall": 1.0,
+        "point_f1": 1.0, "best_threshold_f1": 1.0,
+    }  # fmt: skip
     assert got["min_points"] == 20
     # A third, faint crack like the blob: keeping it (Δ_p off) finds all three cracks at crack
-    # precision 3/4; dropping both finds 2/3 at precision 1.
-    xyz4 = np.vstack([xyz, line + [3, 0, 0]])
-    instance4 = np.concatenate([instance, np.full(30, 3, np.int32)])
-    cloud4 = PointCloud(xyz=xyz4, labels=(instance4 > 0).astype(np.int32), instance=instance4)
+    # precision 3/4 (crack score 3 / (1 + 1 + 4/3) = 0.9); dropping both finds 2/3 at
+    # precision 1 (0.857).
+    cloud4 = _cloud(np.vstack([xyz, LINE + [3, 0, 0]]), np.repeat([1, 2, 0, 3], 30))
     probs4 = np.concatenate([probs, np.full(30, 0.515)])
     got = _choose([cloud4], [probs4], base=0.5)
     assert _chosen(got) == (0.42, 0.0) and got["scores"]["cr_pre"] == 0.75
-    assert got["scores"]["cr_det"] == 1.0 and got["scores"]["recall"] == 1.0
-    got = _choose([cloud4], [probs4], 0.5, min_precision=0.8)
-    assert _chosen(got) == (0.42, 0.52) and got["scores"]["cr_pre"] == 1.0
-    assert got["scores"]["cr_det"] == 2 / 3 and got["scores"]["recall"] == 2 / 3
+    assert got["scores"]["crack_score"] == pytest.approx(0.9)
+    assert got["scores"]["point_f1"] == pytest.approx(180 / 210)
     # Nothing found at any choice: the base threshold, the first Δ_r, no Δ_S or Δ_p.
     got = _choose([cloud], [np.zeros(90)], base=0.5, radii=(0.03, 0.02))
     assert _chosen(got) == (0.5, 0.0) and (got["seed_threshold"], got["radius"]) == (0, 0.03)
-    assert got["scores"]["crack_f1"] == 0.0
+    assert got["scores"]["crack_score"] == 0.0
 
 
-def test_detection_parameters_reach_the_point_recall_asked_for_where_they_can():
-    # Along lines of points 1 cm apart, 1 m apart: crack A (30 points, 0.6); crack B, 15
-    # points at 0.6 then 15 at 0.44; a false blob of 30 points at 0.44, every third at 0.9
-    # (3 cm apart: single points above 0.44 at Δ_r 0.015, and a mean above B's). No seeded
-    # growth, which would split the blob at its single points.
-    line = np.column_stack([np.arange(30) * 0.01, np.zeros(30), np.zeros(30)])
-    xyz = np.vstack([line, line + [1, 0, 0], line + [2, 0, 0]])
-    instance = np.repeat([1, 2, 0], 30).astype(np.int32)
-    blob = np.where(np.arange(30) % 3 == 0, 0.9, 0.44)
-    probs = np.concatenate([np.full(30, 0.6), np.repeat([0.6, 0.44], 15), blob])
-    cloud = PointCloud(xyz=xyz, labels=(instance > 0).astype(np.int32), instance=instance)
-    args = ([cloud], [probs], 0.5, (0.015,), 5, 0.5, (0.0,))
-    # From Δ_H 0.45 A and half of B, no blob: both cracks at precision 1, recall 45 / 60.
-    got = _choose(*args)
-    assert got["threshold"] == 0.45 and got["min_mean_prob"] == 0.0
-    assert got["scores"] == {"cr_det": 1.0, "cr_pre": 1.0, "crack_f1": 1.0, "recall": 0.75}
-    # Recall 0.8 only up to Δ_H 0.44, where the blob comes too (precision 2 / 3).
-    got = _choose(*args, min_recall=0.8)
-    assert got["threshold"] == 0.42 and got["scores"]["recall"] == 1.0
-    assert got["scores"]["cr_det"] == 1.0 and got["scores"]["cr_pre"] == pytest.approx(2 / 3)
-    # A recall no choice reaches: as without one.
-    again = _choose(*args, min_recall=1.1)
-    assert again["threshold"] == 0.45 and again["scores"]["recall"] == 0.75
+def test_detection_parameters_keep_the_point_f1_near_the_best_single_threshold():
+    # Cracks A and B, 30 points each (0.6) on one line, 6 cm apart; five faint points of A
+    # (0.45) fill the gap. From Δ_H 0.45 the one cluster holds every crack point (point F1 1,
+    # the best single threshold's) but hits A alone; above it, the two cracks come apart at
+    # point F1 120 / 125.
+    xyz = np.vstack([LINE, LINE[:5] + [0.30, 0, 0], LINE + [0.36, 0, 0]])
+    cloud = _cloud(xyz, np.repeat([1, 1, 2], [30, 5, 30]))
+    probs = np.repeat([0.6, 0.45, 0.6], [30, 5, 30])
+    got = _choose([cloud], [probs], 0.5, seed_steps=(0,))
+    assert got["threshold"] == 0.46 and got["scores"]["cr_det"] == 1.0
+    assert got["scores"]["point_f1"] == pytest.approx(120 / 125)
+    assert got["scores"]["best_threshold_f1"] == 1.0
+    # Within 0.01 of the best, only the one cluster is admissible.
+    got = _choose([cloud], [probs], 0.5, slack=0.01, seed_steps=(0,))
+    assert got["threshold"] == 0.42 and got["scores"]["cr_det"] == 0.5
+    assert got["scores"]["point_f1"] == 1.0
+    # Seeded growth has both: the strong points link each crack, the faint ones join A.
+    got = _choose([cloud], [probs], 0.5, slack=0.01)
+    assert (got["threshold"], got["seed_threshold"]) == (0.42, 0.47)
+    assert got["scores"]["crack_score"] == 1.0 and got["scores"]["point_f1"] == 1.0
 
 
-def test_detection_parameters_choose_the_smallest_crack_size():
+def test_detection_parameters_choose_the_crack_size():
     # Cracks of 30 and 12 points (prob 0.6) and a false blob of 16 points (0.6), 1 m apart.
-    line = np.column_stack([np.arange(30) * 0.01, np.zeros(30), np.zeros(30)])
-    xyz = np.vstack([line, line[:12] + [1, 0, 0], line[:16] + [2, 0, 0]])
-    instance = np.repeat([1, 2, 0], [30, 12, 16]).astype(np.int32)
-    cloud = PointCloud(xyz=xyz, labels=(instance > 0).astype(np.int32), instance=instance)
+    xyz = np.vstack([LINE, LINE[:12] + [1, 0, 0], LINE[:16] + [2, 0, 0]])
+    cloud = _cloud(xyz, np.repeat([1, 2, 0], [30, 12, 16]))
     probs = np.full(58, 0.6)
-    # Δ_n 20 finds only the first (precision 1); 15 keeps the blob too (1/2); 10 finds both
-    # cracks at precision 2/3, the most cracks at the precision asked for.
+    # Δ_n 20 finds only the first (crack score 0.75); 15 keeps the blob too (0.6); 10 finds
+    # both cracks at precision 2/3 (0.857).
     got = _choose([cloud], [probs], 0.5, min_points=(20, 15, 10))
     assert got["min_points"] == 10 and got["scores"]["cr_det"] == 1.0
     assert got["scores"]["cr_pre"] == pytest.approx(2 / 3) and got["scores"]["recall"] == 1.0
-    got = _choose([cloud], [probs], 0.5, min_points=(20, 15, 10), min_precision=0.9)
-    assert got["min_points"] == 20 and got["scores"]["cr_det"] == 0.5
     # One Δ_n given: that one, as a number or in a sequence.
     for n in (20, [20]):
         got = _choose([cloud], [probs], 0.5, min_points=n)
         assert got["min_points"] == 20 and got["scores"]["cr_det"] == 0.5
     with pytest.raises(ConfigError, match="min_points"):
         _choose([cloud], [probs], 0.5, min_points=(20, 0))
+    with pytest.raises(ConfigError, match="radius_m"):
+        _choose([cloud], [probs], 0.5, radius_m=(0.02,))
+
+
+def test_detection_parameters_choose_the_gap_joining_that_makes_one_crack():
+    # One crack of 70 points 1 cm apart with a 6 cm hole: two pieces at Δ_r 0.04 (cr_con 1/2);
+    # a gap of 0.1 m joins them.
+    xyz = np.vstack([LINE, LINE + [0.36, 0, 0]])
+    cloud = _cloud(xyz, np.ones(60))
+    got = _choose([cloud], [np.full(60, 0.6)], 0.5, gaps=(0.0, 0.1), seed_steps=(0,))
+    assert got["join_gap"] == 0.1 and got["scores"]["cr_con"] == 1.0
+    got = _choose([cloud], [np.full(60, 0.6)], 0.5, gaps=(0.0,), seed_steps=(0,))
+    assert got["join_gap"] == 0.0 and got["scores"]["cr_con"] == 0.5
 
 
 def test_calibration_counts_match_the_metrics_on_random_clusterings():
@@ -333,7 +345,10 @@ def test_calibration_counts_match_the_metrics_on_random_clusterings():
             m = crack_metrics(truth, kept)
             want = [m["n_true"], m["n_detected"], m["n_pred"], m["n_pred_hit"]]
             want.append(point_metrics(truth, kept)["tp"])
-            assert _table_counts(table, dp, n).tolist() == want, (trial, dp, n)
+            con_sum = m["cr_con"] * m["n_detected"] if m["n_detected"] else 0.0
+            got = _table_counts(table, dp, n)
+            assert got[:5].tolist() == want, (trial, dp, n)
+            assert got[5] == pytest.approx(con_sum) and got[6] == np.count_nonzero(kept)
 
 
 def test_detection_parameters_choose_the_radius_and_seeds_that_part_two_cracks():
@@ -345,9 +360,8 @@ def test_detection_parameters_choose_the_radius_and_seeds_that_part_two_cracks()
     xyz[:30, 0] = np.arange(30) * 0.01
     xyz[30, 0] = 0.315
     xyz[31:, 0] = 0.34 + np.arange(40) * 0.01
-    instance = np.r_[np.full(30, 1), 0, np.full(40, 2)].astype(np.int32)
+    cloud = _cloud(xyz, np.r_[np.full(30, 1), 0, np.full(40, 2)])
     probs = np.r_[np.full(30, 0.7), 0.45, np.full(5, 0.7), np.full(35, 0.45)]
-    cloud = PointCloud(xyz=xyz, labels=(instance > 0).astype(np.int32), instance=instance)
     plain = _choose([cloud], [probs], 0.5, radii=(0.04,), seed_steps=(0,))
     assert plain["scores"]["cr_det"] == 0.5
     # Seeded growth parts them: Δ_H 0.42 and Δ_S 0.47 link only A and B's five strong points;
@@ -358,7 +372,7 @@ def test_detection_parameters_choose_the_radius_and_seeds_that_part_two_cracks()
     # So does a shorter Δ_r, which leaves the surface point alone (and too small to keep).
     short = _choose([cloud], [probs], 0.5, radii=(0.04, 0.02), seed_steps=(0,))
     assert (short["threshold"], short["seed_threshold"], short["radius"]) == (0.42, 0.0, 0.02)
-    assert short["scores"] == {"cr_det": 1.0, "cr_pre": 1.0, "crack_f1": 1.0, "recall": 1.0}
+    assert short["scores"]["crack_score"] == 1.0 and short["scores"]["point_f1"] == 1.0
 
 
 def test_best_threshold_on_a_hand_made_case():
@@ -386,18 +400,16 @@ def test_calibration_splits_traces_where_that_finds_more_cracks():
         xyz=np.vstack([one, two]), labels=(instance > 0).astype(np.int32), instance=instance
     )
     probs = np.ones(len(instance))
-    values = _choose([cloud], [probs], 0.5, (0.02,), 5)
+    values = _choose([cloud], [probs], 0.5, radii=(0.02,), min_points=5)
     assert values["scores"]["cr_det"] == 0.5
     # Scored as choose_detection_parameters scores it
     unsplit = detection_scores([cloud], [probs], values["params"])
-    assert {k: unsplit[k] for k in ("cr_det", "cr_pre", "recall")} == {
-        k: values["scores"][k] for k in ("cr_det", "cr_pre", "recall")
-    }
-    angle, scores = _split_choice([cloud], [probs], values["params"], (0.0, 30.0, 45.0), 0.5, 0.0)
+    assert unsplit == {k: v for k, v in values["scores"].items() if k != "best_threshold_f1"}
+    angle, scores = _split_choice([cloud], [probs], values["params"], (0.0, 30.0, 45.0), 0.95)
     assert angle == 30.0  # the first that finds both; off ranks lower
     assert scores["0"]["cr_det"] == 0.5 and scores["30"]["cr_det"] == 1.0
     assert scores["30"]["cr_pre"] == 1.0 and scores["30"]["recall"] == 1.0
     # Where splitting finds nothing more, it stays off
     lone = PointCloud(xyz=one, labels=np.ones(121, np.int32), instance=np.ones(121, np.int32))
-    angle, _ = _split_choice([lone], [np.ones(121)], values["params"], (0.0, 30.0), 0.5, 0.0)
+    angle, _ = _split_choice([lone], [np.ones(121)], values["params"], (0.0, 30.0), 0.95)
     assert angle == 0.0

@@ -68,22 +68,27 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     calibrated = calibrate_model(bundle, clouds, config)
     save_model(calibrated, out, overwrite=args.overwrite)
     p, scores = calibrated.detection, calibrated.meta["calibration"]
-    split = f"traces split at {p.split_angle:g}°" if p.split_angle else "no trace splitting"
+    print(f"{detection_text(p)} at stride {p.stride or bundle.tile.size:g} m, "
+          f"{p.n_points or bundle.tile.n_points} points per tile")  # fmt: skip
     print(
-        f"Δ_H {p.threshold:.2f}, Δ_r {p.radius:.2f} m, Δ_n {p.min_points}, "
-        f"Δ_S {p.seed_threshold:.2f}, Δ_p {p.min_mean_prob:.2f}, {split} at stride "
-        f"{p.stride or bundle.tile.size:g} m, {p.n_points or bundle.tile.n_points} points per "
-        f"tile: cr_det {scores['cr_det']:.3f}, cr_pre {scores['cr_pre']:.3f}, point recall "
-        f"{scores['recall']:.3f} on {scores['val_cracks']} cracks"
+        f"on {scores['val_cracks']} cracks: cr_det {scores['cr_det']:.3f}, cr_con "
+        f"{scores['cr_con']:.3f}, cr_pre {scores['cr_pre']:.3f}, point F1 "
+        f"{scores['point_f1']:.3f} (best single threshold {scores['best_threshold_f1']:.3f})"
     )
-    for name, key, got in (
-        ("crack precision", "min_crack_precision", scores["cr_pre"]),
-        ("point recall", "min_point_recall", scores["recall"]),
-    ):
-        if got < scores.get(key, 0.0):
-            print(f"no choice reached the {name} asked for ({scores[key]:g})")
+    if scores["point_f1"] < scores["best_threshold_f1"] - scores["point_f1_slack"]:
+        print(f"no choice kept the point F1 within {scores['point_f1_slack']:g} of the best")
     print(f"calibrated model: {out}")
     return 0
+
+
+def detection_text(p) -> str:
+    """Detection values in a line."""
+    split = f"traces split at {p.split_angle:g}°" if p.split_angle else "no trace splitting"
+    join = f"gaps to {p.join_gap:g} m joined" if p.join_gap else "no gap joining"
+    return (
+        f"Δ_H {p.threshold:.2f}, Δ_r {p.radius:.2f} m, Δ_n {p.min_points}, "
+        f"Δ_S {p.seed_threshold:.2f}, Δ_p {p.min_mean_prob:.2f}, {join}, {split}"
+    )
 
 
 def add_parsers(sub) -> None:
@@ -116,8 +121,9 @@ def add_parsers(sub) -> None:
         "calibrate",
         help="choose a model's detection values on labelled scans",
         description="Run a trained model over labelled scans it was not trained on and choose "
-        "Δ_H, Δ_r, Δ_n, Δ_S, Δ_p and the trace splitting angle that find the most cracks at the "
-        "crack precision asked for; write a copy of the model that detect then uses them from. "
+        "Δ_H, Δ_r, the gap joining, Δ_S, Δ_n, Δ_p and the trace splitting angle with the best "
+        "crack score (cr_det, cr_con and cr_pre together) that keep the point F1 near the best "
+        "single threshold's; write a copy of the model that detect then uses them from. "
         "The network is unchanged. A value given below is kept fixed.",
     )
     p.add_argument("data", nargs="+", metavar="SCAN", help="labelled scans, any supported format")
@@ -129,15 +135,22 @@ def add_parsers(sub) -> None:
         metavar="M",
         help="Δ_r to keep fixed (default: choose among 0.04, 0.03, 0.02)",
     )
-    add_config_option(p, "detect.min_points", metavar="N",
-                      help="Δ_n to keep fixed (default: choose among 20, 15, 10, 5)")  # fmt: skip
+    add_config_option(
+        p,
+        "detect.min_points",
+        metavar="N",
+        help="Δ_n to keep fixed (default: choose among 20, 10, 5, 50 and 100)",
+    )
     add_config_option(p, "detect.split_angle", metavar="DEG",
                       help="trace splitting angle to keep fixed, 0 = off (default: choose among "
                       "off, 30, 45 and 60 degrees)")  # fmt: skip
     add_config_option(p, "detect.stride", metavar="M")
     add_config_option(p, "detect.n_points", "--tile-points", metavar="N")
     add_config_option(p, "detect.descriptor_spacing", metavar="M")
-    add_config_option(p, "train.min_crack_precision", metavar="P")
+    add_config_option(p, "detect.join_gap", metavar="M",
+                      help="gap joining's widest gap to keep fixed, 0 = off (default: choose "
+                      "among off, 0.1 and 0.2 m)")  # fmt: skip
+    add_config_option(p, "train.point_f1_slack", metavar="F")
     add_config_option(p, "detect.device", choices=("cpu", "cuda", "auto"))
     p.add_argument("--overwrite", action="store_true", help="replace FILE if it exists")
     add_config_arguments(p)

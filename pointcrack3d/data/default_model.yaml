@@ -44,7 +44,7 @@ train:
   negatives: 1.0
   val_fraction: 0.3333333333333333
   crack_balance: 0.5
-  min_crack_precision: 0.5
+  point_f1_slack: 0.05
   seed: 0
   device: auto
   threads: 2
