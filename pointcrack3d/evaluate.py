@@ -21,17 +21,22 @@ import numpy as np
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.errors import BadInputError
 
+#: A measured width agrees with the real one within this share of it ...
+WIDTH_SHARE = 0.25
+#: ... or within this many metres.
+WIDTH_TOLERANCE = 0.005
 #: Metrics shown by :func:`metrics_markdown`, in order.
 SUMMARY = (
-    "n_true", "n_pred", "cr_det", "cr_det_wide", "cr_con", "cr_pre", "alpha", "precision",
+    "n_true", "n_pred", "count_ratio", "cr_det", "cr_det_wide", "cr_con", "cr_pre", "alpha",
+    "median_length_ratio", "width_ok_share", "precision",
     "recall", "specificity", "f1", "raw_precision", "raw_recall", "raw_specificity", "raw_f1",
     "threshold", "width_source",
 )  # fmt: skip
 
 
 def _truth_and_prediction(cloud: PointCloud) -> tuple[np.ndarray, np.ndarray, np.ndarray, list]:
-    """True instances, predicted ids, probabilities and the measures of the true cracks of one
-    labelled cloud."""
+    """True instances, predicted ids, probabilities and the measures of the true and of the
+    predicted cracks of one labelled cloud."""
     from pointcrack3d.dataset import crack_instances
     from pointcrack3d.measure import measure_cracks, surface_near
 
@@ -44,12 +49,17 @@ def _truth_and_prediction(cloud: PointCloud) -> tuple[np.ndarray, np.ndarray, np
     truth = crack_instances(cloud).astype(np.int64)
     pred = np.asarray(cloud.fields["crack_id"]).astype(np.int64)
     probs = np.asarray(cloud.fields["crack_prob"], dtype=np.float32)
-    surface = surface_near(cloud.xyz, truth > 0)
-    return truth, pred, probs, measure_cracks(cloud.xyz, truth, probs=probs, surface_xyz=surface)
+    real = measure_cracks(
+        cloud.xyz, truth, probs=probs, surface_xyz=surface_near(cloud.xyz, truth > 0)
+    )
+    found = measure_cracks(
+        cloud.xyz, pred, probs=probs, surface_xyz=surface_near(cloud.xyz, pred > 0)
+    )
+    return truth, pred, probs, (real, found)
 
 
 def _widths(measures) -> dict[int, float]:
-    return {c.id: c.width_max_m for c in measures}
+    return {c.id: c.width_max_m for c in measures[0]}
 
 
 def read_true_widths(path: str | Path) -> dict[int, float]:
@@ -109,31 +119,74 @@ def _read_column(path: str | Path, column: str, required: bool) -> dict[int, flo
 
 def _table_widths(measures, table, where) -> dict[int, float]:
     """The table's width of each measured real crack; every one must be in the table."""
-    missing = [c.id for c in measures if c.id not in table]
+    missing = [c.id for c in measures[0] if c.id not in table]
     if missing:
         raise BadInputError(where, f"the width table has no row for real crack(s) {missing[:10]}")
-    return {c.id: table[c.id] for c in measures}
+    return {c.id: table[c.id] for c in measures[0]}
 
 
-def _real_cracks(truth, pred, measures, alpha, table=None) -> list[dict[str, Any]]:
+def _best_hits(truth: np.ndarray, pred: np.ndarray, alpha: float) -> dict[int, int]:
+    """Per detected real crack, the predicted crack hitting it with the most of its points
+    (ties: the lower id)."""
+    crack = (truth > 0) & (pred > 0)
+    n_pred = int(pred.max(initial=0)) + 1
+    pair, overlap = np.unique(truth[crack] * n_pred + pred[crack], return_counts=True)
+    real, found = np.divmod(pair, n_pred)
+    hit = overlap >= alpha * np.bincount(pred, minlength=n_pred)[found]
+    order = np.lexsort((found[hit], -overlap[hit], real[hit]))
+    best: dict[int, int] = {}
+    for t, p in zip(real[hit][order], found[hit][order], strict=True):
+        best.setdefault(int(t), int(p))
+    return best
+
+
+def width_agrees(found: float, real: float) -> bool:
+    """Whether a measured width is within 25 % or 5 mm of the real one."""
+    return abs(found - real) <= max(WIDTH_SHARE * real, WIDTH_TOLERANCE)
+
+
+def _real_cracks(truth, pred, measures, alpha, table=None, lengths=None) -> list[dict[str, Any]]:
+    """One row per real crack (:func:`evaluate_clouds`)."""
     from pointcrack3d.metrics import real_crack_hits
 
+    real, found = measures
     hits = real_crack_hits(truth, pred, alpha=alpha)
+    best = _best_hits(truth, pred, alpha)
+    by_id = {c.id: c for c in found}
     rows = []
-    for c, found, n_hits in zip(measures, hits["found_points"], hits["n_hits"], strict=True):
+    for c, points, n_hits in zip(real, hits["found_points"], hits["n_hits"], strict=True):
+        width = table[c.id] if table is not None else c.width_max_m
+        length = lengths[c.id] if lengths else c.total_length_m
+        match = by_id.get(best.get(c.id, 0))
         rows.append({
             "id": c.id,
             "n_points": c.n_points,
-            "length_m": c.length_m,
+            "length_m": length,
             "width_max_m": c.width_max_m,
             "true_width_max_m": table[c.id] if table is not None else np.nan,
-            "points_per_m": c.n_points / c.length_m if c.length_m > 0 else np.nan,
+            "points_per_m": c.n_points / length if length > 0 else np.nan,
             "mean_prob": c.mean_prob,
-            "found_points": int(found),
+            "found_points": int(points),
             "n_hits": int(n_hits),
             "detected": int(n_hits > 0),
+            "pred_id": match.id if match else 0,
+            "pred_length_m": match.total_length_m if match else np.nan,
+            "pred_width_max_m": match.width_max_m if match else np.nan,
+            "length_ratio": match.total_length_m / length if match and length > 0 else np.nan,
+            "width_ok": int(width_agrees(match.width_max_m, width)) if match else 0,
         })  # fmt: skip
     return rows
+
+
+def _pair_scores(tables: Sequence[Sequence[Mapping[str, Any]]]) -> dict[str, float]:
+    """Median length ratio and the share of widths that agree, over the matched pairs."""
+    pairs = [r for t in tables for r in t if r["pred_id"]]
+    ratios = [r["length_ratio"] for r in pairs if np.isfinite(r["length_ratio"])]
+    return {
+        "n_pairs": len(pairs),
+        "median_length_ratio": float(np.median(ratios)) if ratios else np.nan,
+        "width_ok_share": float(np.mean([r["width_ok"] for r in pairs])) if pairs else np.nan,
+    }
 
 
 def _scores(truth, pred, probs, widths, alpha, wide, threshold) -> dict[str, Any]:
@@ -141,6 +194,7 @@ def _scores(truth, pred, probs, widths, alpha, wide, threshold) -> dict[str, Any
 
     out: dict[str, Any] = {}
     out.update(crack_metrics(truth, pred, alpha=alpha, true_widths=widths, wide=wide))
+    out["count_ratio"] = out["n_pred"] / out["n_true"] if out["n_true"] else np.nan
     out.update(point_metrics(truth, pred))
     out.update({f"raw_{k}": v for k, v in point_metrics(truth, probs >= threshold).items()})
     out["threshold"] = float(threshold)
@@ -165,7 +219,8 @@ def evaluate_detection(
     """
     truth, pred, probs, measures = _truth_and_prediction(cloud)
     scores = _scores(truth, pred, probs, _widths(measures), alpha, wide, threshold)
-    return {**scores, "width_source": "measured"}
+    pairs = _pair_scores([_real_cracks(truth, pred, measures, alpha)])
+    return {**scores, **pairs, "width_source": "measured"}
 
 
 def evaluate_many(
@@ -190,38 +245,51 @@ def evaluate_clouds(
     wide: float = 0.03,
     threshold: float = 0.59,
     true_widths: Sequence[Mapping[int, float]] | None = None,
+    true_lengths: Sequence[Mapping[int, float]] | None = None,
 ) -> tuple[list[dict[str, Any]], list[list[dict[str, Any]]]]:
     """The rows of :func:`evaluate_many`, and per cloud a table of its real cracks.
 
     ``true_widths``: per cloud, the max width of each of its real cracks by id (e.g. from
-    :func:`read_true_widths`), to judge which are wide by in place of the measured widths;
-    every row then says ``width_source`` "table", else "measured".
+    :func:`read_true_widths`), to judge which are wide by and to compare the widths with in
+    place of the measured widths; every row then says ``width_source`` "table", else
+    "measured". ``true_lengths``: likewise the lengths (:func:`read_true_lengths`; empty
+    mappings are ignored), else those measured on the real cracks' points.
 
-    Each real-crack row holds the crack's ``id``, ``n_points``, ``length_m``, ``width_max_m``
-    (measured on its true points), ``true_width_max_m`` (the table's, NaN without one),
-    ``points_per_m`` (points per metre of trace: how densely the scan sampled it),
-    ``mean_prob`` (of its points), ``found_points`` (its points in a predicted crack),
-    ``n_hits`` (predicted cracks hitting it under the α rule) and ``detected`` (1 when
-    ``n_hits`` > 0): which cracks were missed, and what they share.
+    Each real-crack row holds the crack's ``id``, ``n_points``, ``length_m`` (the table's, or
+    measured on its true points, branches included), ``width_max_m`` (measured on its true
+    points), ``true_width_max_m`` (the table's, NaN without one), ``points_per_m`` (points per
+    metre of trace: how densely the scan sampled it), ``mean_prob`` (of its points),
+    ``found_points`` (its points in a predicted crack), ``n_hits`` (predicted cracks hitting it
+    under the α rule), ``detected`` (1 when ``n_hits`` > 0), and the predicted crack matched to
+    it (the hit with most of its points; 0 when missed): ``pred_id``, ``pred_length_m`` and
+    ``pred_width_max_m`` as detect measures them, ``length_ratio`` (predicted / real) and
+    ``width_ok`` (1 when the widths agree within 25 % or 5 mm). Each scores row adds
+    ``count_ratio`` (predicted / real cracks), ``n_pairs``, ``median_length_ratio`` and
+    ``width_ok_share`` over the matched pairs.
     """
-    if true_widths is not None and len(true_widths) != len(clouds):
-        raise BadInputError(
-            None, f"{len(true_widths)} width table(s) for {len(clouds)} cloud(s): give one each"
-        )
+    for name, given in (("width", true_widths), ("length", true_lengths)):
+        if given is not None and len(given) != len(clouds):
+            raise BadInputError(
+                None, f"{len(given)} {name} table(s) for {len(clouds)} cloud(s): give one each"
+            )
     parts = [_truth_and_prediction(c) for c in clouds]
     tabled = true_widths or [None] * len(clouds)
+    lengths = true_lengths or [None] * len(clouds)
     widths = [
         _widths(measures) if t is None else _table_widths(measures, t, c.meta.get("path"))
         for c, (_, _, _, measures), t in zip(clouds, parts, tabled, strict=True)
     ]
     source = {"width_source": "measured" if true_widths is None else "table"}
+    tables = [
+        _real_cracks(truth, pred, measures, alpha, None if t is None else w, ln)
+        for (truth, pred, _, measures), t, w, ln in zip(parts, tabled, widths, lengths, strict=True)
+    ]
     rows = [
         {"cloud": str(c.meta.get("path", i)),
-         **_scores(truth, pred, prob, w, alpha, wide, threshold), **source}
-        for i, (c, (truth, pred, prob, _), w) in enumerate(zip(clouds, parts, widths, strict=True))
+         **_scores(truth, pred, prob, w, alpha, wide, threshold), **_pair_scores([t]), **source}
+        for i, (c, (truth, pred, prob, _), w, t) in enumerate(
+            zip(clouds, parts, widths, tables, strict=True))
     ]  # fmt: skip
-    tables = [_real_cracks(truth, pred, measures, alpha, t)
-              for (truth, pred, _, measures), t in zip(parts, tabled, strict=True)]  # fmt: skip
     if len(parts) > 1:
         from pointcrack3d.metrics import pool_instances
 
@@ -231,14 +299,15 @@ def evaluate_clouds(
                          for k, v in w.items()}  # fmt: skip
         pooled = _scores(truths, preds, np.concatenate([prob for _, _, prob, _ in parts]),
                          pooled_widths, alpha, wide, threshold)  # fmt: skip
-        rows.append({"cloud": "all", **pooled, **source})
+        rows.append({"cloud": "all", **pooled, **_pair_scores(tables), **source})
     return rows, tables
 
 
 #: Columns of the real-crack table (:func:`evaluate_clouds`, :func:`write_real_cracks`).
 REAL_CRACK_COLUMNS = (
     "id", "n_points", "length_m", "width_max_m", "true_width_max_m", "points_per_m",
-    "mean_prob", "found_points", "n_hits", "detected",
+    "mean_prob", "found_points", "n_hits", "detected", "pred_id", "pred_length_m",
+    "pred_width_max_m", "length_ratio", "width_ok",
 )  # fmt: skip
 
 

@@ -42,6 +42,8 @@ def test_scores_of_a_hand_made_detection():
     assert m["recall"] == 0.5
     assert m["cr_det_wide"] == 0.5  # both cracks are 4 cm wide, measured on the points
     assert m["width_source"] == "measured"
+    assert m["count_ratio"] == 1.0 and m["n_pairs"] == 1
+    assert m["median_length_ratio"] == pytest.approx(1.0) and m["width_ok_share"] == 1.0
 
 
 def test_pooled_row_counts_every_crack_once():
@@ -79,7 +81,13 @@ def test_real_crack_table_names_the_missed_crack(tmp_path):
     path = write_real_cracks(first, tmp_path / "t.real-cracks.csv")
     lines = path.read_text().splitlines()
     assert lines[0] == ",".join(REAL_CRACK_COLUMNS) and len(lines) == 3
-    assert lines[2].startswith("2,") and lines[2].endswith(",0,0")
+    assert lines[2].startswith("2,") and lines[2].endswith(",0,0,0,nan,nan,nan,0")
+    # The found crack is matched to predicted crack 1, which is the same points: same length
+    # and width.
+    found = first[0]
+    assert found["pred_id"] == 1 and found["length_ratio"] == pytest.approx(1.0)
+    assert found["pred_width_max_m"] == pytest.approx(found["width_max_m"])
+    assert found["width_ok"] == 1
     with pytest.raises(OutputExistsError):
         write_real_cracks(first, path)
 
@@ -169,3 +177,23 @@ def test_cli_true_widths(tmp_path, capsys):
     args = ["evaluate", str(cloud), "--true-widths", str(table), str(table)]
     assert main(args) == 1
     assert "2 table(s) for 1 cloud(s)" in capsys.readouterr().err
+
+
+def test_true_lengths_and_widths_from_a_table_are_compared_with_the_matched_crack(tmp_path):
+    from pointcrack3d.evaluate import read_true_lengths, read_true_widths
+
+    table = tmp_path / "truth.csv"
+    table.write_text("id,width_max_m,length_m\n1,0.04,2.0\n2,0.2,1.0\n")
+    assert read_true_lengths(table) == {1: 2.0, 2: 1.0}
+    assert read_true_lengths(_table(tmp_path / "w.csv", [(1, 0.1)])) == {}  # no length_m column
+    rows, tables = evaluate_clouds(
+        [_labelled()],
+        true_widths=[read_true_widths(table)],
+        true_lengths=[read_true_lengths(table)],
+    )
+    found = tables[0][0]
+    assert found["length_m"] == 2.0 and found["length_ratio"] == pytest.approx(0.5, abs=0.01)
+    assert found["width_ok"] == 1  # 4 cm measured, 4 cm real
+    assert rows[0]["median_length_ratio"] == pytest.approx(0.5, abs=0.01)
+    with pytest.raises(BadInputError, match="length table"):
+        evaluate_clouds([_labelled()], true_lengths=[{}, {}])

@@ -84,7 +84,12 @@ def _cmd_detect(args: argparse.Namespace) -> int:
 def _cmd_evaluate(args: argparse.Namespace) -> int:
     from pointcrack3d.config import DetectionParams, load_config
     from pointcrack3d.errors import BadInputError
-    from pointcrack3d.evaluate import evaluate_clouds, metrics_markdown, read_true_widths
+    from pointcrack3d.evaluate import (
+        evaluate_clouds,
+        metrics_markdown,
+        read_true_lengths,
+        read_true_widths,
+    )
 
     threshold = resolve_config(args).detect.threshold
     if threshold is None:  # the Δ_H detect used, from the configuration it wrote
@@ -96,6 +101,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
             None, f"--true-widths: {len(tables_given)} table(s) for {len(args.clouds)} cloud(s)"
         )
     true_widths = [read_true_widths(t) for t in tables_given] if tables_given else None
+    true_lengths = [read_true_lengths(t) for t in tables_given] if tables_given else None
     clouds = [read_input(path, args) for path in args.clouds]
     rows, tables = evaluate_clouds(
         clouds,
@@ -103,6 +109,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         wide=args.wide,
         threshold=threshold or DetectionParams().threshold,
         true_widths=true_widths,
+        true_lengths=true_lengths,
     )
     print(metrics_markdown(rows))
     if args.out:
@@ -189,9 +196,10 @@ def _add_evaluate(sub) -> None:
         "--true-widths",
         nargs="+",
         metavar="TABLE",
-        help="judge which real cracks are wide by these crack tables' width_max_m (CSV or "
-        "JSON with id and width_max_m; one per CLOUD, in order: e.g. widths measured by hand, "
-        "or synth's STEM.truth.cracks.csv) in place of the widths measured on their points",
+        help="take the real cracks' widths (and lengths, where given) from these crack tables "
+        "(CSV or JSON with id, width_max_m and optionally length_m; one per CLOUD, in order: "
+        "e.g. measured by hand, or synth's STEM.truth.cracks.csv) in place of those measured "
+        "on their points",
     )
     add_config_option(p, "detect.threshold", metavar="P",
                       help="Δ_H for the raw point-wise scores (default: detect.config.yaml "
@@ -201,7 +209,8 @@ def _add_evaluate(sub) -> None:
         "--out",
         metavar="STEM",
         help="write STEM.md, STEM.csv, STEM.json and STEM.real-cracks.csv, one row per real "
-        "crack: found or not, points per metre of trace (STEM-NAME.* and STEM-all.* for several)",
+        "crack: found or not, the predicted crack matched to it, their lengths and widths side "
+        "by side (STEM-NAME.* and STEM-all.* for several)",
     )
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     add_config_arguments(p)
