@@ -19,8 +19,9 @@ def run_demo(
     """Make a synthetic scan, detect its cracks with ``model`` and write everything to ``out_dir``.
 
     Writes ``scan.ply`` (the simulated scan with its true labels), ``scan.cracks.ply`` /
-    ``.csv`` / ``.json`` (detect's outputs), ``metrics.md`` / ``.csv`` / ``.json``,
-    ``truth.cracks.csv`` (the simulated cracks) and ``demo.png``.
+    ``.csv`` / ``.json`` / ``.geojson`` / ``.dxf`` (detect's outputs), ``metrics.md`` /
+    ``.csv`` / ``.json``, ``truth.cracks.csv`` (the simulated cracks) and ``demo.png`` (the
+    points, and each crack's traces and id).
 
     Returns:
         A printable summary: the crack table and the scores.
@@ -63,19 +64,22 @@ def run_demo(
         truth=truth,
         pred=pred,
         title=f"{len(detection.cracks)} cracks found ({len(scene.cracks)} simulated): "
-        "TP blue, FN red, FP cyan",
+        "TP blue, FN red, FP cyan; traces and ids yellow",
+        traces=[(c.id, c.traces) for c in detection.cracks],
     )
     lines = [
         f"scan: {scan_path} ({len(scene.cloud)} points, {len(scene.cracks)} simulated cracks, "
         f"{int(truth.sum())} crack points)",
         f"found {len(detection.cracks)} cracks ({int(pred.sum())} points) -> {outputs['cloud']}",
         "",
-        "| id | points | length m | width mean cm | width max cm | trend° | plunge° | prob |",
-        "| --: | --: | --: | --: | --: | --: | --: | --: |",
+        "| id | points | length m | with branches m | branches | width mean cm | width max cm "
+        "| trend° | plunge° | prob |",
+        "| --: | --: | --: | --: | --: | --: | --: | --: | --: | --: |",
     ]
     for c in detection.cracks:
         lines.append(
-            f"| {c.id} | {c.n_points} | {c.length_m:.2f} | {c.width_mean_m * 100:.1f} | "
+            f"| {c.id} | {c.n_points} | {c.length_m:.2f} | {c.total_length_m:.2f} | "
+            f"{c.n_branches} | {c.width_mean_m * 100:.1f} | "
             f"{c.width_max_m * 100:.1f} | {c.trend_deg:.0f} | {c.plunge_deg:.0f} | "
             f"{c.mean_prob:.2f} |"
         )

@@ -6,6 +6,7 @@ points blue, false negatives red and false positives cyan.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ import numpy as np
 TP_COLOUR = (0.0, 0.25, 1.0)
 FN_COLOUR = (1.0, 0.0, 0.0)
 FP_COLOUR = (0.0, 0.9, 0.9)
+TRACE_COLOUR = (1.0, 0.85, 0.0)
 
 
 def view_axes(xyz: np.ndarray, max_points: int = 200_000) -> np.ndarray:
@@ -42,6 +44,7 @@ def render_cloud(
     title: str = "",
     max_points: int = 400_000,
     seed: int = 0,
+    traces: Sequence[tuple[int, Sequence[np.ndarray]]] | None = None,
 ) -> Path:
     """Write a PNG of the cloud seen along its surface normal.
 
@@ -55,6 +58,8 @@ def render_cloud(
         title: Figure title.
         max_points: Random subsample drawn at most (crack points always drawn).
         seed: Seed of that subsample.
+        traces: (crack id, its traces (m, 3) each) per crack, drawn as lines with the id at
+            the middle of the main trace, or None.
     """
     import matplotlib
 
@@ -104,6 +109,8 @@ def render_cloud(
                 linewidths=0,
                 label=f"{label} ({int(mask.sum())})",
             )
+    if traces:
+        _draw_traces(ax, traces, xyz[idx].mean(axis=0), axes)
     if layers:
         ax.legend(loc="upper right", markerscale=15, fontsize=9)
     ax.set_aspect("equal")
@@ -116,3 +123,17 @@ def render_cloud(
     fig.savefig(path)
     plt.close(fig)
     return path
+
+
+def _draw_traces(ax, traces, centre: np.ndarray, axes: np.ndarray) -> None:
+    """Each crack's traces as lines, its id at the middle of its main trace."""
+    for crack_id, lines in traces:
+        for k, line in enumerate(lines):
+            if len(line) < 2:
+                continue
+            p = (np.asarray(line) - centre) @ axes.T
+            ax.plot(p[:, 0], p[:, 1], color=TRACE_COLOUR, lw=1.2 if k == 0 else 0.8)
+            if k == 0:
+                mid = p[len(p) // 2]
+                ax.annotate(str(crack_id), (mid[0], mid[1]), color=TRACE_COLOUR, fontsize=8,
+                            xytext=(3, 3), textcoords="offset points")  # fmt: skip

@@ -12,7 +12,8 @@ from pointcrack3d.io import read_cloud
 
 OUTPUTS = (
     "scan.ply", "truth.cracks.csv", "truth.cracks.json", "detect.config.yaml",
-    "scan.cracks.ply", "scan.cracks.csv", "scan.cracks.json", "metrics.md", "metrics.csv",
+    "scan.cracks.ply", "scan.cracks.csv", "scan.cracks.json", "scan.cracks.geojson",
+    "scan.cracks.dxf", "metrics.md", "metrics.csv",
     "metrics.json", "demo.png",
 )  # fmt: skip
 
