@@ -27,23 +27,46 @@ JOIN_MIN_POINTS = 3
 END_REACH = 0.1
 
 
-def _ends(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The two ends (2, 3) of one piece's points and their outward directions (2, 3)."""
-    centre = pts.mean(axis=0)
-    a = pts[np.argmax(((pts - centre) ** 2).sum(axis=1))]
-    b = pts[np.argmax(((pts - a) ** 2).sum(axis=1))]
-    reach = min(END_REACH, 0.5 * float(np.linalg.norm(b - a)))
-    ends, dirs = np.stack([a, b]), np.zeros((2, 3))
-    for k, end in enumerate(ends):
-        near = pts[((pts - end) ** 2).sum(axis=1) <= reach * reach]
-        if len(near) < 3:
-            near = pts
-        mean = near.mean(axis=0)
-        axis = np.linalg.eigh(np.cov((near - mean).T))[1][:, 2]
-        out = end - mean
-        if not out.any():
-            out = end - centre
-        dirs[k] = axis if axis @ out >= 0 else -axis
+def _per_label_argmax(values: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
+    """Per label 0..n-1, the index of its largest value (the first of equals)."""
+    order = np.lexsort((np.arange(values.size), -values, labels))
+    first = np.searchsorted(labels[order], np.arange(n))
+    return order[np.minimum(first, order.size - 1)]
+
+
+def _sums(pts: np.ndarray, group: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per group 0..n-1: point count, mean (n, 3) and covariance sums (n, 3, 3)."""
+    count = np.bincount(group, minlength=n).astype(np.float64)
+    mean = np.stack([np.bincount(group, pts[:, a], minlength=n) for a in range(3)], axis=1)
+    mean /= np.maximum(count, 1)[:, None]
+    rel = pts - mean[group]
+    cov = np.empty((n, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            cov[:, a, b] = cov[:, b, a] = np.bincount(group, rel[:, a] * rel[:, b], minlength=n)
+    return count, mean, cov
+
+
+def piece_ends(pts: np.ndarray, labels: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The two ends (n, 2, 3) of pieces 0..n-1 and their outward directions (n, 2, 3)
+    (module docstring); pieces with fewer than 2 points get NaN."""
+    _, centre, whole = _sums(pts, labels, n)
+    a = pts[_per_label_argmax(((pts - centre[labels]) ** 2).sum(axis=1), labels, n)]
+    b = pts[_per_label_argmax(((pts - a[labels]) ** 2).sum(axis=1), labels, n)]
+    reach = np.minimum(END_REACH, 0.5 * np.linalg.norm(b - a, axis=1))
+    ends = np.stack([a, b], axis=1)
+    dirs = np.empty((n, 2, 3))
+    for k in range(2):
+        near = ((pts - ends[labels, k]) ** 2).sum(axis=1) <= reach[labels] ** 2
+        count, mean, cov = _sums(pts[near], labels[near], n)
+        few = count < 3
+        cov[few], mean[few] = whole[few], centre[few]
+        axis = np.linalg.eigh(cov)[1][:, :, 2]
+        out = ends[:, k] - mean
+        still = ~out.any(axis=1)
+        out[still] = ends[still, k] - centre[still]
+        sign = np.where(np.einsum("ij,ij->i", axis, out) >= 0, 1.0, -1.0)
+        dirs[:, k] = axis * sign[:, None]
     return ends, dirs
 
 
@@ -64,10 +87,10 @@ def join_gaps(pts: np.ndarray, labels: np.ndarray, gap: float, angle: float) -> 
     pieces = np.flatnonzero(np.diff(bounds) >= JOIN_MIN_POINTS)
     if pieces.size < 2:
         return labels
-    ends = np.empty((pieces.size, 2, 3))
-    dirs = np.empty((pieces.size, 2, 3))
-    for k, p in enumerate(pieces):
-        ends[k], dirs[k] = _ends(pts[order[bounds[p] : bounds[p + 1]]])
+    use = np.diff(bounds)[labels] >= JOIN_MIN_POINTS
+    rank = np.full(n, -1)
+    rank[pieces] = np.arange(pieces.size)
+    ends, dirs = piece_ends(pts[use], rank[labels[use]], pieces.size)
     ends, dirs = ends.reshape(-1, 3), dirs.reshape(-1, 3)
     owner = np.repeat(pieces, 2)
     pairs = cKDTree(ends).query_pairs(gap, output_type="ndarray")

@@ -114,3 +114,47 @@ def test_join_gaps_does_not_depend_on_the_order_of_the_points():
 def test_bad_join_values_are_refused_by_name(field, value):
     with pytest.raises(ConfigError, match=field):
         DetectionParams(**{field: value})
+
+
+def _ends_reference(pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One piece's ends and outward directions, point by point (slow and obvious)."""
+    from pointcrack3d.joining import END_REACH
+
+    centre = pts.mean(axis=0)
+    a = pts[np.argmax([np.sum((p - centre) ** 2) for p in pts])]
+    b = pts[np.argmax([np.sum((p - a) ** 2) for p in pts])]
+    reach = min(END_REACH, 0.5 * float(np.linalg.norm(b - a)))
+    ends, dirs = np.stack([a, b]), []
+    for end in ends:
+        near = np.array([p for p in pts if np.sum((p - end) ** 2) <= reach**2])
+        if len(near) < 3:
+            near = pts
+        axis = np.linalg.eigh(np.cov(near.T))[1][:, 2]
+        out = end - near.mean(axis=0)
+        if not out.any():
+            out = end - centre
+        dirs.append(axis if axis @ out >= 0 else -axis)
+    return ends, np.array(dirs)
+
+
+def test_piece_ends_match_a_point_by_point_reference_on_random_pieces():
+    from pointcrack3d.joining import piece_ends
+
+    rng = np.random.default_rng(11)
+    for trial in range(10):
+        n = int(rng.integers(1, 6))
+        sizes = rng.integers(3, 60, n)
+        pieces = [
+            rng.normal(0, 1, 3)
+            + np.outer(np.linspace(0, rng.uniform(0.05, 0.6), k), rng.normal(0, 1, 3))
+            + rng.normal(0, 0.003, (k, 3))
+            for k in sizes
+        ]
+        labels = np.repeat(np.arange(n), sizes)
+        perm = rng.permutation(labels.size)
+        ends, dirs = piece_ends(np.vstack(pieces)[perm], labels[perm], n)
+        for p, piece in enumerate(pieces):
+            want_ends, want_dirs = _ends_reference(piece)
+            np.testing.assert_allclose(ends[p], want_ends, atol=1e-12, err_msg=str(trial))
+            np.testing.assert_allclose(np.abs(dirs[p] @ want_dirs.T).diagonal(), 1, atol=1e-9)
+            np.testing.assert_allclose(dirs[p], want_dirs, atol=1e-6, err_msg=str(trial))
