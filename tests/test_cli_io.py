@@ -87,3 +87,18 @@ def test_convert_bad_input_exit_1(tmp_path, capsys):
     assert main(["convert", str(tmp_path / "a.csv"), str(tmp_path / "b.ply")]) == 1
     assert "line 2: expected 3 values, found 2" in capsys.readouterr().err
     assert not (tmp_path / "b.ply").exists()
+
+
+@pytest.mark.parametrize("second", ["b/grid.ply", "grid.laz"])
+def test_detect_refuses_two_scans_with_the_same_outputs_before_any_work(
+    grid_ply, tmp_path, capsys, second
+):
+    other = tmp_path / second
+    other.parent.mkdir(exist_ok=True)
+    write_cloud(read_cloud(grid_ply), other)
+    out = tmp_path / "out"
+    argv = ["detect", str(grid_ply), str(other), "-o", str(out), "--overwrite", "--no-progress"]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert str(grid_ply) in err and str(other) in err and "Traceback" not in err
+    assert not out.exists() or not any(out.iterdir())  # nothing was written

@@ -18,12 +18,14 @@ from pointcrack3d.cli.options import (
 
 
 def _plan(args: argparse.Namespace) -> list:
-    """(scan, its outputs) for every scan, each checked before any work starts."""
+    """(scan, its outputs) for every scan, each checked before any work starts; two scans whose
+    outputs would share a name are refused, naming both."""
     from pointcrack3d.detect import detection_outputs
+    from pointcrack3d.errors import BadInputError
     from pointcrack3d.io import format_of
     from pointcrack3d.io._common import check_input_path
 
-    plans = []
+    plans, owner = [], {}
     for scan in args.scans:
         src = check_input_path(scan)
         format_of(src)
@@ -31,6 +33,15 @@ def _plan(args: argparse.Namespace) -> list:
         if suffix == ".e57":  # E57 is read-only: write the labelled cloud as PLY
             suffix = ".ply"
         outputs = detection_outputs(Path(args.out), src.stem, suffix)
+        for target in outputs.values():
+            key = target.resolve()
+            if key in owner:
+                raise BadInputError(
+                    scan,
+                    f"its outputs would overwrite those of {owner[key]} ({target}); "
+                    "detect them into different folders or rename one",
+                )
+            owner[key] = scan
         check_outputs(outputs.values(), args.overwrite)
         plans.append((scan, outputs))
     return plans
