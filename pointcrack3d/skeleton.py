@@ -324,14 +324,25 @@ def crack_groups(sk: Skeleton, angle: float) -> list[tuple[np.ndarray, int]]:
     cos = math.cos(math.radians(angle))
     paired = {}
     for j, incident in ends.items():
+        # Arms with both ends here (between junctions that are one) and short arms are no
+        # traces of their own: they pair with none.
+        here = [a for a, _ in incident]
+        free = [(a, u) for a, u in incident if here.count(a) == 1 and length[a] >= BRANCH_MIN]
         pairs = sorted(
-            ((-float(u @ v), a, b) for (a, u), (b, v) in _pairs(incident) if a != b),
+            ((-float(u @ v), a, b, u) for (a, u), (b, v) in _pairs(free)),
+            key=lambda t: t[:3],
             reverse=True,
         )
-        taken = set()
-        for c, a, b in pairs:
+        taken, axes = set(), []
+        for c, a, b, u in pairs:
             if c >= cos and a not in taken and b not in taken:
                 taken |= {a, b}
+                union(a, b)
+                axes.append((a, u))
+        # Two traces through one junction that run side by side are one (a wide crack's two
+        # edges): only traces crossing at more than the angle stay apart.
+        for (a, u), (b, v) in _pairs(axes):
+            if abs(float(u @ v)) >= cos:
                 union(a, b)
         paired[j] = taken
     for j, incident in ends.items():
