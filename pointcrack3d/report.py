@@ -78,18 +78,7 @@ def render_cloud(
     p = (xyz[idx] - xyz[idx].mean(axis=0)) @ axes.T
     colour = (rgb[idx] / 255.0) if rgb is not None else np.full((idx.size, 3), 0.6)
     colour = colour.copy()
-    layers = []
-    if truth is not None and pred is not None:
-        t, q = truth[idx], pred[idx]
-        layers = [
-            (t & ~q, FN_COLOUR, "false negative"),
-            (t & q, TP_COLOUR, "true positive"),
-            (~t & q, FP_COLOUR, "false positive"),
-        ]
-    elif pred is not None:
-        layers = [(pred[idx], TP_COLOUR, "detected crack")]
-    elif truth is not None:
-        layers = [(truth[idx], FN_COLOUR, "labelled crack")]
+    layers = _layers(None if truth is None else truth[idx], None if pred is None else pred[idx])
     order = np.argsort(p[:, 2])  # draw far points first
     span = np.ptp(p[:, :2], axis=0).max() if idx.size else 1.0
     size = float(np.clip(1.5e5 / max(idx.size, 1), 0.05, 6.0))
@@ -137,3 +126,18 @@ def _draw_traces(ax, traces, centre: np.ndarray, axes: np.ndarray) -> None:
                 mid = p[len(p) // 2]
                 ax.annotate(str(crack_id), (mid[0], mid[1]), color=TRACE_COLOUR, fontsize=8,
                             xytext=(3, 3), textcoords="offset points")  # fmt: skip
+
+
+def _layers(truth: np.ndarray | None, pred: np.ndarray | None) -> list:
+    """(points, colour, label) of each layer drawn over the cloud."""
+    if truth is not None and pred is not None:
+        return [
+            (truth & ~pred, FN_COLOUR, "false negative"),
+            (truth & pred, TP_COLOUR, "true positive"),
+            (~truth & pred, FP_COLOUR, "false positive"),
+        ]
+    if pred is not None:
+        return [(pred, TP_COLOUR, "detected crack")]
+    if truth is not None:
+        return [(truth, FN_COLOUR, "labelled crack")]
+    return []

@@ -280,13 +280,12 @@ def _junctions(sk: Skeleton) -> tuple[list[list[int]], np.ndarray, np.ndarray]:
     return cuts, node, centre
 
 
-def crack_groups(sk: Skeleton, angle: float) -> list[tuple[np.ndarray, int]]:
-    """Pixels of the skeleton and the crack group of each, 0..G-1 (module docstring): traces
-    continuing to within ``angle`` degrees through a junction are one, crossing traces apart,
-    unpaired arms with the longest trace they meet. Returns (pixel indices, group) per arm."""
+def _arms(sk: Skeleton) -> tuple[list[np.ndarray], dict[int, list]]:
+    """The skeleton cut at its junctions: each arm's pixels, and per junction node the arms
+    that end there with their directions away from it."""
     cuts, node, centre = _junctions(sk)
     xy = sk.mask.xy
-    arms, ends = [], {}  # ends: node -> [(arm, direction)]
+    arms, ends = [], {}
     node_at = {}
     for k, (parent, at) in enumerate(sk.attach):
         node_at[(parent, at)] = node[k]
@@ -297,18 +296,21 @@ def crack_groups(sk: Skeleton, angle: float) -> list[tuple[np.ndarray, int]]:
             arm = len(arms)
             arms.append(pix)
             s = _arc(xy[pix])
-            for at, sign in ((a, 1), (b, -1)):
+            reach = min(DIRECTION_REACH, s[-1])
+            for at, far in ((a, np.searchsorted(s, reach)), (b, np.searchsorted(s, s[-1] - reach))):
                 j = node_at.get((k, at))
-                if j is None:
-                    continue
-                reach = min(DIRECTION_REACH, s[-1])
-                far = (
-                    pix[np.searchsorted(s, reach)]
-                    if sign > 0
-                    else pix[np.searchsorted(s, s[-1] - reach)]
-                )
-                v = xy[far] - centre[j]
-                ends.setdefault(j, []).append((arm, v / max(float(np.linalg.norm(v)), 1e-12)))
+                if j is not None:
+                    v = xy[pix[far]] - centre[j]
+                    ends.setdefault(j, []).append((arm, v / max(float(np.linalg.norm(v)), 1e-12)))
+    return arms, ends
+
+
+def crack_groups(sk: Skeleton, angle: float) -> list[tuple[np.ndarray, int]]:
+    """Pixels of the skeleton and the crack group of each, 0..G-1 (module docstring): traces
+    continuing to within ``angle`` degrees through a junction are one, crossing traces apart,
+    unpaired arms with the longest trace they meet. Returns (pixel indices, group) per arm."""
+    arms, ends = _arms(sk)
+    xy = sk.mask.xy
     length = np.array([_arc(xy[p])[-1] for p in arms])
     parent = np.arange(len(arms))
 
