@@ -10,7 +10,7 @@ from pointcrack3d.config import DetectConfig, save_config
 def run_demo(
     out_dir: str | Path,
     *,
-    preset: str = "tiny",
+    preset: str = "train",
     seed: int = 2026,
     model: str | Path | None = None,
     overwrite: bool = False,

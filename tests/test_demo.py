@@ -1,4 +1,4 @@
-"""``pointcrack3d demo``, the README's first command, end to end on its tiny default scene."""
+"""``pointcrack3d demo``, the README's first command, end to end on its tiny scene."""
 
 from __future__ import annotations
 
@@ -20,7 +20,7 @@ OUTPUTS = (
 
 def test_demo_writes_every_output_and_refuses_to_overwrite(tmp_path, capsys):
     out = tmp_path / "demo-out"
-    assert main(["demo", str(out), "--no-progress"]) == 0
+    assert main(["demo", str(out), "--no-progress", "--preset", "tiny"]) == 0
     assert sorted(p.name for p in out.iterdir()) == sorted(OUTPUTS)
     assert (out / "demo.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     scan, labelled = read_cloud(out / "scan.ply"), read_cloud(out / "scan.cracks.ply")
@@ -39,6 +39,6 @@ def test_demo_writes_every_output_and_refuses_to_overwrite(tmp_path, capsys):
     assert f"found {len(table)} cracks" in printed and "| cr_det |" in printed
     # A second run without --overwrite stops before writing anything.
     before = {p.name: p.stat().st_mtime_ns for p in out.iterdir()}
-    assert main(["demo", str(out), "--no-progress"]) == 1
+    assert main(["demo", str(out), "--no-progress", "--preset", "tiny"]) == 1
     assert {p.name: p.stat().st_mtime_ns for p in out.iterdir()} == before
     assert "exists" in capsys.readouterr().err

@@ -240,7 +240,9 @@ def add_parsers(sub) -> None:
         "evaluate against the known cracks and draw the result (TP blue, FN red, FP cyan).",
     )
     p.add_argument("out", metavar="OUTDIR", help="output folder")
-    p.add_argument("--preset", default="tiny", help="synthetic preset (tiny, train, benchmark)")
+    p.add_argument("--preset", default="train",
+                   help="synthetic preset: train (the default, ~0.3 M points, 15 cracks), tiny or "
+                   "benchmark")  # fmt: skip
     p.add_argument("--seed", type=int, default=2026, help="seed of the synthetic scan")
     p.add_argument("--model", metavar="FILE", help="model file (default: the shipped model)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
