@@ -33,7 +33,7 @@ ROWS = (
 TRUE_ROWS = (
     ("cr_det of cracks ≥ 3 cm wide by the simulator's widths", "cr_det_wide", 3),
     (
-        "median length ratio, matched crack / simulated (branches included)",
+        "median length ratio, matched crack / simulated",
         "median_length_ratio",
         2,
     ),
