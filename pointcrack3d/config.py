@@ -123,6 +123,9 @@ class TrainConfig:
     device: str = "auto"
     threads: int = 0
 
+    def __post_init__(self) -> None:
+        _check_stage(self, "train")
+
 
 #: Largest loss weight ``train.crack_balance`` gives a crack point.
 MAX_CRACK_WEIGHT = 10.0
@@ -137,6 +140,47 @@ def _number(value: Any, name: str, *, integer: bool = False) -> float:
         kind = "a whole number" if integer else "a number"
         raise ConfigError(f"detection {name}: expected {kind}, got {value!r}")
     return value
+
+
+#: Valid values of the stage settings, by (stage, key): a test of the value and the rule said
+#: when it fails. None passes wherever a key may be None.
+_RULES: dict[tuple[str, str], tuple[Any, str]] = {
+    ("train", "epochs"): (lambda v: v >= 1, ">= 1"),
+    ("train", "batch_size"): (lambda v: v >= 1, ">= 1"),
+    ("train", "lr"): (lambda v: v >= 0, ">= 0 (0: the weights stay)"),
+    ("train", "lr_step"): (lambda v: v >= 1, ">= 1"),
+    ("train", "lr_gamma"): (lambda v: 0 < v <= 1, "in (0, 1]"),
+    ("train", "gamma"): (lambda v: v >= 0, ">= 0"),
+    ("train", "alpha"): (lambda v: 0 <= v <= 1, "in [0, 1]"),
+    ("train", "loss"): (lambda v: v in ("focal", "bce"), "focal or bce"),
+    ("train", "augment_copies"): (lambda v: v >= 0, ">= 0"),
+    ("train", "jitter_sigma"): (lambda v: v >= 0, ">= 0 metres"),
+    ("train", "jitter_clip"): (lambda v: v >= 0, ">= 0 metres"),
+    ("train", "edge_distance"): (lambda v: v > 0, "> 0 metres"),
+    ("train", "negatives"): (lambda v: 0 <= v <= 1, "in [0, 1]"),
+    ("train", "val_fraction"): (lambda v: 0 <= v < 1, "in [0, 1) (0: no validation)"),
+    ("train", "crack_balance"): (lambda v: v >= 0, ">= 0"),
+    ("train", "point_f1_slack"): (lambda v: 0 <= v <= 1, "in [0, 1]"),
+    ("train", "seed"): (lambda v: v >= 0, ">= 0"),
+    ("train", "device"): (lambda v: v in ("cpu", "cuda", "auto"), "cpu, cuda or auto"),
+    ("train", "threads"): (lambda v: v >= 0, ">= 0 (0 = torch's default)"),
+    ("detect", "descriptor_spacing"): (lambda v: v >= 0, ">= 0 metres (0 = every point)"),
+    ("detect", "batch_size"): (lambda v: v >= 1, ">= 1"),
+    ("detect", "device"): (lambda v: v in ("cpu", "cuda", "auto"), "cpu, cuda or auto"),
+    ("synth", "seed"): (lambda v: v >= 0, ">= 0"),  # the recipe checks the others
+}
+
+
+def _check_stage(config: Any, stage: str) -> None:
+    """Refuse, naming the key, the first value of ``config`` outside its :data:`_RULES`."""
+    for f in fields(config):
+        rule = _RULES.get((stage, f.name))
+        value = getattr(config, f.name)
+        if rule is None or value is None:
+            continue
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        if number and not np.isfinite(value) or not rule[0](value):
+            raise ConfigError(f"{stage}.{f.name} must be {rule[1]}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -273,6 +317,9 @@ class DetectConfig:
     batch_size: int = 8
     device: str = "auto"
 
+    def __post_init__(self) -> None:
+        _check_stage(self, "detect")
+
     def overrides(self) -> dict[str, Any]:
         """The detection values this configuration sets (those not None)."""
         names = [f.name for f in fields(DetectionParams)]
@@ -311,6 +358,9 @@ class SynthConfig:
     survey_offset: tuple[float, ...] = ()
     orientation: tuple[float, ...] = ()
     width_range: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        _check_stage(self, "synth")
 
 
 @dataclass(frozen=True)

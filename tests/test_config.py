@@ -145,3 +145,33 @@ def test_cli_option_values_land_on_their_keys():
     config = resolve_config(args)
     assert (config.detect.radius, config.detect.n_points) == (0.05, 512)
     assert config.detect.threshold is None
+
+
+@pytest.mark.parametrize(
+    ("argv", "words"),
+    [
+        (["synth", "{tmp}/s.ply", "--seed", "-1"], "synth.seed must be >= 0, got -1"),
+        (["train", "{scan}", "-o", "{tmp}/run", "--seed", "-1"], "train.seed must be >= 0"),
+        (["train", "{scan}", "-o", "{tmp}/run", "--epochs", "0"], "train.epochs must be >= 1"),
+        (["train", "{scan}", "-o", "{tmp}/run", "--set", "train.lr=-1"], "train.lr must be >= 0"),
+        (["train", "{scan}", "-o", "{tmp}/run", "--set", "train.batch_size=0"], "batch_size"),
+        (["detect", "{scan}", "-o", "{tmp}/out", "--set", "detect.batch_size=-3"], "batch_size"),
+        (["detect", "{scan}", "-o", "{tmp}/out", "--threshold", "0"], "threshold"),
+        (["evaluate", "{scan}", "--wide", "-1"], "--wide must be > 0"),
+        (["evaluate", "{scan}", "--alpha", "0"], "--alpha must be in (0, 1]"),
+    ],
+)
+def test_values_out_of_range_are_refused_in_one_line_before_any_work(tmp_path, capsys, argv, words):
+    import numpy as np
+
+    from pointcrack3d.cli import main
+    from pointcrack3d.cloud import PointCloud
+    from pointcrack3d.io import write_cloud
+
+    xyz = np.random.default_rng(0).random((50, 3))
+    scan = write_cloud(PointCloud(xyz=xyz, labels=np.ones(50, np.int32)), tmp_path / "scan.ply")
+    args = [a.format(tmp=tmp_path, scan=scan) for a in argv]
+    assert main(args) == 1
+    err = capsys.readouterr().err
+    assert words in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scan.ply"]  # nothing written

@@ -102,6 +102,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         read_true_widths,
     )
 
+    if not 0 < args.alpha <= 1:
+        raise BadInputError(None, f"--alpha must be in (0, 1], got {args.alpha!r}")
+    if not args.wide > 0:
+        raise BadInputError(None, f"--wide must be > 0 metres, got {args.wide!r}")
     threshold = resolve_config(args).detect.threshold
     if threshold is None:  # the Δ_H detect used, from the configuration it wrote
         beside = Path(args.clouds[0]).parent / "detect.config.yaml"
