@@ -48,10 +48,10 @@ def run_demo(
     )
     bundle = load_model(model)
     config = resolved_config(DetectConfig(), bundle)
-    save_config(config, out / "detect.config.yaml")
     detection = detect_cloud(scene.cloud, bundle, config, progress=progress)
     outputs = detection_outputs(out, "scan", ".ply")
     labelled = write_detection(scene.cloud, detection, outputs, overwrite=overwrite)
+    save_config(config, outputs["config"])
     metrics = evaluate_detection(labelled, threshold=config.threshold)
     rows = [{"cloud": str(outputs["cloud"]), **metrics}]
     write_metrics(rows[0], out / "metrics", overwrite=overwrite)

@@ -212,8 +212,8 @@ def detect_cloud(
 
 
 def detection_outputs(out_dir: str | Path, stem: str, suffix: str) -> dict[str, Path]:
-    """The files ``detect`` writes for one scan: labelled cloud, crack table CSV and JSON, and
-    the traces as GeoJSON and DXF."""
+    """The files ``detect`` writes for one scan: labelled cloud, crack table CSV and JSON, the
+    traces as GeoJSON and DXF, and the resolved configuration it was detected with."""
     out = Path(out_dir)
     return {
         "cloud": out / f"{stem}.cracks{suffix}",
@@ -221,6 +221,7 @@ def detection_outputs(out_dir: str | Path, stem: str, suffix: str) -> dict[str, 
         "json": out / f"{stem}.cracks.json",
         "geojson": out / f"{stem}.cracks.geojson",
         "dxf": out / f"{stem}.cracks.dxf",
+        "config": out / f"{stem}.cracks.config.yaml",
     }
 
 

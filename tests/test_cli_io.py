@@ -102,3 +102,39 @@ def test_detect_refuses_two_scans_with_the_same_outputs_before_any_work(
     err = capsys.readouterr().err
     assert str(grid_ply) in err and str(other) in err and "Traceback" not in err
     assert not out.exists() or not any(out.iterdir())  # nothing was written
+
+
+@pytest.mark.parametrize("where", ["/proc/pointcrack3d-out", "/sys/pointcrack3d-out", "FILE/sub"])
+def test_detect_refuses_an_output_folder_it_cannot_write_before_any_work(grid_ply, capsys, where):
+    out = where.replace("FILE", str(grid_ply))
+    argv = ["detect", str(grid_ply), "-o", out, "--no-progress"]
+    assert main(argv) == 1
+    err = capsys.readouterr().err
+    assert "cannot write outputs" in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_synth_and_convert_refuse_an_unwritable_output(grid_ply, capsys):
+    for argv in (
+        ["synth", "/proc/pointcrack3d-out/x.ply"],
+        ["convert", str(grid_ply), "/proc/pointcrack3d-out/x.laz"],
+    ):
+        assert main(argv) == 1
+        err = capsys.readouterr().err
+        assert "cannot write" in err and "Traceback" not in err, argv
+
+
+def test_each_scan_records_its_own_configuration(tmp_path):
+    from pointcrack3d.config import load_config
+    from pointcrack3d.synth import make_scene
+
+    scene = make_scene("tiny", seed=3)
+    grid = write_cloud(scene.cloud, tmp_path / "grid.ply")
+    other = write_cloud(scene.cloud, tmp_path / "other.ply")
+    out = tmp_path / "out"
+    assert main(["detect", str(grid), "-o", str(out), "--no-progress"]) == 0
+    first = (out / "grid.cracks.config.yaml").read_text()
+    assert main(["detect", str(other), "-o", str(out), "--no-progress", "--threshold", "0.3"]) == 0
+    assert (out / "grid.cracks.config.yaml").read_text() == first  # not overwritten
+    assert load_config(out / "other.cracks.config.yaml").detect.threshold == 0.3
+    assert not (out / "detect.config.yaml").exists()

@@ -11,7 +11,7 @@ from pointcrack3d.cli import main
 from pointcrack3d.io import read_cloud
 
 OUTPUTS = (
-    "scan.ply", "truth.cracks.csv", "truth.cracks.json", "detect.config.yaml",
+    "scan.ply", "truth.cracks.csv", "truth.cracks.json", "scan.cracks.config.yaml",
     "scan.cracks.ply", "scan.cracks.csv", "scan.cracks.json", "scan.cracks.geojson",
     "scan.cracks.dxf", "metrics.md", "metrics.csv",
     "metrics.json", "demo.png",

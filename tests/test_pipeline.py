@@ -131,7 +131,7 @@ def test_calibrate_writes_a_copy_that_detect_uses(scan, trained, tmp_path, capsy
     assert got.meta["calibration"]["val_cracks"] == len(np.unique(reference.instance)) - 1
     # detect takes Δ_H, Δ_r, Δ_S, Δ_p, the stride and the points per tile from it
     assert _detect(scan, tmp_path / "det", out) == 0
-    used = load_config(tmp_path / "det" / "detect.config.yaml").detect
+    used = load_config(tmp_path / "det" / "scan.cracks.config.yaml").detect
     assert (used.threshold, used.radius, used.stride) == (want.threshold, want.radius, 0.25)
     assert (used.n_points, used.min_points) == (384, want.min_points)
     assert (used.split_angle, used.seed_threshold) == (want.split_angle, want.seed_threshold)
@@ -212,8 +212,8 @@ def test_descriptor_spacing_at_detection_and_calibration(scan, trained, tmp_path
     np.testing.assert_array_equal(got["a"], got["b"])
     np.testing.assert_array_equal(got["c"], got["d"])  # 0: every point, as the model was trained
     assert not np.array_equal(got["a"], got["d"])
-    assert load_config(tmp_path / "a" / "detect.config.yaml").detect.descriptor_spacing == 0.02
-    assert load_config(tmp_path / "b" / "detect.config.yaml").detect.descriptor_spacing == 0.02
+    assert load_config(tmp_path / "a" / "scan.cracks.config.yaml").detect.descriptor_spacing == 0.02
+    assert load_config(tmp_path / "b" / "scan.cracks.config.yaml").detect.descriptor_spacing == 0.02
     # calibrate with it writes a copy that keeps it; the network is unchanged
     out = tmp_path / "cal.safetensors"
     argv = ["calibrate", str(scan), "--model", str(source), "-o", str(out)]
@@ -315,7 +315,7 @@ def test_detect_labels_every_point_in_order(scan, trained, tmp_path):
     table = json.loads((out / "scan.cracks.json").read_text())
     assert len(table) == len(np.unique(ids[ids > 0]))
     assert (out / "scan.cracks.csv").is_file()
-    resolved = load_config(out / "detect.config.yaml").detect
+    resolved = load_config(out / "scan.cracks.config.yaml").detect
     assert resolved.threshold == 0.3
     own = load_model(trained / "model.safetensors").detection
     assert (resolved.min_mean_prob, resolved.min_points) == (own.min_mean_prob, own.min_points)
@@ -325,7 +325,7 @@ def test_detect_labels_every_point_in_order(scan, trained, tmp_path):
     args = ["--threshold", "0.3", "--set", "detect.seed_threshold=0.6", "--radius", "0.03"]
     args += ["--set", "detect.split_angle=30"]
     assert _detect(scan, seeded, trained / "model.safetensors", *args) == 0
-    used = load_config(seeded / "detect.config.yaml").detect
+    used = load_config(seeded / "scan.cracks.config.yaml").detect
     assert (used.threshold, used.seed_threshold, used.radius) == (0.3, 0.6, 0.03)
     assert used.split_angle == 30.0 and resolved.split_angle == own.split_angle
     got = read_cloud(seeded / "scan.cracks.ply").fields

@@ -11,6 +11,7 @@ import argparse
 import dataclasses
 import inspect
 import re
+from pathlib import Path
 from typing import Any, get_type_hints
 
 from pointcrack3d.config import (
@@ -167,10 +168,39 @@ def read_input(path: str, args: argparse.Namespace):
 
 
 def check_outputs(paths, overwrite: bool) -> None:
-    """Refuse, before any work, to replace an existing output without ``overwrite``."""
+    """Refuse, before any work, to replace an existing output without ``overwrite``, or to
+    write into a folder that cannot be made or written (a file in the way, no permission, a
+    system folder such as /proc): each output's folder is made and a file is made in it and
+    removed again."""
     from pointcrack3d.errors import OutputExistsError
 
+    paths = [Path(p) for p in paths]
     if not overwrite:
         for path in paths:
             if path.exists():
                 raise OutputExistsError(path)
+    for folder in dict.fromkeys(p.parent for p in paths):
+        writable_folder(folder)
+
+
+def writable_folder(folder: Path) -> Path:
+    """``folder``, checked writable without making it: its nearest existing ancestor must be a
+    folder that a file can be made in (and removed again); else BadInputError naming it."""
+    import os
+    import tempfile
+
+    from pointcrack3d.errors import BadInputError
+
+    folder = Path(folder) if str(folder) else Path(".")
+    existing = folder
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise BadInputError(existing, "is a file, not a folder: cannot write outputs into it")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".pointcrack3d-probe.", dir=existing)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        raise BadInputError(folder, f"cannot write outputs here: {exc.strerror or exc}") from None
+    return folder

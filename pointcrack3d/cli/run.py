@@ -75,10 +75,6 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     bundle = load_model(model_path, device=resolve_device(config.detect.device))
     # Bad detection values are refused here, before any network time or file.
     config = replace(config, detect=resolved_config(config.detect, bundle))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    resolved = out / "detect.config.yaml"
-    save_config(config, resolved)
     for scan, outputs in plans:
         t0 = time.perf_counter()
         cloud = read_input(scan, args)
@@ -86,14 +82,15 @@ def _cmd_detect(args: argparse.Namespace) -> int:
         detection = detect_cloud(cloud, bundle, config.detect, progress=not args.no_progress)
         t0 = time.perf_counter()
         write_detection(cloud, detection, outputs, overwrite=args.overwrite)
+        save_config(config, outputs["config"])
         timings = {"read": t_read, **detection.timings, "write": time.perf_counter() - t0}
         _report(scan, cloud, detection, outputs, timings)
-    print(f"model: {model_path}; configuration: {resolved}")
+    print(f"model: {model_path}; configuration of each scan: NAME.cracks.config.yaml")
     return 0
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from pointcrack3d.config import DetectionParams, load_config
+    from pointcrack3d.config import DetectionParams
     from pointcrack3d.errors import BadInputError
     from pointcrack3d.evaluate import (
         evaluate_clouds,
@@ -108,8 +105,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         raise BadInputError(None, f"--wide must be > 0 metres, got {args.wide!r}")
     threshold = resolve_config(args).detect.threshold
     if threshold is None:  # the Δ_H detect used, from the configuration it wrote
-        beside = Path(args.clouds[0]).parent / "detect.config.yaml"
-        threshold = load_config(beside).detect.threshold if beside.is_file() else None
+        threshold = _detected_threshold(Path(args.clouds[0]))
     tables_given = args.true_widths
     if tables_given is not None and len(tables_given) != len(args.clouds):
         raise BadInputError(
@@ -130,6 +126,21 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.out:
         _write_scores(args, rows, tables)
     return 0
+
+
+def _detected_threshold(cloud: Path) -> float | None:
+    """The Δ_H in the configuration detect wrote beside a labelled cloud (NAME.cracks.*:
+    NAME.cracks.config.yaml, or an older release's detect.config.yaml), None without one."""
+    from pointcrack3d.config import load_config
+
+    name = cloud.name.split(".cracks.")[0] if ".cracks." in cloud.name else cloud.stem
+    for beside in (
+        cloud.parent / f"{name}.cracks.config.yaml",
+        cloud.parent / "detect.config.yaml",
+    ):
+        if beside.is_file():
+            return load_config(beside).detect.threshold
+    return None
 
 
 def _write_scores(args: argparse.Namespace, rows: list, tables: list) -> None:
@@ -173,9 +184,10 @@ def _add_detect(sub) -> None:
         "detect",
         help="find and measure cracks in scans",
         description="Label every point of each scan with crack_prob and crack_id and measure "
-        "each crack. Writes OUTDIR/NAME.cracks.<format>, NAME.cracks.csv, NAME.cracks.json and "
-        "detect.config.yaml. Detection values not given are the model's; the others (Δ_p, Δ_S, "
-        "the split angle, ...) are set with --set detect.KEY=VALUE.",
+        "each crack. Writes OUTDIR/NAME.cracks.<format>, NAME.cracks.csv / .json (the crack "
+        "table), NAME.cracks.geojson / .dxf (the traces) and NAME.cracks.config.yaml (the "
+        "configuration it ran with). Detection values not given are the model's; the others "
+        "(Δ_p, Δ_S, the gap joining, the split angle, ...) are set with --set detect.KEY=VALUE.",
     )
     p.add_argument("scans", nargs="+", metavar="SCAN", help="scans, any supported format")
     p.add_argument("-o", "--out", required=True, metavar="OUTDIR", help="output folder")
@@ -217,8 +229,8 @@ def _add_evaluate(sub) -> None:
         "on their points",
     )
     add_config_option(p, "detect.threshold", metavar="P",
-                      help="Δ_H for the raw point-wise scores (default: detect.config.yaml "
-                      "beside the cloud)")  # fmt: skip
+                      help="Δ_H for the raw point-wise scores (default: the one in "
+                      "NAME.cracks.config.yaml beside the cloud)")  # fmt: skip
     p.add_argument(
         "-o",
         "--out",

@@ -73,6 +73,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
 def _cmd_convert(args: argparse.Namespace) -> int:
     from pointcrack3d.io import write_cloud
 
+    check_outputs([Path(args.output)], args.overwrite)  # before reading
     cloud = read_input(args.input, args)
     out = write_cloud(cloud, args.output, overwrite=args.overwrite, format=args.format)
     print(f"wrote {len(cloud)} points to {out}")

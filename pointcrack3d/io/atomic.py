@@ -28,8 +28,13 @@ def atomic_path(path: str | os.PathLike[str], overwrite: bool = False) -> Iterat
     if path.is_dir():
         raise BadInputError(path, "is a directory, expected an output file name")
     folder = path.parent if str(path.parent) else Path(".")
-    folder.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=f".part{path.suffix}", dir=folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(
+            prefix=f".{path.name}.", suffix=f".part{path.suffix}", dir=folder
+        )
+    except OSError as exc:
+        raise BadInputError(folder, f"cannot write outputs here: {exc.strerror or exc}") from None
     os.close(fd)
     umask = os.umask(0)
     os.umask(umask)
