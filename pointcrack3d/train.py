@@ -101,12 +101,30 @@ def _evaluate(model, tiles: TileSet, config: Config, device) -> dict[str, float]
     }
 
 
+#: What a run writes into its folder before its first checkpoint.
+RUN_FILES = ("config.yaml", "log.csv", "tb", "init.safetensors", "model.safetensors",
+             "last.safetensors")  # fmt: skip
+
+
+def _fresh_start(out: Path) -> bool:
+    """Whether a new run may start in ``out``: it is empty, or holds only what a run killed
+    before its first checkpoint leaves (:data:`RUN_FILES`, temporary files), which the new run
+    replaces."""
+    if (out / "last.ckpt").exists():
+        return False
+    return all(p.name in RUN_FILES or ".part" in p.name for p in out.iterdir())
+
+
 def _open_run(out: Path, resume: bool, init, config: Config):
     """Check the run folder, copy the model to fine-tune into it; the model to start from
     (or None) and the configuration (with that model's tile and model sections)."""
     if resume and not (out / "last.ckpt").is_file():
-        raise BadInputError(out / "last.ckpt", "nothing to resume: no checkpoint in the run folder")
-    if not resume and out.exists() and any(out.iterdir()):
+        raise BadInputError(
+            out / "last.ckpt",
+            "nothing to resume: no checkpoint in the run folder (run it again "
+            "without --resume to start over)",
+        )
+    if not resume and out.exists() and not _fresh_start(out):
         raise BadInputError(out, "run folder is not empty; use --resume or a new folder")
     out.mkdir(parents=True, exist_ok=True)
     init_path = out / "init.safetensors"
@@ -174,11 +192,33 @@ def _optimiser(model, config: Config, out: Path, resume: bool, device):
         with open(out / "log.csv", "w", newline="") as fh:
             csv.writer(fh).writerow(LOG_COLUMNS)
         return optim, sched, 0, -1.0
-    state = torch.load(out / "last.ckpt", map_location=device, weights_only=True)
-    model.load_state_dict(state["model"])
-    optim.load_state_dict(state["optimizer"])
-    sched.load_state_dict(state["scheduler"])
-    return optim, sched, int(state["epoch"]), float(state["best_f1"])
+    ckpt = out / "last.ckpt"
+    try:
+        state = torch.load(ckpt, map_location=device, weights_only=True)
+        model.load_state_dict(state["model"])
+        optim.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        epoch, best = int(state["epoch"]), float(state["best_f1"])
+    except Exception as exc:  # truncated, foreign or of another network: torch raises many kinds
+        raise BadInputError(
+            ckpt, f"not a checkpoint of this run: {str(exc).splitlines()[0]}"
+        ) from None
+    _truncate_log(out / "log.csv", epoch)
+    return optim, sched, epoch, best
+
+
+def _truncate_log(path: Path, epoch: int) -> None:
+    """Keep the log's rows of the epochs up to the checkpoint's: a run killed after logging an
+    epoch but before its checkpoint logs that epoch again on resume, once."""
+    if not path.is_file():
+        return
+    with open(path, newline="") as fh:
+        rows = list(csv.reader(fh))
+    kept = rows[:1] + [r for r in rows[1:] if r and r[0].isdigit() and int(r[0]) <= epoch]
+    if kept != rows:
+        from pointcrack3d.io.atomic import write_csv
+
+        write_csv(path, kept[0] if kept else LOG_COLUMNS, kept[1:], overwrite=True)
 
 
 def train_model(

@@ -299,6 +299,38 @@ def test_resume_reaches_the_same_weights(scan, tmp_path):
         assert torch.equal(b[key], c[key]), key
 
 
+def test_runs_killed_before_a_checkpoint_or_while_writing_one(scan, tmp_path, capsys):
+    from pointcrack3d.train import train_model
+
+    cloud = read_cloud(scan)
+    config = apply_overrides(Config(), SMALL + ["train.epochs=2"])
+    # Killed before the first checkpoint: a fresh run starts over in the same folder.
+    early = tmp_path / "early"
+    early.mkdir()
+    (early / "config.yaml").write_text("train: {}\n")
+    (early / "log.csv").write_text("epoch\n")
+    (early / ".model.safetensors.x1.part.safetensors").write_bytes(b"half")
+    train_model([cloud], config, early, stop_after=1)
+    assert (early / "last.ckpt").is_file()
+    # A folder with anything else in it is still refused.
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "notes.txt").write_text("mine")
+    assert main(["train", str(scan), "-o", str(tmp_path / "mine"), "--no-progress"]) == 1
+    assert "not empty" in capsys.readouterr().err
+    # Killed after logging epoch 2 but before its checkpoint: resumed, epoch 2 is logged once.
+    with open(early / "log.csv", "a") as fh:
+        fh.write("2" + ",0" * 9 + "\n")
+    train_model([cloud], config, early, resume=True)
+    epochs = [r["epoch"] for r in csv.DictReader(open(early / "log.csv"))]
+    assert epochs == ["1", "2"]
+    # A truncated or foreign checkpoint: one line naming it.
+    ckpt = early / "last.ckpt"
+    ckpt.write_bytes(ckpt.read_bytes()[:100])
+    assert main(["train", str(scan), "-o", str(early), "--resume", "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert "last.ckpt" in err and "not a checkpoint" in err and "Traceback" not in err
+
+
 def test_detect_labels_every_point_in_order(scan, trained, tmp_path):
     out = tmp_path / "out"
     assert _detect(scan, out, trained / "model.safetensors", "--threshold", "0.3") == 0
