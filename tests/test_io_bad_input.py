@@ -145,3 +145,17 @@ def test_non_integer_labels_are_refused(tmp_path):
     (tmp_path / "a.csv").write_text("x,y,z,label\n1,2,3,0.5\n")
     with pytest.raises(BadInputError, match="whole numbers"):
         read_cloud(tmp_path / "a.csv")
+
+
+def test_bytes_after_the_ply_data_are_warned_about(tmp_path):
+    import warnings
+
+    path = write_cloud(PointCloud(xyz=np.random.default_rng(0).random((20, 3))), tmp_path / "a.ply")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        read_cloud(path)  # nothing after the data: no warning
+    with open(path, "ab") as fh:
+        fh.write(b"\0" * 7)
+    with pytest.warns(RuntimeWarning, match="7 bytes after the PLY data"):
+        cloud = read_cloud(path)
+    assert len(cloud) == 20

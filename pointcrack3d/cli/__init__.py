@@ -1,6 +1,7 @@
 """The ``pointcrack3d`` command line: ``main(argv=None) -> int``.
 
 Exit codes: 0 success, 1 bad input (a :class:`PointCrackError`, printed as one line), 2 usage.
+Warnings are printed as one line each, naming the command.
 Options that set a configuration value are built from the configuration dataclasses
 (:mod:`pointcrack3d.cli.options`).
 """
@@ -40,6 +41,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # argparse: --help (0) or usage error (2)
         return int(exc.code or 0)
+    import warnings
+
+    def one_line(message, category, filename, lineno, file=None, line=None) -> None:
+        print(f"pointcrack3d {args.command}: warning: {message}", file=sys.stderr)
+
+    shown = warnings.showwarning
+    warnings.showwarning = one_line
     try:
         return int(args.func(args) or 0)
     except PointCrackError as exc:
@@ -53,3 +61,5 @@ def main(argv: Sequence[str] | None = None) -> int:
 
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 141
+    finally:
+        warnings.showwarning = shown

@@ -10,6 +10,7 @@ binary little-endian PLY with double coordinates and each field in its own dtype
 from __future__ import annotations
 
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -106,7 +107,24 @@ def read_ply(path: str | os.PathLike[str], **mapping) -> PointCloud:
             columns = {p: body[p].astype(body[p].dtype.newbyteorder("="), copy=False)
                        for p, _ in props}  # fmt: skip
             extra = {}
+            _warn_trailing(
+                path, size, offset + count * dtype.itemsize, elements[index + 1 :], order
+            )
     return assemble(path, "ply", columns, meta={"ply_format": fmt, **extra}, **mapping)
+
+
+def _warn_trailing(path: Path, size: int, end: int, after: list, order: str) -> None:
+    """Warn when a binary file holds bytes past its last element (where the elements after
+    the vertices have a fixed size, so that the end is known)."""
+    if any(t is None for _, _, props in after for _, t in props):
+        return
+    end += sum(n * np.dtype([(p, order + t) for p, t in props]).itemsize for _, n, props in after)
+    if size > end:
+        warnings.warn(
+            f"{path}: {size - end} bytes after the PLY data were ignored",
+            RuntimeWarning,
+            stacklevel=4,
+        )
 
 
 def _read_ascii(path, f, elements, index, header_bytes, header_lines):
