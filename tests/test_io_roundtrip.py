@@ -148,3 +148,19 @@ def test_outputs_get_the_permissions_of_an_ordinary_new_file(tmp_path, tiny_clou
         os.umask(umask)
     for path in paths:
         assert stat.S_IMODE(path.stat().st_mode) == 0o644, path
+
+
+@pytest.mark.parametrize("suffix", [".las", ".laz"])
+def test_las_float_intensity_fills_the_standard_field_and_reads_back_exactly(tmp_path, suffix):
+    import laspy
+
+    rng = np.random.default_rng(2)
+    intensity = rng.random(200).astype(np.float32) * 0.8 + 0.1
+    cloud = PointCloud(xyz=rng.random((200, 3)), intensity=intensity)
+    path = write_cloud(cloud, tmp_path / f"a{suffix}")
+    las = laspy.read(path)
+    # Other LAS tools see the intensity, its range stretched over 0..65535.
+    assert las.intensity.min() == 0 and las.intensity.max() == 65535
+    order = np.argsort(intensity)
+    assert (np.diff(las.intensity[order].astype(np.int64)) >= 0).all()
+    np.testing.assert_array_equal(read_cloud(path).intensity, intensity)

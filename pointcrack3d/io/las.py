@@ -11,8 +11,10 @@ finest power-of-ten scale (down to 1e-6) whose int32 range covers the cloud is u
 integer offset (a cloud read from LAS keeps the file's scale and offset when they still fit).
 Labels go to ``classification`` when they are all in 0..255, intensity to the uint16
 ``intensity`` when it holds whole numbers in 0..65535; otherwise they are stored as extra bytes
-(``scalar_label`` int32, ``scalar_intensity`` float32). Extra fields matching a standard
-dimension name go there; all others become extra-bytes dimensions in their own dtype. A small
+(``scalar_label`` int32, ``scalar_intensity`` float32), and intensity goes to LAS's own
+``intensity`` too, mapped linearly from its range onto 0..65535 so that other LAS tools see it
+(the range is in the VLR; reading back takes the exact values of the extra bytes). Extra
+fields matching a standard dimension name go there; all others become extra-bytes dimensions in their own dtype. A small
 VLR (user id ``pointcrack3d``) records which attributes were written, so an absent attribute
 reads back as absent.
 """
@@ -141,6 +143,17 @@ def _fits(values: np.ndarray, lo: float, hi: float, whole: bool = True) -> bool:
     return bool(values.min() >= lo and values.max() <= hi)
 
 
+def _scaled_intensity(values: np.ndarray) -> tuple[np.ndarray, list[float]]:
+    """Intensity that is not whole numbers in 0..65535 mapped linearly onto 0..65535 (its
+    finite range; NaN to 0), for LAS's own field, and that range."""
+    finite = np.isfinite(values)
+    lo = float(values[finite].min()) if finite.any() else 0.0
+    hi = float(values[finite].max()) if finite.any() else 0.0
+    scale = 65535.0 / (hi - lo) if hi > lo else 0.0
+    scaled = np.where(finite, np.round((np.where(finite, values, lo) - lo) * scale), 0)
+    return scaled.astype(np.uint16), [lo, hi]
+
+
 def write_las(cloud: PointCloud, path: str | os.PathLike[str], *, compressed: bool) -> Path:
     """Write ``cloud`` as LAS 1.4 (or LAZ when ``compressed``) to exactly ``path``."""
     path = Path(path)
@@ -152,11 +165,15 @@ def write_las(cloud: PointCloud, path: str | os.PathLike[str], *, compressed: bo
     record = {"rgb": cloud.rgb is not None, "standard": []}
     std: dict[str, np.ndarray] = {}
     extra: dict[str, np.ndarray] = {}
+    header_intensity = None
     if cloud.intensity is not None:
         if _fits(cloud.intensity, 0, 65535):
             std["intensity"] = cloud.intensity.astype(np.uint16)
         else:
             extra["scalar_intensity"] = cloud.intensity
+            scaled, span = _scaled_intensity(cloud.intensity)
+            header_intensity = scaled  # for other LAS tools; read back from the extra bytes
+            record["intensity_scaled_from"] = span
     if cloud.labels is not None:
         if _fits(cloud.labels, 0, 255):
             std["classification"] = cloud.labels.astype(np.uint8)
@@ -206,6 +223,8 @@ def write_las(cloud: PointCloud, path: str | os.PathLike[str], *, compressed: bo
             las[name] = value
         except (OverflowError, ValueError, TypeError) as exc:
             raise BadInputError(path, f"field '{name}' does not fit LAS '{name}' ({exc})") from None
+    if header_intensity is not None:
+        las.intensity = header_intensity
     backend = laspy.LazBackend.Lazrs if compressed else None
     with open(path, "wb") as f:
         las.write(f, do_compress=compressed, laz_backend=backend)
