@@ -14,9 +14,9 @@ Labels go to ``classification`` when they are all in 0..255, intensity to the ui
 (``scalar_label`` int32, ``scalar_intensity`` float32), and intensity goes to LAS's own
 ``intensity`` too, mapped linearly from its range onto 0..65535 so that other LAS tools see it
 (the range is in the VLR; reading back takes the exact values of the extra bytes). Extra
-fields matching a standard dimension name go there; all others become extra-bytes dimensions in their own dtype. A small
-VLR (user id ``pointcrack3d``) records which attributes were written, so an absent attribute
-reads back as absent.
+fields matching a standard dimension name go there; all others become extra-bytes dimensions in
+their own dtype. A small VLR (user id ``pointcrack3d``) records which attributes were written,
+so an absent attribute reads back as absent.
 """
 
 from __future__ import annotations
