@@ -241,8 +241,8 @@ class DetectionParams:
         if self.stride is not None:
             check("stride", _number(self.stride, "stride") > 0, "> 0 metres or None")
         if self.n_points is not None:
-            check("n_points", _number(self.n_points, "n_points", integer=True) >= 1,
-                  ">= 1 or None")  # fmt: skip
+            check("n_points", 1 <= _number(self.n_points, "n_points", integer=True) <= 65536,
+                  "in 1..65536 or None")  # fmt: skip
         for name, kind in (("min_points", int), ("n_points", int)):
             value = getattr(self, name)
             if value is not None:

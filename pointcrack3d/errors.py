@@ -23,8 +23,10 @@ class BadInputError(PointCrackError, ValueError):
 
     def __init__(self, path: str | PathLike[str] | None, problem: str) -> None:
         self.path = None if path is None else str(path)
-        self.problem = problem
-        super().__init__(f"{self.path}: {problem}" if self.path else problem)
+        # One line: a library's message may carry a multi-line dump after its first line.
+        lines = str(problem).strip().splitlines()
+        self.problem = lines[0].rstrip() + (" ..." if len(lines) > 1 else "") if lines else ""
+        super().__init__(f"{self.path}: {self.problem}" if self.path else self.problem)
 
 
 class ModelFileError(BadInputError):

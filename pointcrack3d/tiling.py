@@ -77,6 +77,12 @@ def _stable_order(keys: np.ndarray) -> np.ndarray:
     return np.argsort(keys, kind="stable")
 
 
+#: Most tiles along an axis that one point may lie in (the stride is at least size / this).
+MAX_OVERLAP = 8
+#: Most points per tile (bounds a batch's memory).
+MAX_TILE_POINTS = 65536
+
+
 def _validated(xyz: np.ndarray, config: TileConfig, stride: float | None) -> tuple:
     xyz = np.asarray(xyz, dtype=np.float64)
     if xyz.ndim != 2 or xyz.shape[1] != 3 or xyz.shape[0] == 0:
@@ -87,10 +93,13 @@ def _validated(xyz: np.ndarray, config: TileConfig, stride: float | None) -> tup
     s = float(config.stride if stride is None else stride)
     if not d > 0:
         raise ConfigError(f"tile.size must be positive, got {d}")
-    if not 0 < s <= d:
-        raise ConfigError(f"tile stride must be in (0, size={d}], got {s}")
-    if config.n_points < 1:
-        raise ConfigError(f"tile.n_points must be at least 1, got {config.n_points}")
+    if not d / MAX_OVERLAP <= s <= d:
+        raise ConfigError(
+            f"tile stride must be in [size / {MAX_OVERLAP}, size] = [{d / MAX_OVERLAP:g}, {d:g}] "
+            f"metres, got {s:g}"
+        )
+    if not 1 <= config.n_points <= MAX_TILE_POINTS:
+        raise ConfigError(f"tile.n_points must be in 1..{MAX_TILE_POINTS}, got {config.n_points}")
     if config.sampling not in ("voxel", "random"):
         raise ConfigError(f"tile.sampling must be 'voxel' or 'random', got {config.sampling!r}")
     return xyz, d, s

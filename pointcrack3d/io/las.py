@@ -50,8 +50,10 @@ def read_las(path: str | os.PathLike[str], **mapping) -> PointCloud:
     path = Path(path)
     size = path.stat().st_size
     try:
-        reader = laspy.open(path)
-    except (laspy.LaspyException, ValueError, OSError, EOFError) as exc:
+        # Extended VLRs are not needed, and their 64-bit lengths would let a damaged header
+        # ask for any amount of memory.
+        reader = laspy.open(path, read_evlrs=False)
+    except (laspy.LaspyException, ValueError, OSError, EOFError, MemoryError) as exc:
         raise BadInputError(path, f"not a readable LAS/LAZ file ({exc})") from None
     with reader:
         header = reader.header
@@ -79,7 +81,8 @@ def read_las(path: str | os.PathLike[str], **mapping) -> PointCloud:
                 for d in parts:
                     parts[d].append(np.array(chunk[d]))
                 read += len(chunk)
-        except (laspy.LaspyException, ValueError, OSError, EOFError, RuntimeError) as exc:
+        except (laspy.LaspyException, ValueError, OSError, EOFError, RuntimeError,
+                MemoryError) as exc:  # fmt: skip
             raise BadInputError(path, f"corrupt or truncated point data ({exc})") from None
         if read != count:
             raise BadInputError(path, f"truncated: header says {count} points, read {read}")

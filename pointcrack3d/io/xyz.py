@@ -100,6 +100,10 @@ def read_xyz(
         names = _DEFAULTS.get(ncols, ["x", "y", "z", *[f"field_{j}" for j in range(3, ncols)]])
     if ncols == 0:
         raise BadInputError(path, "the cloud has no points")
+    if len(names) != ncols:
+        raise BadInputError(
+            path, f"line {line_no} has {ncols} value(s); a point needs at least x, y and z"
+        )
     if len({n.lower() for n in names}) != len(names):
         raise BadInputError(path, f"column names repeat: {names}")
     check_count(path, 1, len(buf) - start, 2 * ncols - 1, "rows")
