@@ -138,3 +138,11 @@ def test_each_scan_records_its_own_configuration(tmp_path):
     assert (out / "grid.cracks.config.yaml").read_text() == first  # not overwritten
     assert load_config(out / "other.cracks.config.yaml").detect.threshold == 0.3
     assert not (out / "detect.config.yaml").exists()
+
+
+def test_detect_refuses_an_unknown_output_format_before_any_work(grid_ply, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["detect", str(grid_ply), "-o", str(out), "--format", "xyzzy"]) == 1
+    err = capsys.readouterr().err
+    assert "xyzzy" in err and "Traceback" not in err
+    assert not out.exists()

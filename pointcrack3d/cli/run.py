@@ -22,7 +22,7 @@ def _plan(args: argparse.Namespace) -> list:
     outputs would share a name are refused, naming both."""
     from pointcrack3d.detect import detection_outputs
     from pointcrack3d.errors import BadInputError
-    from pointcrack3d.io import format_of
+    from pointcrack3d.io import WRITE_FORMATS, format_of
     from pointcrack3d.io._common import check_input_path
 
     plans, owner = [], {}
@@ -33,6 +33,10 @@ def _plan(args: argparse.Namespace) -> list:
         if suffix == ".e57":  # E57 is read-only: write the labelled cloud as PLY
             suffix = ".ply"
         outputs = detection_outputs(Path(args.out), src.stem, suffix)
+        if format_of(outputs["cloud"]) not in WRITE_FORMATS:
+            raise BadInputError(
+                outputs["cloud"], f"cannot write this format; writable: {list(WRITE_FORMATS)}"
+            )
         for target in outputs.values():
             key = target.resolve()
             if key in owner:
