@@ -146,3 +146,64 @@ def test_detect_refuses_an_unknown_output_format_before_any_work(grid_ply, tmp_p
     err = capsys.readouterr().err
     assert "xyzzy" in err and "Traceback" not in err
     assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def tiny_scan(tmp_path_factory):
+    from pointcrack3d.synth import make_scene
+
+    return write_cloud(make_scene("tiny", seed=3).cloud, tmp_path_factory.mktemp("s") / "t.ply")
+
+
+def _outputs(out):
+    names = ("t.cracks.ply", "t.cracks.csv", "t.cracks.json", "t.cracks.geojson",
+             "t.cracks.dxf", "t.cracks.config.yaml")  # fmt: skip
+    return [out / n for n in names]
+
+
+def test_a_rerun_completes_outputs_a_stopped_run_left_and_removes_its_temporary_files(
+    tiny_scan, tmp_path, capsys
+):
+    out = tmp_path / "out"
+    assert main(["detect", str(tiny_scan), "-o", str(out), "--no-progress"]) == 0
+    want = {p.name: p.read_bytes() for p in _outputs(out) if p.suffix != ".yaml"}
+    # As a run stopped after writing the cloud and the table would leave them:
+    (out / "t.cracks.config.yaml").unlink()
+    (out / "t.cracks.dxf").unlink()
+    (out / ".t.cracks.dxf.abc123.part.dxf").write_bytes(b"half")
+    capsys.readouterr()
+    assert main(["detect", str(tiny_scan), "-o", str(out), "--no-progress"]) == 0
+    assert "completing the outputs" in capsys.readouterr().out
+    assert all(p.is_file() for p in _outputs(out))
+    assert not list(out.glob(".*part*"))
+    assert (out / "t.cracks.csv").read_bytes() == want["t.cracks.csv"]
+    # A complete set is not replaced without --overwrite.
+    assert main(["detect", str(tiny_scan), "-o", str(out), "--no-progress"]) == 1
+    assert "exists" in capsys.readouterr().err
+
+
+def test_detect_killed_at_any_moment_leaves_outputs_a_rerun_completes(tiny_scan, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    reference = tmp_path / "reference"
+    assert main(["detect", str(tiny_scan), "-o", str(reference), "--no-progress"]) == 0
+    want = (reference / "t.cracks.csv").read_bytes()
+    argv = [sys.executable, "-m", "pointcrack3d", "detect", str(tiny_scan), "--no-progress"]
+    for delay in (1.0, 2.0, 2.5, 3.0):
+        out = tmp_path / f"killed-{delay}"
+        child = subprocess.Popen([*argv, "-o", str(out)], stdout=subprocess.DEVNULL,
+                                 stderr=subprocess.DEVNULL)  # fmt: skip
+        time.sleep(delay)
+        child.send_signal(signal.SIGKILL)
+        child.wait()
+        if (out / "t.cracks.config.yaml").exists():  # it had finished: nothing to complete
+            assert all(p.is_file() for p in _outputs(out)), delay
+            continue
+        done = subprocess.run([*argv, "-o", str(out)], capture_output=True, text=True)
+        assert done.returncode == 0, done.stderr
+        assert all(p.is_file() for p in _outputs(out)), delay
+        assert not list(out.glob(".*part*")), delay
+        assert (out / "t.cracks.csv").read_bytes() == want, delay

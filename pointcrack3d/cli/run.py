@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import glob
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -46,9 +47,19 @@ def _plan(args: argparse.Namespace) -> list:
                     "detect them into different folders or rename one",
                 )
             owner[key] = scan
-        check_outputs(outputs.values(), args.overwrite)
-        plans.append((scan, outputs))
+        # The configuration is written last: without it, a scan's outputs are the remains of
+        # a run that was stopped, which this run completes.
+        complete = outputs["config"].exists()
+        check_outputs(outputs.values(), args.overwrite or not complete)
+        plans.append((scan, outputs, complete))
     return plans
+
+
+def _remove_stale(outputs: dict) -> None:
+    """Remove the temporary files a stopped run left beside these outputs."""
+    for target in outputs.values():
+        for stale in target.parent.glob(f".{glob.escape(target.name)}.*.part*"):
+            stale.unlink(missing_ok=True)
 
 
 def _report(scan: str, cloud, detection, outputs, timings: dict) -> None:
@@ -79,14 +90,17 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     bundle = load_model(model_path, device=resolve_device(config.detect.device))
     # Bad detection values are refused here, before any network time or file.
     config = replace(config, detect=resolved_config(config.detect, bundle))
-    for scan, outputs in plans:
+    for scan, outputs, complete in plans:
+        _remove_stale(outputs)
+        if not complete and any(p.exists() for p in outputs.values()):
+            print(f"{scan}: completing the outputs a stopped run left in {outputs['cloud'].parent}")
         t0 = time.perf_counter()
         cloud = read_input(scan, args)
         t_read = time.perf_counter() - t0
         detection = detect_cloud(cloud, bundle, config.detect, progress=not args.no_progress)
         t0 = time.perf_counter()
-        write_detection(cloud, detection, outputs, overwrite=args.overwrite)
-        save_config(config, outputs["config"])
+        write_detection(cloud, detection, outputs, overwrite=args.overwrite or not complete)
+        save_config(config, outputs["config"])  # last: the scan's outputs are complete
         timings = {"read": t_read, **detection.timings, "write": time.perf_counter() - t0}
         _report(scan, cloud, detection, outputs, timings)
     print(f"model: {model_path}; configuration of each scan: NAME.cracks.config.yaml")
