@@ -159,3 +159,19 @@ def test_bytes_after_the_ply_data_are_warned_about(tmp_path):
     with pytest.warns(RuntimeWarning, match="7 bytes after the PLY data"):
         cloud = read_cloud(path)
     assert len(cloud) == 20
+
+
+def test_a_full_disk_while_writing_gives_one_line_and_no_partial_file(tmp_path, monkeypatch):
+    import errno
+
+    from pointcrack3d.io import atomic
+
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    target = tmp_path / "out.csv"
+    monkeypatch.setattr(atomic.os, "replace", full)
+    with pytest.raises(BadInputError, match="No space left on device") as err:
+        atomic.write_csv(target, ["a"], [[1]])
+    assert str(target) in str(err.value)
+    assert list(tmp_path.iterdir()) == []  # neither the file nor its temporary copy
