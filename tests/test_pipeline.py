@@ -431,3 +431,26 @@ def test_detect_checks_every_scan_before_starting(scan, tmp_path, capsys):
     assert main(["detect", str(scan), str(tmp_path / "missing.ply"), "-o", str(out)]) == 1
     assert "missing.ply: no such file" in capsys.readouterr().err
     assert not (out / "scan.cracks.ply").exists()
+
+
+def test_train_killed_at_any_moment_resumes_or_starts_over(scan, tmp_path):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    argv = [sys.executable, "-m", "pointcrack3d", "train", str(scan), "--epochs", "3"]
+    argv += ["--no-progress", *_set_args(SMALL)]
+    for delay in (1.5, 3.0, 4.5, 6.0):
+        run = tmp_path / f"run-{delay}"
+        child = subprocess.Popen([*argv, "-o", str(run)], stdout=subprocess.DEVNULL,
+                                 stderr=subprocess.DEVNULL)  # fmt: skip
+        time.sleep(delay)
+        child.send_signal(signal.SIGKILL)
+        child.wait()
+        again = [*argv, "-o", str(run)] + (["--resume"] if (run / "last.ckpt").exists() else [])
+        done = subprocess.run(again, capture_output=True, text=True)
+        assert done.returncode == 0, (delay, done.stderr)
+        epochs = [r["epoch"] for r in csv.DictReader(open(run / "log.csv"))]
+        assert epochs == ["1", "2", "3"], (delay, epochs)
+        assert load_model(run / "model.safetensors").meta["epoch"] in (1, 2, 3)
