@@ -125,21 +125,6 @@ def _table_widths(measures, table, where) -> dict[int, float]:
     return {c.id: table[c.id] for c in measures[0]}
 
 
-def _best_hits(truth: np.ndarray, pred: np.ndarray, alpha: float) -> dict[int, int]:
-    """Per detected real crack, the predicted crack hitting it with the most of its points
-    (ties: the lower id)."""
-    crack = (truth > 0) & (pred > 0)
-    n_pred = int(pred.max(initial=0)) + 1
-    pair, overlap = np.unique(truth[crack] * n_pred + pred[crack], return_counts=True)
-    real, found = np.divmod(pair, n_pred)
-    hit = overlap >= alpha * np.bincount(pred, minlength=n_pred)[found]
-    order = np.lexsort((found[hit], -overlap[hit], real[hit]))
-    best: dict[int, int] = {}
-    for t, p in zip(real[hit][order], found[hit][order], strict=True):
-        best.setdefault(int(t), int(p))
-    return best
-
-
 def width_agrees(found: float, real: float) -> bool:
     """Whether a measured width is within 25 % or 5 mm of the real one."""
     return abs(found - real) <= max(WIDTH_SHARE * real, WIDTH_TOLERANCE)
@@ -151,13 +136,14 @@ def _real_cracks(truth, pred, measures, alpha, table=None, lengths=None) -> list
 
     real, found = measures
     hits = real_crack_hits(truth, pred, alpha=alpha)
-    best = _best_hits(truth, pred, alpha)
     by_id = {c.id: c for c in found}
     rows = []
-    for c, points, n_hits in zip(real, hits["found_points"], hits["n_hits"], strict=True):
+    for c, points, n_hits, best in zip(
+        real, hits["found_points"], hits["n_hits"], hits["best_hit"], strict=True
+    ):
         width = table[c.id] if table is not None else c.width_max_m
         length = lengths[c.id] if lengths else c.total_length_m
-        match = by_id.get(best.get(c.id, 0))
+        match = by_id.get(int(best))
         rows.append({
             "id": c.id,
             "n_points": c.n_points,

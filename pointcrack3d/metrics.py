@@ -136,7 +136,8 @@ def _checked(true_instance, pred_ids, alpha) -> tuple[np.ndarray, np.ndarray, fl
 
 
 def _hits(true_instance: np.ndarray, pred_ids: np.ndarray, alpha: float):
-    """Hit pairs (pred id, true id), plus the ids of both sides."""
+    """Hit pairs (pred id, true id) and the points each pair shares, plus the ids of both
+    sides."""
     true_ids = np.unique(true_instance[true_instance != 0])
     pred_all = np.unique(pred_ids[pred_ids != 0])
     both = (true_instance != 0) & (pred_ids != 0)
@@ -147,7 +148,7 @@ def _hits(true_instance: np.ndarray, pred_ids: np.ndarray, alpha: float):
     pred_size = dict(zip(*np.unique(pred_ids[pred_ids != 0], return_counts=True), strict=True))
     sizes = np.array([pred_size[p] for p in pairs[:, 0]], dtype=np.float64)
     hit = counts >= alpha * sizes
-    return pairs[hit], true_ids, pred_all
+    return pairs[hit], counts[hit], true_ids, pred_all
 
 
 def crack_metrics(
@@ -174,7 +175,7 @@ def crack_metrics(
         ``n_true``, ``n_pred``, ``n_detected``, ``n_pred_hit``, ``n_wide``, ``n_small``.
     """
     true_instance, pred_ids, alpha = _checked(true_instance, pred_ids, alpha)
-    hits, true_ids, pred_all = _hits(true_instance, pred_ids, alpha)
+    hits, _, true_ids, pred_all = _hits(true_instance, pred_ids, alpha)
 
     hit_true, n_hits = np.unique(hits[:, 1], return_counts=True)
     n_true = int(true_ids.size)
@@ -228,11 +229,12 @@ def real_crack_hits(
     Returns:
         Arrays over the real cracks in increasing id order: ``id``, ``n_points``,
         ``found_points`` (its points in any predicted crack), ``n_hits`` (predicted cracks
-        hitting it under the α rule; 0 = missed) and ``detected`` (``n_hits > 0``), so that
-        ``detected.mean()`` is ``cr_det``.
+        hitting it under the α rule; 0 = missed), ``detected`` (``n_hits > 0``), so that
+        ``detected.mean()`` is ``cr_det``, and ``best_hit`` (the hitting predicted crack that
+        shares most points with it, the lower id of equals; 0 = missed).
     """
     true_instance, pred_ids, alpha = _checked(true_instance, pred_ids, alpha)
-    hits, _, _ = _hits(true_instance, pred_ids, alpha)
+    hits, shared, _, _ = _hits(true_instance, pred_ids, alpha)
     crack = true_instance != 0
     ids, n_points = np.unique(true_instance[crack], return_counts=True)
     found = np.unique(true_instance[crack & (pred_ids != 0)], return_counts=True)
@@ -241,12 +243,18 @@ def real_crack_hits(
     hit_ids, n_hits_of = np.unique(hits[:, 1], return_counts=True)
     n_hits = np.zeros(ids.size, dtype=np.int64)
     n_hits[np.searchsorted(ids, hit_ids)] = n_hits_of
+    # The hit sharing most points with each real crack (ties: the lower predicted id).
+    order = np.lexsort((hits[:, 0], -shared, hits[:, 1]))
+    real, first = np.unique(hits[order, 1], return_index=True)
+    best = np.zeros(ids.size, dtype=np.int64)
+    best[np.searchsorted(ids, real)] = hits[order, 0][first]
     return {
         "id": ids,
         "n_points": n_points.astype(np.int64),
         "found_points": found_points,
         "n_hits": n_hits,
         "detected": n_hits > 0,
+        "best_hit": best,
     }
 
 

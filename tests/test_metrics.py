@@ -93,11 +93,15 @@ def test_real_crack_hits_one_crack_at_a_time():
     assert h["found_points"].tolist() == [10, 4, 0]
     assert h["n_hits"].tolist() == [2, 0, 0]
     assert h["detected"].tolist() == [True, False, False]
+    assert h["best_hit"].tolist() == [1, 0, 0]  # 5 points each: the lower id
     m = crack_metrics(truth, pred)
     assert h["detected"].mean() == m["cr_det"]
     assert np.sum(1 / h["n_hits"][h["detected"]]) / h["detected"].sum() == m["cr_con"]
     # At alpha 0.4 the surface-heavy cluster (4 of 10 in crack 3) hits crack 3.
     assert real_crack_hits(truth, pred, alpha=0.4)["n_hits"].tolist() == [2, 1, 0]
+    assert real_crack_hits(truth, pred, alpha=0.4)["best_hit"].tolist() == [1, 3, 0]
+    uneven = instances((1, 10), (0, 5))
+    assert real_crack_hits(uneven, instances((2, 3), (1, 7), (0, 5)))["best_hit"].tolist() == [1]
     with pytest.raises(BadInputError, match="alpha"):
         real_crack_hits(truth, pred, alpha=1.5)
 
