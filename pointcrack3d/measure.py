@@ -61,6 +61,7 @@ from scipy.spatial import cKDTree
 from pointcrack3d.errors import BadInputError, OutputExistsError
 from pointcrack3d.io.atomic import atomic_path, write_csv
 from pointcrack3d.opening import trace_2d
+from pointcrack3d.skeleton import pca_axes
 
 __all__ = ["CrackMeasure", "measure_cracks", "write_crack_table"]
 
@@ -129,13 +130,6 @@ class CrackMeasure:
 
 #: The crack table's columns: every field of :class:`CrackMeasure` but its traces.
 TABLE_COLUMNS = tuple(f.name for f in fields(CrackMeasure) if f.name != "traces")
-
-
-def _pca_axes(pts: np.ndarray) -> np.ndarray:
-    """Principal axes of (n, 3) points as columns, largest variance first."""
-    centred = pts - pts.mean(axis=0)
-    _, vecs = np.linalg.eigh(centred.T @ centred)
-    return vecs[:, ::-1]
 
 
 def _trend_plunge(direction: np.ndarray) -> tuple[float, float]:
@@ -221,7 +215,7 @@ class _Surroundings:
         near = np.flatnonzero(self.in_reach)
         if near.size < 3:
             return fallback
-        return _pca_axes(self.tree.data[near.astype(np.int64)])[:, 2]
+        return pca_axes(self.tree.data[near.astype(np.int64)])[:, 2]
 
     def around(self, cid: int, pts: np.ndarray, q: np.ndarray, frame: tuple) -> tuple | None:
         """The lips' points of crack ``cid`` projected onto its plane (``frame``: centroid,
@@ -260,18 +254,18 @@ def _measure_one(
     """The row of crack ``cid`` with points ``pts`` (and their ``probs``)."""
     centroid = pts[0] + (pts - pts[0]).mean(axis=0)
     local = pts - centroid
-    axes = _pca_axes(local) if len(local) >= 3 else np.eye(3)
+    axes = pca_axes(local) if len(local) >= 3 else np.eye(3)
     normal = axes[:, 2] if env is None else env.normal(local, centroid, axes[:, 2])
     # In-plane axes: the crack's principal directions after projection onto the plane.
     flat = local - np.outer(local @ normal, normal)
-    in_plane = _pca_axes(flat)[:, :2] if len(flat) >= 3 else axes[:, :2]
+    in_plane = pca_axes(flat)[:, :2] if len(flat) >= 3 else axes[:, :2]
     q = flat @ in_plane
     spacing = float(np.median(cKDTree(pts).query(pts, k=2)[0][:, 1])) if len(pts) >= 2 else 0.0
     around = None if env is None else env.around(cid, pts, q, (centroid, normal, in_plane))
     traces = trace_2d(q, spacing, around)
     lift = _Lift(q, local @ normal, centroid, normal, in_plane)
     trace3 = traces.main @ in_plane.T
-    direction = _pca_axes(trace3)[:, 0] if len(trace3) >= 2 else in_plane[:, 0]
+    direction = pca_axes(trace3)[:, 0] if len(trace3) >= 2 else in_plane[:, 0]
     trend, plunge = _trend_plunge(direction)
     return CrackMeasure(
         id=int(cid),

@@ -14,7 +14,7 @@ import numpy as np
 from scipy.ndimage import minimum_filter1d
 from scipy.spatial import cKDTree
 
-from pointcrack3d.skeleton import _smooth, skeleton_2d
+from pointcrack3d.skeleton import _arc, _smooth, skeleton_2d
 
 __all__ = ["Traces", "trace_2d"]
 
@@ -200,9 +200,7 @@ def trace_2d(
         d_path = dist[path]
         half = max(1, int(round(max(2 * mask.h, float(np.median(d_path))) / mask.h)))
         trace = _smooth(mask.xy[path], half)
-        s = np.concatenate(
-            [[0.0], np.cumsum(np.linalg.norm(np.diff(mask.xy[path], axis=0), axis=1))]
-        )
+        s = _arc(mask.xy[path])
         # End caps: no station closer to a tip than D; a branch's none inside the opening it
         # joins either.
         start = d_path if k == 0 else d_path + d_path[0]

@@ -22,6 +22,7 @@ arms are one crack.
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import NamedTuple
 
@@ -255,6 +256,13 @@ def skeleton_2d(q: np.ndarray, spacing: float = 0.0, branches: bool = True) -> S
     return Skeleton(mask, dist, tree, delta, cell, paths, attach)
 
 
+def pca_axes(pts: np.ndarray) -> np.ndarray:
+    """Principal axes of (n, d) points as columns, largest variance first."""
+    centred = pts - pts.mean(axis=0)
+    _, vecs = np.linalg.eigh(centred.T @ centred)
+    return vecs[:, ::-1]
+
+
 def _arc(xy: np.ndarray) -> np.ndarray:
     return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
 
@@ -331,7 +339,7 @@ def crack_groups(sk: Skeleton, angle: float) -> list[tuple[np.ndarray, int]]:
         here = [a for a, _ in incident]
         free = [(a, u) for a, u in incident if here.count(a) == 1 and length[a] >= BRANCH_MIN]
         pairs = sorted(
-            ((-float(u @ v), a, b, u) for (a, u), (b, v) in _pairs(free)),
+            ((-float(u @ v), a, b, u) for (a, u), (b, v) in itertools.combinations(free, 2)),
             key=lambda t: t[:3],
             reverse=True,
         )
@@ -343,7 +351,7 @@ def crack_groups(sk: Skeleton, angle: float) -> list[tuple[np.ndarray, int]]:
                 axes.append((a, u))
         # Two traces through one junction that run side by side are one (a wide crack's two
         # edges): only traces crossing at more than the angle stay apart.
-        for (a, u), (b, v) in _pairs(axes):
+        for (a, u), (b, v) in itertools.combinations(axes, 2):
             if abs(float(u @ v)) >= cos:
                 union(a, b)
         paired[j] = taken
@@ -366,9 +374,3 @@ def crack_groups(sk: Skeleton, angle: float) -> list[tuple[np.ndarray, int]]:
     roots = np.array([root(i) for i in range(len(arms))])
     group = np.unique(roots, return_inverse=True)[1].ravel()
     return [(pix, int(g)) for pix, g in zip(arms, group, strict=True)]
-
-
-def _pairs(items):
-    for i in range(len(items)):
-        for j in range(i + 1, len(items)):
-            yield items[i], items[j]

@@ -17,7 +17,7 @@ from scipy.spatial import cKDTree
 
 from pointcrack3d.errors import BadInputError
 from pointcrack3d.linkage import _check_radius, _check_xyz, _ids_by_size, _per_point
-from pointcrack3d.skeleton import crack_groups, skeleton_2d
+from pointcrack3d.skeleton import crack_groups, pca_axes, skeleton_2d
 
 __all__ = ["split_cluster", "split_traces"]
 
@@ -28,9 +28,7 @@ def split_cluster(pts: np.ndarray, angle: float) -> np.ndarray:
     zero = np.zeros(len(pts), dtype=np.int64)
     if len(pts) < 3:
         return zero
-    local = pts - pts.mean(axis=0)
-    axes = np.linalg.eigh(local.T @ local)[1][:, ::-1]
-    q = local @ axes[:, :2]
+    q = (pts - pts.mean(axis=0)) @ pca_axes(pts)[:, :2]
     spacing = float(np.median(cKDTree(pts).query(pts, k=2)[0][:, 1]))
     sk = skeleton_2d(q, spacing)
     if sk is None or not sk.attach:
