@@ -82,12 +82,11 @@ def join_gaps(pts: np.ndarray, labels: np.ndarray, gap: float, angle: float) -> 
     n = int(labels.max(initial=-1)) + 1
     if n < 2 or gap <= 0:
         return labels
-    order = np.argsort(labels, kind="stable")
-    bounds = np.searchsorted(labels[order], np.arange(n + 1))
-    pieces = np.flatnonzero(np.diff(bounds) >= JOIN_MIN_POINTS)
+    sizes = np.bincount(labels, minlength=n)
+    pieces = np.flatnonzero(sizes >= JOIN_MIN_POINTS)
     if pieces.size < 2:
         return labels
-    use = np.diff(bounds)[labels] >= JOIN_MIN_POINTS
+    use = sizes[labels] >= JOIN_MIN_POINTS
     rank = np.full(n, -1)
     rank[pieces] = np.arange(pieces.size)
     ends, dirs = piece_ends(pts[use], rank[labels[use]], pieces.size)
