@@ -169,9 +169,8 @@ def read_input(path: str, args: argparse.Namespace):
 
 def check_outputs(paths, overwrite: bool) -> None:
     """Refuse, before any work, to replace an existing output without ``overwrite``, or to
-    write into a folder that cannot be made or written (a file in the way, no permission, a
-    system folder such as /proc): each output's folder is made and a file is made in it and
-    removed again."""
+    write into a folder that cannot be written (a file in the way, no permission, a system
+    folder such as /proc; :func:`writable_folder`)."""
     from pointcrack3d.errors import OutputExistsError
 
     paths = [Path(p) for p in paths]

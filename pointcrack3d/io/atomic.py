@@ -42,16 +42,15 @@ def atomic_path(path: str | os.PathLike[str], overwrite: bool = False) -> Iterat
     os.umask(umask)
     tmp_path = Path(tmp)
     try:
-        try:
-            yield tmp_path
-            # As an ordinary new file would be, not mkstemp's 0600; set after writing, since
-            # some writers (safetensors) create the file anew.
-            os.chmod(tmp_path, 0o666 & ~umask)
-            os.replace(tmp_path, path)
-        except OSError as exc:  # a full disk, a quota, a folder gone: one line, no partial file
-            if isinstance(exc, FileExistsError | OutputExistsError):
-                raise
-            raise BadInputError(path, f"cannot write: {exc.strerror or exc}") from None
+        yield tmp_path
+        # As an ordinary new file would be, not mkstemp's 0600; set after writing, since some
+        # writers (safetensors) create the file anew.
+        os.chmod(tmp_path, 0o666 & ~umask)
+        os.replace(tmp_path, path)
+    except OSError as exc:  # a full disk, a quota, a folder gone: one line, no partial file
+        if isinstance(exc, FileExistsError):  # OutputExistsError among them
+            raise
+        raise BadInputError(path, f"cannot write: {exc.strerror or exc}") from None
     finally:
         if tmp_path.exists():
             tmp_path.unlink()
