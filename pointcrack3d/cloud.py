@@ -100,8 +100,11 @@ class PointCloud:
         return validate_cloud(self, path)
 
 
-def validate_cloud(cloud: PointCloud, path: str | None = None) -> PointCloud:
-    """Raise :class:`BadInputError` unless every attribute has N rows and xyz is finite (N, 3)."""
+def validate_cloud(
+    cloud: PointCloud, path: str | None = None, *, allow_nonfinite: bool = False
+) -> PointCloud:
+    """Raise :class:`BadInputError` unless every attribute has N rows and xyz is (N, 3) and
+    finite (some points may be NaN or infinite with ``allow_nonfinite``, not all)."""
     where = path or cloud.meta.get("path")
     xyz = cloud.xyz
     if xyz.ndim != 2 or xyz.shape[1] != 3:
@@ -109,8 +112,8 @@ def validate_cloud(cloud: PointCloud, path: str | None = None) -> PointCloud:
     n = xyz.shape[0]
     if n == 0:
         raise BadInputError(where, "the cloud has no points")
-    if not np.isfinite(xyz).all():
-        bad = int((~np.isfinite(xyz).all(axis=1)).sum())
+    bad = int(n - np.count_nonzero(np.isfinite(xyz).all(axis=1)))
+    if bad == n or (bad and not allow_nonfinite):
         raise BadInputError(where, f"{bad} points have NaN or infinite coordinates")
     expected = {"rgb": (n, 3), "intensity": (n,), "labels": (n,), "instance": (n,)}
     for name, shape in expected.items():

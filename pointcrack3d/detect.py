@@ -182,12 +182,28 @@ def detect_cloud(
 
     The detection values are ``config``'s where given, else the model's
     (:func:`detection_params`); ``config`` also sets the tiling, batch size and device.
+    Points with NaN or infinite coordinates are left out of every stage and get
+    ``crack_prob`` NaN and ``crack_id`` 0, so the result still has a row for every point.
     """
+    finite = np.isfinite(cloud.xyz).all(axis=1)
+    if len(cloud) == 0 or not finite.any():
+        raise BadInputError(cloud.meta.get("path"), "the cloud has no points with finite xyz")
+    if finite.all():
+        return _detect_finite(cloud, bundle, config, progress)
+    found = _detect_finite(cloud.subset(finite), bundle, config, progress)
+    probs = np.full(len(cloud), np.nan, dtype=found.probs.dtype)
+    probs[finite] = found.probs
+    crack_ids = np.zeros(len(cloud), dtype=found.crack_ids.dtype)
+    crack_ids[finite] = found.crack_ids
+    return replace(found, probs=probs, crack_ids=crack_ids)
+
+
+def _detect_finite(
+    cloud: PointCloud, bundle: ModelBundle, config: DetectConfig, progress: bool
+) -> Detection:
     from pointcrack3d.cluster import cluster_cracks
     from pointcrack3d.measure import measure_cracks, surface_near
 
-    if len(cloud) == 0:
-        raise BadInputError(cloud.meta.get("path"), "the cloud has no points")
     params = detection_params(config, bundle)
     bundle = with_descriptor_spacing(bundle, config.descriptor_spacing)
     timings: dict[str, float] = {}

@@ -207,3 +207,32 @@ def test_detect_killed_at_any_moment_leaves_outputs_a_rerun_completes(tiny_scan,
         assert all(p.is_file() for p in _outputs(out)), delay
         assert not list(out.glob(".*part*")), delay
         assert (out / "t.cracks.csv").read_bytes() == want, delay
+
+
+def test_detect_keeps_points_with_nan_coordinates_in_input_order(tiny_scan, tmp_path, capsys):
+    clean = read_cloud(tiny_scan)
+    bad = np.arange(0, len(clean), 97)  # every 97th point loses its coordinates
+    xyz = clean.xyz.copy()
+    xyz[bad, 0] = np.nan
+    xyz[bad[::2], 2] = np.inf
+    cloud = PointCloud(xyz=xyz, rgb=clean.rgb, intensity=clean.intensity, labels=clean.labels)
+    broken = write_cloud(cloud, tmp_path / "t.ply")
+    out = tmp_path / "out"
+    assert main(["detect", str(broken), "-o", str(out), "--no-progress"]) == 0
+    assert f"{len(bad)} points with NaN or infinite coordinates kept" in capsys.readouterr().out
+    got = read_cloud(out / "t.cracks.ply", nonfinite="keep")
+    assert len(got) == len(clean)
+    np.testing.assert_array_equal(got.xyz, xyz)  # every input point, in input order
+    assert np.isnan(got.fields["crack_prob"][bad]).all()
+    assert (got.fields["crack_id"][bad] == 0).all()
+    assert np.isfinite(np.delete(got.fields["crack_prob"], bad)).all()
+    # evaluate with a labels file aligned with the input scan
+    labels = tmp_path / "mask.npy"
+    np.save(labels, clean.labels.astype(bool))
+    assert main(["evaluate", str(out / "t.cracks.ply"), "--labels-file", str(labels)]) == 0
+    assert f"warning: {out / 't.cracks.ply'}: dropped {len(bad)} points" in capsys.readouterr().err
+    # LAS cannot store them: refused in one line, before the network runs
+    assert main(["detect", str(broken), "-o", str(tmp_path / "las"), "--format", "las"]) == 1
+    err = capsys.readouterr().err
+    assert "cannot store" in err and "Traceback" not in err
+    assert not list((tmp_path / "las").glob("*.las"))

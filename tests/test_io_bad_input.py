@@ -100,8 +100,28 @@ def test_nonfinite_points_are_dropped_counted_and_warned(tmp_path):
     assert cloud.xyz.tolist() == [[1, 2, 3], [7, 8, 9]]
     assert cloud.intensity.tolist() == [0, 3]  # attributes stay aligned
     (tmp_path / "b.xyz").write_text("nan 2 3\n")
-    with pytest.warns(RuntimeWarning), pytest.raises(BadInputError, match="no points"):
-        read_cloud(tmp_path / "b.xyz")
+    with pytest.raises(BadInputError, match="no points .1 had NaN"):
+        read_cloud(tmp_path / "b.xyz", nonfinite="keep")
+
+
+@pytest.mark.parametrize("suffix", [".ply", ".pcd", ".xyz", ".npz"])
+def test_nonfinite_points_kept_in_order_and_written_back(tmp_path, suffix):
+    (tmp_path / "a.xyz").write_text("1 2 3 0\nnan 2 3 1\n4 inf 6 2\n7 8 9 3\n")
+    cloud = read_cloud(tmp_path / "a.xyz", nonfinite="keep")
+    assert cloud.meta["nonfinite"] == 2 and len(cloud) == 4
+    assert cloud.intensity.tolist() == [0, 1, 2, 3]
+    back = read_cloud(write_cloud(cloud, tmp_path / f"b{suffix}"), nonfinite="keep")
+    np.testing.assert_array_equal(back.xyz, cloud.xyz)  # NaN and inf where they were
+    assert back.meta["nonfinite"] == 2
+
+
+@pytest.mark.parametrize("suffix", [".las", ".laz"])
+def test_nonfinite_points_refused_by_las(tmp_path, suffix):
+    (tmp_path / "a.xyz").write_text("1 2 3\nnan 2 3\n")
+    cloud = read_cloud(tmp_path / "a.xyz", nonfinite="keep")
+    with pytest.raises(BadInputError, match="1 points have NaN .* LAS cannot store"):
+        write_cloud(cloud, tmp_path / f"b{suffix}")
+    assert not list(tmp_path.glob("b*"))
 
 
 def test_empty_clouds(tmp_path):

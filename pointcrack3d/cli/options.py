@@ -152,7 +152,7 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def read_input(path: str, args: argparse.Namespace):
+def read_input(path: str, args: argparse.Namespace, nonfinite: str = "drop"):
     """Read ``path`` with the field mapping given by :func:`add_input_arguments` flags."""
     from pointcrack3d.io import read_cloud
 
@@ -164,6 +164,7 @@ def read_input(path: str, args: argparse.Namespace):
         instance_field=getattr(args, "instance_field", None),
         labels_file=getattr(args, "labels_file", None),
         columns=None if columns is None else [c.strip() for c in columns.split(",")],
+        nonfinite=nonfinite,
     )
 
 

@@ -62,12 +62,31 @@ def _remove_stale(outputs: dict) -> None:
             stale.unlink(missing_ok=True)
 
 
+def _check_storable(cloud, target: Path) -> None:
+    """Refuse, before the network runs, to write points with NaN or infinite coordinates to
+    a format that cannot store them (LAS / LAZ)."""
+    from pointcrack3d.errors import BadInputError
+
+    n_bad = cloud.meta.get("nonfinite", 0)
+    if n_bad and target.suffix.lower() in (".las", ".laz"):
+        raise BadInputError(
+            cloud.meta.get("path"),
+            f"{n_bad} points have NaN or infinite coordinates, which {target.suffix} output "
+            "cannot store; choose --format ply, pcd, xyz or npz",
+        )
+
+
 def _report(scan: str, cloud, detection, outputs, timings: dict) -> None:
     n_crack = int((detection.crack_ids > 0).sum())
     print(
         f"{scan}: {len(cloud)} points, {len(detection.cracks)} cracks "
         f"({n_crack} crack points) -> {outputs['cloud']}"
     )
+    if cloud.meta.get("nonfinite"):
+        print(
+            f"  {cloud.meta['nonfinite']} points with NaN or infinite coordinates kept as they "
+            "were, with crack_prob NaN and crack_id 0"
+        )
     print("  seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in timings.items()))
     for crack in detection.cracks[:10]:
         print(
@@ -95,8 +114,9 @@ def _cmd_detect(args: argparse.Namespace) -> int:
         if not complete and any(p.exists() for p in outputs.values()):
             print(f"{scan}: completing the outputs a stopped run left in {outputs['cloud'].parent}")
         t0 = time.perf_counter()
-        cloud = read_input(scan, args)
+        cloud = read_input(scan, args, nonfinite="keep")  # a row for every input point
         t_read = time.perf_counter() - t0
+        _check_storable(cloud, outputs["cloud"])
         detection = detect_cloud(cloud, bundle, config.detect, progress=not args.no_progress)
         t0 = time.perf_counter()
         write_detection(cloud, detection, outputs, overwrite=args.overwrite or not complete)

@@ -71,10 +71,12 @@ def _cmd_info(args: argparse.Namespace) -> int:
 
 
 def _cmd_convert(args: argparse.Namespace) -> int:
-    from pointcrack3d.io import write_cloud
+    from pointcrack3d.io import format_of, write_cloud
 
     check_outputs([Path(args.output)], args.overwrite)  # before reading
-    cloud = read_input(args.input, args)
+    # Points with NaN / infinite coordinates are kept where the output can store them.
+    las = format_of(args.output, args.format) in ("las", "laz")
+    cloud = read_input(args.input, args, nonfinite="drop" if las else "keep")
     out = write_cloud(cloud, args.output, overwrite=args.overwrite, format=args.format)
     print(f"wrote {len(cloud)} points to {out}")
     return 0

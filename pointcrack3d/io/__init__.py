@@ -20,9 +20,13 @@ is kept, so a round trip gives back the same names). The name a standard attribu
 file is remembered in ``meta["source_names"]`` and reused when writing if it is one of the
 default names above (so it reads back as the same attribute).
 
-Points with NaN or infinite coordinates are dropped, counted in ``meta["dropped_nonfinite"]``
-and reported with a RuntimeWarning; a cloud with no points left is a :class:`BadInputError`.
-Writers write to a temporary file beside the target and rename it (see :mod:`.atomic`).
+Points with NaN or infinite coordinates are counted in ``meta["nonfinite"]``. By default they
+are dropped, counted in ``meta["dropped_nonfinite"]`` and reported with a RuntimeWarning;
+``nonfinite="keep"`` keeps every point in file order (``detect`` does, so its output has a row
+for every input point). A cloud with no finite point is a :class:`BadInputError`. PLY, PCD,
+XYZ and NPZ store such points as they are; LAS cannot (its coordinates are scaled integers),
+and writing them there is refused. Writers write to a temporary file beside the target and
+rename it (see :mod:`.atomic`).
 """
 
 from __future__ import annotations
@@ -31,9 +35,11 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
 from pointcrack3d.cloud import PointCloud, validate_cloud
 from pointcrack3d.errors import BadInputError
-from pointcrack3d.io._common import check_input_path
+from pointcrack3d.io._common import check_input_path, drop_nonfinite
 from pointcrack3d.io.atomic import atomic_path
 
 #: Suffix -> format name.
@@ -69,6 +75,7 @@ def read_cloud(
     instance_field: str | None = None,
     labels_file: str | Path | None = None,
     columns: Sequence[str] | None = None,
+    nonfinite: str = "drop",
 ) -> PointCloud:
     """Read a point-cloud file into a PointCloud, choosing the reader by suffix.
 
@@ -78,14 +85,18 @@ def read_cloud(
             (case-insensitive; "none" for none); None uses the default names above.
         labels_file: ``.npy`` bool/int labels aligned with the file's point order.
         columns: Column names of an XYZ/TXT/CSV file (overrides its header line).
+        nonfinite: "drop" (warned) or "keep" the points with NaN or infinite coordinates.
 
     Returns:
-        The cloud with ``meta["path"]``, ``meta["format"]`` and ``meta["dropped_nonfinite"]``.
+        The cloud with ``meta["path"]``, ``meta["format"]``, ``meta["nonfinite"]`` (such
+        points now in the cloud) and, when dropped, ``meta["dropped_nonfinite"]``.
 
     Raises:
         BadInputError: Missing path, unknown suffix, unreadable or empty file.
         MissingDependencyError: ``.e57`` without pye57.
     """
+    if nonfinite not in ("drop", "keep"):
+        raise BadInputError(path, f"nonfinite must be 'drop' or 'keep', got {nonfinite!r}")
     fmt = format_of(path)
     path = check_input_path(path)
     mapping = dict(
@@ -107,10 +118,12 @@ def read_cloud(
     else:
         from pointcrack3d.io.xyz import read_xyz
 
-        return read_xyz(path, columns=columns, **mapping)
+        cloud = read_xyz(path, columns=columns, **mapping)
+        return drop_nonfinite(cloud) if nonfinite == "drop" else cloud
     if columns is not None:
         raise BadInputError(path, "columns= applies only to XYZ/TXT/CSV files")
-    return reader(path, **mapping)
+    cloud = reader(path, **mapping)
+    return drop_nonfinite(cloud) if nonfinite == "drop" else cloud
 
 
 def write_cloud(
@@ -127,13 +140,21 @@ def write_cloud(
 
     Raises:
         OutputExistsError: ``path`` exists and ``overwrite`` is False.
-        BadInputError: Unknown or read-only format, or a field the format cannot store.
+        BadInputError: Unknown or read-only format, a field the format cannot store, or
+            NaN / infinite coordinates in a LAS / LAZ file.
     """
     path = Path(path)
     fmt = format_of(path, format)
     if fmt not in WRITE_FORMATS:
         raise BadInputError(path, f"cannot write {fmt} files; writable: {list(WRITE_FORMATS)}")
-    validate_cloud(cloud, str(path))
+    validate_cloud(cloud, str(path), allow_nonfinite=True)
+    if fmt in ("las", "laz") and cloud.xyz.size and not np.isfinite(cloud.xyz).all():
+        bad = int((~np.isfinite(cloud.xyz).all(axis=1)).sum())
+        raise BadInputError(
+            path,
+            f"{bad} points have NaN or infinite coordinates, which LAS cannot store; "
+            "write PLY, PCD, XYZ or NPZ",
+        )
     if fmt == "ply":
         from pointcrack3d.io.ply import write_ply as writer
     elif fmt in ("las", "laz"):

@@ -213,23 +213,34 @@ def assemble(
 def finish(
     path: Path, fmt: str, cloud: PointCloud, labels_file: str | os.PathLike[str] | None = None
 ) -> PointCloud:
-    """Apply a labels file, drop non-finite points (counted, warned), refuse an empty cloud."""
-    cloud.meta.update({"path": str(path), "format": fmt, "dropped_nonfinite": 0})
+    """Apply a labels file, count the points with NaN or infinite coordinates
+    (``meta["nonfinite"]``) and refuse a cloud with no finite point."""
+    cloud.meta.update({"path": str(path), "format": fmt})
     if labels_file is not None:
         cloud.labels = read_labels_file(labels_file, len(cloud))
-    finite = np.isfinite(cloud.xyz).all(axis=1)
-    n_bad = int(len(cloud) - np.count_nonzero(finite))
-    if n_bad:
-        cloud = cloud.subset(finite)
-        cloud.meta["dropped_nonfinite"] = n_bad
-        warnings.warn(
-            f"{path}: dropped {n_bad} points with NaN or infinite coordinates",
-            RuntimeWarning,
-            stacklevel=4,
-        )
-    if len(cloud) == 0:
+    n_bad = int(len(cloud) - np.count_nonzero(np.isfinite(cloud.xyz).all(axis=1)))
+    cloud.meta["nonfinite"] = n_bad
+    if n_bad == len(cloud):
         extra = f" ({n_bad} had NaN or infinite coordinates)" if n_bad else ""
         raise BadInputError(path, "the cloud has no points" + extra)
+    return cloud
+
+
+def drop_nonfinite(cloud: PointCloud, stacklevel: int = 3) -> PointCloud:
+    """The cloud without its points with NaN or infinite coordinates, counted in
+    ``meta["dropped_nonfinite"]`` and reported with a RuntimeWarning."""
+    finite = np.isfinite(cloud.xyz).all(axis=1)
+    n_bad = int(len(cloud) - np.count_nonzero(finite))
+    if not n_bad:
+        cloud.meta["dropped_nonfinite"] = 0
+        return cloud
+    cloud = cloud.subset(finite)
+    cloud.meta.update({"dropped_nonfinite": n_bad, "nonfinite": 0})
+    warnings.warn(
+        f"{cloud.meta.get('path')}: dropped {n_bad} points with NaN or infinite coordinates",
+        RuntimeWarning,
+        stacklevel=stacklevel + 1,
+    )
     return cloud
 
 

@@ -40,7 +40,8 @@ def read_npz(path: str | os.PathLike[str], **mapping) -> PointCloud:
     if "xyz" not in data or data["xyz"].ndim != 2 or data["xyz"].shape[1] != 3:
         raise BadInputError(path, "the archive has no 'xyz' array of shape (N, 3)")
     meta = json.loads(str(data.pop("meta_json"))) if "meta_json" in data else {}
-    meta.pop("dropped_nonfinite", None)
+    for key in ("dropped_nonfinite", "nonfinite"):
+        meta.pop(key, None)
     xyz = data.pop("xyz")
     n = xyz.shape[0]
     for k, v in data.items():
