@@ -27,6 +27,7 @@ model:
   - 0.4
   - 0.8
   dropout: 0.5
+  scan_scaling: robust
 train:
   epochs: 101
   batch_size: 5

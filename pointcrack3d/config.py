@@ -60,6 +60,10 @@ class ModelConfig:
         k_decoder: Neighbours per PointConv in the decoder (PointDeconv).
         radii: Density-estimation radius per level, in normalised tile units.
         dropout: Dropout before the last layer.
+        scan_scaling: How each scan's colour and intensity are put on one scale before the
+            min-max scaling fitted in training: "robust" (the scan's median and median
+            absolute deviation, so any units; :func:`~pointcrack3d.features.robust_scale`) or
+            "none" (raw values, as models made before this option).
     """
 
     features: tuple[str, ...] = ("rgb", "intensity")
@@ -69,6 +73,10 @@ class ModelConfig:
     k_decoder: int = 16
     radii: tuple[float, ...] = (0.1, 0.2, 0.4, 0.8)
     dropout: float = 0.5
+    scan_scaling: str = "robust"
+
+    def __post_init__(self) -> None:
+        _check_stage(self, "model")
 
 
 @dataclass(frozen=True)
@@ -147,6 +155,7 @@ def _number(value: Any, name: str, *, integer: bool = False) -> float:
 _RULES: dict[tuple[str, str], tuple[Any, str]] = {
     ("train", "epochs"): (lambda v: v >= 1, ">= 1"),
     ("train", "batch_size"): (lambda v: v >= 1, ">= 1"),
+    ("model", "scan_scaling"): (lambda v: v in ("none", "robust"), "none or robust"),
     ("train", "lr"): (lambda v: v >= 0, ">= 0 (0: the weights stay)"),
     ("train", "lr_step"): (lambda v: v >= 1, ">= 1"),
     ("train", "lr_gamma"): (lambda v: 0 < v <= 1, "in (0, 1]"),

@@ -158,7 +158,9 @@ def build_tiles(
         if features and raw_features is not None:
             raw = raw_features[ci]
         elif features:
-            raw = cloud_features(cloud, features, config.tile.descriptor_spacing)
+            raw = cloud_features(
+                cloud, features, config.tile.descriptor_spacing, normalizer.scan_scaling
+            )
         for k, offset in enumerate(offsets):
             xyz = cloud.xyz + offset
             for tile in iter_tiles(
@@ -220,6 +222,8 @@ def prepare_data(clouds: Sequence[PointCloud], config: Config, normalizer=None):
 
     tc = config.train
     features = config.model.features
+    # A given normaliser (fine-tuning) keeps the per-scan rule its model was trained with.
+    scaling = normalizer.scan_scaling if normalizer is not None else config.model.scan_scaling
     # Instances once per scan: the split, the validation parts and the weights all use them.
     clouds = [with_instances(c) for c in clouds]
     splits = split_scans(clouds, config)
@@ -232,7 +236,7 @@ def prepare_data(clouds: Sequence[PointCloud], config: Config, normalizer=None):
         # be those of the scan, as they are at detection.
         raw = np.zeros((len(cloud), 0))
         if features:
-            raw = cloud_features(cloud, features, config.tile.descriptor_spacing)
+            raw = cloud_features(cloud, features, config.tile.descriptor_spacing, scaling)
         train_parts.append(cloud.subset(tr))
         train_raw.append(raw[tr])
         if weights is not None:
@@ -243,7 +247,7 @@ def prepare_data(clouds: Sequence[PointCloud], config: Config, normalizer=None):
     if not features:
         normalizer = None
     elif normalizer is None:
-        normalizer = FeatureNormalizer.fit(np.concatenate(train_raw))
+        normalizer = FeatureNormalizer.fit(np.concatenate(train_raw), scaling)
     train_tiles = build_tiles(
         train_parts,
         config,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import time
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -71,7 +72,7 @@ def predict_cloud(
     """
     from tqdm import tqdm
 
-    from pointcrack3d.features import CloudFeatures, FeatureNormalizer
+    from pointcrack3d.features import CloudFeatures, FeatureNormalizer, RangeCheck
     from pointcrack3d.merge import ProbabilityMerger
     from pointcrack3d.tiling import iter_tiles, tile_coordinates
 
@@ -82,10 +83,13 @@ def predict_cloud(
             raise ConfigError(f"detect n_points must be a whole number >= 1, got {n_points!r}")
         tile_cfg = replace(tile_cfg, n_points=int(n_points))
     clock = time.perf_counter()
-    source = None
+    source = normalizer = check = None
     if bundle.features:
-        source = CloudFeatures(cloud, bundle.features, bundle.tile.descriptor_spacing)
-    normalizer = FeatureNormalizer.from_dict(bundle.normalizer) if bundle.features else None
+        normalizer = FeatureNormalizer.from_dict(bundle.normalizer)
+        source = CloudFeatures(
+            cloud, bundle.features, bundle.tile.descriptor_spacing, normalizer.scan_scaling
+        )
+        check = RangeCheck(normalizer, bundle.features)
     merger = ProbabilityMerger(len(cloud))
     tiles = iter_tiles(cloud.xyz, tile_cfg, rng=0, for_training=False, stride=stride)
     bar = tqdm(desc="tiles", unit="tile", disable=not progress, leave=False)
@@ -96,7 +100,9 @@ def predict_cloud(
             coords = np.stack([tile_coordinates(cloud.xyz, t, tile_cfg.size) for t in batch])
             feats = None
             if source is not None:
-                feats = np.stack([normalizer.transform(source.take(t.sample)) for t in batch])
+                raw = np.stack([source.take(t.sample) for t in batch])
+                check.add(raw)
+                feats = normalizer.transform(raw)
             now = time.perf_counter()
             spent["tile"] += now - clock
             clock = now
@@ -115,6 +121,8 @@ def predict_cloud(
             spent["merge"] += now - clock
             clock = now
     bar.close()
+    for message in check.messages() if check is not None else ():
+        warnings.warn(f"{cloud.meta.get('path', 'cloud')}: {message}", RuntimeWarning, stacklevel=2)
     result = merger.result()
     spent["merge"] += time.perf_counter() - clock
     if timings is not None:

@@ -4,6 +4,15 @@
 colour and intensity; and "local", below); :class:`FeatureNormalizer` scales them to [0, 1]
 with statistics fitted on the training data, which travel in the model file (paper §III-A).
 
+**Per-scan scaling of colour and intensity.** Scanners write intensity in their own units
+(FARO 0–2047, LAS 0–65535, floats in [0, 1], signed dB-like values) and colour under their own
+light, so a range fitted on one kind of scan says nothing about the next. With the "robust"
+rule (:func:`robust_scale`, recorded in the model file) each scan's colour channels and
+intensity are first put on one scale of their own, by the scan's median and median absolute
+deviation, so that what the network sees is how a point differs from the rest of its scan.
+Models without the rule ("none") see the raw values; a scan outside their training range is
+clipped to it, with a warning (:class:`RangeCheck`).
+
 **Local shape descriptors** (not in the paper: its network saw xyz, colour and intensity only).
 The network sees each tile down-sampled to ``n_points`` (about 1.6 cm apart for 1024 points in
 a 0.5 m cube), coarser than a 5 mm crack. These descriptors summarise each point's
@@ -40,11 +49,15 @@ __all__ = [
     "DESCRIPTOR_NAMES",
     "FEATURE_COLUMNS",
     "SCALES",
+    "SCAN_SCALINGS",
     "CloudFeatures",
     "FeatureNormalizer",
     "LocalShape",
+    "RangeCheck",
     "cloud_features",
+    "column_names",
     "local_descriptors",
+    "robust_scale",
     "thin_to_spacing",
 ]
 
@@ -238,6 +251,59 @@ def local_descriptors(xyz: np.ndarray, spacing: float | None = None) -> np.ndarr
 #: Feature names understood by :func:`cloud_features`, with their column counts: the scan's
 #: colour and intensity (paper Table III) and the full-resolution shape descriptors.
 FEATURE_COLUMNS = {"rgb": 3, "intensity": 1, "local": len(DESCRIPTOR_NAMES)}
+#: Rules that put a scan's colour and intensity on one scale before the min-max scaling.
+SCAN_SCALINGS = ("none", "robust")
+#: Robust z-scores are clipped to this many (robust) standard deviations, then mapped to [0, 1].
+ROBUST_CLIP = 4.0
+#: Points the scan's median and spread are taken from (an even stride through the scan).
+ROBUST_SAMPLE = 1_000_000
+
+
+def column_names(names: Sequence[str]) -> list[str]:
+    """One name per feature column of ``names``, in order (for messages and ``info``)."""
+    out: list[str] = []
+    for name in names:
+        if name == "rgb":
+            out += ["red", "green", "blue"]
+        elif name == "local":
+            out += list(DESCRIPTOR_NAMES)
+        else:
+            out.append(name)
+    return out
+
+
+def robust_scale(values: np.ndarray, sample: int = ROBUST_SAMPLE) -> np.ndarray:
+    """Per column of (N,) or (N, C) ``values``: (v - median) / (1.4826 MAD), clipped to
+    ±:data:`ROBUST_CLIP` and mapped linearly to [0, 1] (0.5 at the median), float32.
+
+    The scale is the scan's own, so the result does not depend on the units (any positive
+    scale and offset of a column give the same values). Where the MAD is 0 (over half the
+    points share one value) the interquartile range, then the standard deviation stands in;
+    a constant column gives 0.5. NaN stays NaN and does not enter the statistics.
+    """
+    v = np.asarray(values, dtype=np.float64)
+    flat = v.reshape(len(v), -1)
+    step = max(1, len(flat) // sample) if sample else 1
+    out = np.empty(flat.shape, np.float32)
+    for c in range(flat.shape[1]):
+        ref = flat[::step, c]
+        ref = ref[np.isfinite(ref)]
+        if ref.size == 0:
+            out[:, c] = 0.5
+            continue
+        med = float(np.median(ref))
+        spread = 1.4826 * float(np.median(np.abs(ref - med)))
+        if not spread > 0:
+            q1, q3 = np.percentile(ref, [25, 75])
+            spread = float(q3 - q1) / 1.349
+        if not spread > 0:
+            spread = float(ref.std())
+        if not spread > 0:
+            out[:, c] = np.where(np.isnan(flat[:, c]), np.nan, 0.5)
+            continue
+        z = np.clip((flat[:, c] - med) / spread, -ROBUST_CLIP, ROBUST_CLIP)
+        out[:, c] = 0.5 + z / (2 * ROBUST_CLIP)
+    return out.reshape(v.shape)
 
 
 class CloudFeatures:
@@ -245,7 +311,9 @@ class CloudFeatures:
 
     Columns come in the order of ``names``: "rgb" gives 3 (0..255), "intensity" 1, "local" the
     :data:`~pointcrack3d.descriptors.DESCRIPTOR_NAMES` columns, computed from the whole cloud
-    only for the points asked for (detection needs them only at the tiles' samples).
+    only for the points asked for (detection needs them only at the tiles' samples). With
+    ``scan_scaling="robust"`` colour and intensity are first scaled by the whole scan's
+    statistics (:func:`robust_scale`).
 
     Raises:
         ConfigError: A name is not a known feature.
@@ -253,8 +321,16 @@ class CloudFeatures:
     """
 
     def __init__(
-        self, cloud: PointCloud, names: Sequence[str], descriptor_spacing: float | None = None
+        self,
+        cloud: PointCloud,
+        names: Sequence[str],
+        descriptor_spacing: float | None = None,
+        scan_scaling: str = "none",
     ) -> None:
+        if scan_scaling not in SCAN_SCALINGS:
+            raise ConfigError(
+                f"model.scan_scaling must be one of {list(SCAN_SCALINGS)}, got {scan_scaling!r}"
+            )
         self.names = tuple(names)
         self._columns: list[np.ndarray | None] = []
         self._shape = None
@@ -272,7 +348,8 @@ class CloudFeatures:
                     f"the model needs feature '{name}' but the cloud has no {name}; use a scan "
                     f"with {name} or a model trained without it",
                 )
-            self._columns.append(np.asarray(value).reshape(len(cloud), -1))
+            value = np.asarray(value).reshape(len(cloud), -1)
+            self._columns.append(robust_scale(value) if scan_scaling == "robust" else value)
         self.n_columns = sum(FEATURE_COLUMNS[name] for name in self.names)
 
     def take(self, index: np.ndarray) -> np.ndarray:
@@ -288,41 +365,46 @@ class CloudFeatures:
 
 
 def cloud_features(
-    cloud: PointCloud, names: Sequence[str], descriptor_spacing: float | None = None
+    cloud: PointCloud,
+    names: Sequence[str],
+    descriptor_spacing: float | None = None,
+    scan_scaling: str = "none",
 ) -> np.ndarray:
     """The raw features of every point, (N, C) float32 (see :class:`CloudFeatures`)."""
-    return CloudFeatures(cloud, names, descriptor_spacing).take(np.arange(len(cloud)))
+    source = CloudFeatures(cloud, names, descriptor_spacing, scan_scaling)
+    return source.take(np.arange(len(cloud)))
 
 
 class FeatureNormalizer:
     """Min-max scaling of features to [0, 1], fitted on the training set (paper §III-A).
 
-    The statistics travel inside the model file as :meth:`to_dict`. Values outside the
-    training range are clipped to [0, 1]; a constant column maps to 0.
+    The statistics travel inside the model file as :meth:`to_dict`, with the per-scan rule the
+    features were made with (``scan_scaling``, see :class:`CloudFeatures`). Values outside the
+    training range are clipped to [0, 1] (:class:`RangeCheck` warns when that is more than a
+    few points); a constant column maps to 0.
 
     Attributes:
         low: (C,) float64 per-column minimum.
         high: (C,) float64 per-column maximum.
+        scan_scaling: "none" or "robust".
     """
 
-    def __init__(self, low: np.ndarray, high: np.ndarray) -> None:
+    def __init__(self, low: np.ndarray, high: np.ndarray, scan_scaling: str = "none") -> None:
         self.low = np.asarray(low, dtype=np.float64).reshape(-1)
         self.high = np.asarray(high, dtype=np.float64).reshape(-1)
         if self.low.shape != self.high.shape:
             raise BadInputError(None, f"low {self.low.shape} and high {self.high.shape} differ")
+        if scan_scaling not in SCAN_SCALINGS:
+            raise BadInputError(None, f"unknown per-scan scaling {scan_scaling!r}")
+        self.scan_scaling = scan_scaling
 
     @classmethod
-    def fit(cls, feats: np.ndarray) -> FeatureNormalizer:
+    def fit(cls, feats: np.ndarray, scan_scaling: str = "none") -> FeatureNormalizer:
         """Fit on (N, C) training features (every training cloud concatenated)."""
         feats = np.asarray(feats, dtype=np.float64)
         if feats.ndim != 2 or feats.shape[0] == 0:
             raise BadInputError(None, f"features must be (N, C) with N >= 1, got {feats.shape}")
-        return cls(feats.min(axis=0), feats.max(axis=0))
-
-    def update(self, feats: np.ndarray) -> FeatureNormalizer:
-        """A normaliser whose range also covers ``feats`` (for streaming over clouds)."""
-        other = FeatureNormalizer.fit(feats)
-        return FeatureNormalizer(np.minimum(self.low, other.low), np.maximum(self.high, other.high))
+        return cls(feats.min(axis=0), feats.max(axis=0), scan_scaling)
 
     def transform(self, feats: np.ndarray) -> np.ndarray:
         """(..., C) features scaled to [0, 1] as float32."""
@@ -337,7 +419,12 @@ class FeatureNormalizer:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-able statistics."""
-        return {"kind": "minmax", "low": self.low.tolist(), "high": self.high.tolist()}
+        return {
+            "kind": "minmax",
+            "low": self.low.tolist(),
+            "high": self.high.tolist(),
+            "scan_scaling": self.scan_scaling,
+        }
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> FeatureNormalizer:
@@ -345,6 +432,48 @@ class FeatureNormalizer:
         try:
             if data.get("kind", "minmax") != "minmax":
                 raise ValueError(f"unknown kind {data.get('kind')!r}")
-            return cls(np.asarray(data["low"], float), np.asarray(data["high"], float))
+            low, high = np.asarray(data["low"], float), np.asarray(data["high"], float)
+            return cls(low, high, str(data.get("scan_scaling", "none")))
         except (AttributeError, KeyError, TypeError, ValueError) as exc:
             raise BadInputError(None, f"bad feature normalisation statistics: {exc}") from None
+
+
+class RangeCheck:
+    """Counts, over the feature rows a scan gives, the values outside a normaliser's training
+    range, and words a warning for each column where that is more than a few points.
+
+    A column is reported when over ``share`` of its values lie outside the training range by
+    more than ``margin`` of its width: as when intensity in a scanner's units (1600–3600) meets
+    a model trained on 0–1, where every value would be clipped to 1.
+    """
+
+    def __init__(self, normalizer: FeatureNormalizer, names: Sequence[str], share=0.1, margin=0.25):
+        self.normalizer, self.columns = normalizer, column_names(names)
+        self.share, self.margin = share, margin
+        c = normalizer.low.size
+        self.n, self.outside = 0, np.zeros(c, np.int64)
+        self.low, self.high = np.full(c, np.inf), np.full(c, -np.inf)
+
+    def add(self, raw: np.ndarray) -> None:
+        """Count the rows of raw (..., C) features, before :meth:`FeatureNormalizer.transform`."""
+        raw = np.asarray(raw, dtype=np.float64).reshape(-1, self.normalizer.low.size)
+        lo, hi = self.normalizer.low, self.normalizer.high
+        pad = self.margin * np.maximum(hi - lo, 1e-12)
+        self.outside += ((raw < lo - pad) | (raw > hi + pad)).sum(axis=0)
+        self.n += len(raw)
+        if len(raw):
+            self.low = np.minimum(self.low, raw.min(axis=0))
+            self.high = np.maximum(self.high, raw.max(axis=0))
+
+    def messages(self) -> list[str]:
+        """One line per column whose values fell outside the training range too often."""
+        out = []
+        for c, name in enumerate(self.columns):
+            if self.n and self.outside[c] > self.share * self.n:
+                out.append(
+                    f"feature '{name}' ranges {self.low[c]:.4g} to {self.high[c]:.4g} but the "
+                    f"model was trained on {self.normalizer.low[c]:.4g} to "
+                    f"{self.normalizer.high[c]:.4g}: {100 * self.outside[c] / self.n:.0f}% of "
+                    "the values it saw are outside and were clipped to that range"
+                )
+        return out

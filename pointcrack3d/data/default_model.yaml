@@ -28,6 +28,7 @@ model:
   k_decoder: 16
   radii: [0.1, 0.2, 0.4, 0.8]
   dropout: 0.5
+  scan_scaling: none
 train:
   epochs: 10
   batch_size: 5
