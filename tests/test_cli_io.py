@@ -25,7 +25,7 @@ def test_info_reports_counts_spacing_and_fields(grid_ply, capsys):
     out = capsys.readouterr().out
     assert "points     100" in out
     assert "spacing    0.01 " in out  # 1 cm grid
-    assert "rgb        yes" in out and "intensity  no" in out
+    assert "rgb        yes: red 7 to 7 (1-99%: 7 to 7)" in out and "intensity  no" in out
     assert "labels     yes (0: 75, 1: 25)" in out
     assert "scalar_Foo (float32)" in out
     assert "bounds min 500000.0000 7000000.0000 0.0000" in out

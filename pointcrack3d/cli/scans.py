@@ -30,6 +30,20 @@ def _median_spacing(xyz, sample: int = 100_000) -> float:
     return float(np.median(dist[:, 1]))
 
 
+def _ranges(values, names) -> str:
+    """'no', or each column's range and its 1st-99th percentiles."""
+    import numpy as np
+
+    if values is None:
+        return "no"
+    values = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
+    parts = []
+    for name, col in zip(names, values.T, strict=True):
+        lo, p1, p99, hi = np.percentile(col, [0, 1, 99, 100])
+        parts.append(f"{name} {lo:.4g} to {hi:.4g} (1-99%: {p1:.4g} to {p99:.4g})".strip())
+    return "yes: " + "; ".join(parts)
+
+
 def _describe(path: str, cloud) -> None:
     import numpy as np
 
@@ -44,8 +58,8 @@ def _describe(path: str, cloud) -> None:
     print("  bounds min " + " ".join(f"{v:.4f}" for v in lo))
     print("  bounds max " + " ".join(f"{v:.4f}" for v in hi))
     print(f"  spacing    {_median_spacing(cloud.xyz):.6g} (median nearest-neighbour)")
-    print(f"  rgb        {'yes' if cloud.rgb is not None else 'no'}")
-    print(f"  intensity  {'yes' if cloud.intensity is not None else 'no'}")
+    print(f"  rgb        {_ranges(cloud.rgb, ('red', 'green', 'blue'))}")
+    print(f"  intensity  {_ranges(cloud.intensity, ('',))}")
     if cloud.labels is not None:
         values, counts = np.unique(cloud.labels, return_counts=True)
         shown = ", ".join(f"{v}: {c}" for v, c in zip(values[:10], counts[:10], strict=True))
