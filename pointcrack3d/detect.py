@@ -76,6 +76,12 @@ def predict_cloud(
     from pointcrack3d.merge import ProbabilityMerger
     from pointcrack3d.tiling import iter_tiles, tile_coordinates
 
+    if getattr(bundle.model, "pointwise", False):  # a baseline scores points, not tiles
+        clock = time.perf_counter()
+        probs = bundle.model.cloud_probs(cloud, bundle.tile.descriptor_spacing)
+        if timings is not None:
+            timings["features"] = timings.get("features", 0.0) + time.perf_counter() - clock
+        return probs
     device = torch.device(device)
     tile_cfg = bundle.tile
     if n_points is not None:

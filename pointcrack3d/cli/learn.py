@@ -13,11 +13,13 @@ from pointcrack3d.cli.options import (
     check_outputs,
     read_input,
     resolve_config,
+    writable_folder,
 )
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from pointcrack3d.config import load_config
+    from pointcrack3d.errors import BadInputError
     from pointcrack3d.train import train_model
 
     saved = Path(args.out) / "config.yaml"
@@ -40,6 +42,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
             flush=True,
         )
 
+    if args.kind == "gbm":
+        from pointcrack3d.baselines import train_gbm
+
+        if args.init or args.resume:
+            raise BadInputError(None, "--init and --resume apply to --kind network only")
+        check_outputs([Path(args.out) / "model.safetensors"], False)
+        print(f"model: {train_gbm(clouds, config, args.out)}")
+        return 0
     if args.init and args.resume:
         print("note: --resume continues from the run's own copy of the model it started from")
     best = train_model(
@@ -81,6 +91,31 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_crossval(args: argparse.Namespace) -> int:
+    from pointcrack3d.crossval import crossval, table_markdown
+
+    config = resolve_config(args)
+    writable_folder(Path(args.out))
+    clouds = [read_input(path, args) for path in args.data]
+
+    def show(row: dict) -> None:
+        print(
+            f"fold {row['fold']} {Path(row['scan']).name}: P {row['precision']:.3f} R "
+            f"{row['recall']:.3f} F1 {row['f1']:.3f} (one best threshold: "
+            f"{row['best_threshold_f1']:.3f}), {row['n_pred']} cracks for {row['n_true']}, "
+            f"cr_det {row['cr_det']:.2f}",
+            flush=True,
+        )
+
+    rows = crossval(clouds, config, args.out, kind=args.kind, init=args.init,
+                    progress=not args.no_progress, on_fold=show)  # fmt: skip
+    table = table_markdown(rows)
+    (Path(args.out) / "crossval.md").write_text(table + "\n")
+    print(table)
+    print(f"table: {Path(args.out) / 'crossval.csv'}")
+    return 0
+
+
 def detection_text(p) -> str:
     """Detection values in a line."""
     split = f"traces split at {p.split_angle:g}°" if p.split_angle else "no trace splitting"
@@ -109,6 +144,7 @@ def add_parsers(sub) -> None:
         help="fine-tune this model file (e.g. the shipped one) instead of starting from random "
         "weights; its tile, network and feature settings replace the config's",
     )
+    _add_kind(p)
     add_config_option(p, "train.epochs", metavar="N")
     add_config_option(p, "train.device", choices=("cpu", "cuda", "auto"))
     add_config_option(p, "train.seed", metavar="N")
@@ -116,6 +152,26 @@ def add_parsers(sub) -> None:
     add_config_arguments(p)
     add_input_arguments(p)
     p.set_defaults(func=_cmd_train)
+
+    p = sub.add_parser(
+        "crossval",
+        help="leave-one-scan-out cross-validation on labelled scans",
+        description="For each scan: train on all the others (as train does, same options), "
+        "detect the held-out scan with the values training chose, and score it. Writes each "
+        "fold's model and scores under DIR/fold-N-NAME/ and the per-scan table as "
+        "DIR/crossval.csv and crossval.md; a stopped run goes on from its first unfinished fold.",
+    )
+    p.add_argument("data", nargs="+", metavar="SCAN", help="labelled scans, at least two")
+    p.add_argument("-o", "--out", required=True, metavar="DIR", help="output folder")
+    p.add_argument("--init", metavar="MODEL", help="fine-tune this model file in every fold")
+    _add_kind(p)
+    add_config_option(p, "train.epochs", metavar="N")
+    add_config_option(p, "train.device", choices=("cpu", "cuda", "auto"))
+    add_config_option(p, "train.seed", metavar="N")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_config_arguments(p)
+    add_input_arguments(p)
+    p.set_defaults(func=_cmd_crossval)
 
     p = sub.add_parser(
         "calibrate",
@@ -156,3 +212,13 @@ def add_parsers(sub) -> None:
     add_config_arguments(p)
     add_input_arguments(p)
     p.set_defaults(func=_cmd_calibrate)
+
+
+def _add_kind(p) -> None:
+    p.add_argument(
+        "--kind",
+        choices=("network", "gbm"),
+        default="network",
+        help="what to train: the PointConv network (default) or the gradient-boosting "
+        "baseline on hand-made point features (needs scikit-learn: pointcrack3d[baselines])",
+    )

@@ -116,12 +116,11 @@ def load_model(path: str | Path | None = None, device: str | torch.device = "cpu
     from safetensors.torch import load_file
 
     from pointcrack3d.features import FEATURE_COLUMNS
-    from pointcrack3d.model import PointConvSegNet
 
     path = default_model_path() if path is None else path
     header = read_header(path)
     try:
-        model = PointConvSegNet.from_hparams(header["hparams"])
+        model = _network_class(header["hparams"]).from_hparams(header["hparams"])
         state = load_file(str(path), device="cpu")
         model.load_state_dict(state, strict=True)
         tile = TileConfig(**header["tile"])
@@ -144,6 +143,17 @@ def load_model(path: str | Path | None = None, device: str | torch.device = "cpu
         detection=detection,
         meta=header.get("meta", {}),
     )
+
+
+def _network_class(hparams: dict[str, Any]):
+    """The class a model file's weights are for: the network, or a baseline's trees."""
+    from pointcrack3d.model import PointConvSegNet
+
+    if isinstance(hparams, dict) and hparams.get("kind") == "gbm":
+        from pointcrack3d.baselines import TreeEnsemble
+
+        return TreeEnsemble
+    return PointConvSegNet
 
 
 def _detection(header: dict[str, Any]) -> DetectionParams | None:

@@ -1,0 +1,250 @@
+"""Point classifiers to set beside the network: gradient boosting on hand-made point features.
+
+A baseline scores each point on its own, from features made by hand rather than learnt:
+
+- the scan's colour and intensity, each scaled by the scan's own median and spread
+  (:func:`~pointcrack3d.features.robust_scale`: any scanner's units);
+- their contrast to the point's surroundings: the point's value minus the mean over its
+  :data:`CONTRAST_K` nearest points (a crack is darker than the rock around it);
+- the shape descriptors of :mod:`pointcrack3d.features` (curvature, linearity, offset from the
+  local plane, relative density).
+
+:func:`train_gbm` fits scikit-learn's histogram gradient boosting on them. The fitted trees are
+kept as plain arrays (:class:`TreeEnsemble`, a torch module of buffers) in the same model file as
+a network, so ``detect``, ``calibrate``, ``evaluate`` and ``crossval`` run it as they run a
+network, and loading it runs no code from the file (no pickle).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numba
+import numpy as np
+import torch
+
+from pointcrack3d.cloud import PointCloud
+from pointcrack3d.config import Config, config_to_dict
+from pointcrack3d.errors import BadInputError, MissingDependencyError
+
+#: Neighbourhoods (k nearest points, the point included) the contrast columns are taken over.
+CONTRAST_K = (16, 64)
+#: Training points are an even sample of at most this many from the training scans.
+MAX_TRAIN_POINTS = 2_000_000
+#: Gradient boosting's settings (scikit-learn's HistGradientBoostingClassifier).
+GBM_SETTINGS = {
+    "max_iter": 300,
+    "learning_rate": 0.1,
+    "max_leaf_nodes": 31,
+    "early_stopping": True,
+    "validation_fraction": 0.1,
+    "n_iter_no_change": 20,
+}
+_CHUNK = 65536
+
+
+def point_feature_names(features: Sequence[str]) -> list[str]:
+    """The names of :func:`point_features`' columns for a model's ``features``."""
+    from pointcrack3d.features import DESCRIPTOR_NAMES, column_names
+
+    own = column_names([f for f in features if f != "local"])
+    names = list(own)
+    for k in CONTRAST_K:
+        names += [f"{name}_contrast_{k}" for name in own]
+    if "local" in features:
+        names += list(DESCRIPTOR_NAMES)
+    return names
+
+
+def point_features(
+    cloud: PointCloud, features: Sequence[str], descriptor_spacing: float | None = None
+) -> np.ndarray:
+    """(N, C) float32 hand-made features of every point, columns :func:`point_feature_names`."""
+    from pykdtree.kdtree import KDTree
+
+    from pointcrack3d.features import cloud_features, local_descriptors
+
+    colour = [f for f in features if f != "local"]
+    own = cloud_features(cloud, colour, scan_scaling="robust") if colour else None
+    columns = []
+    if own is not None:
+        columns.append(own)
+        xyz = np.ascontiguousarray(cloud.xyz - cloud.xyz.min(axis=0))
+        k_max = min(max(CONTRAST_K), len(xyz))
+        tree = KDTree(xyz)
+        contrast = [np.empty_like(own) for _ in CONTRAST_K]
+        for lo in range(0, len(xyz), _CHUNK):
+            _, idx = tree.query(xyz[lo : lo + _CHUNK], k=k_max)
+            idx = np.asarray(idx, np.int64).reshape(-1, k_max)
+            for out, k in zip(contrast, CONTRAST_K, strict=True):
+                near = own[idx[:, : min(k, k_max)]].mean(axis=1)
+                out[lo : lo + _CHUNK] = own[lo : lo + _CHUNK] - near
+        columns += contrast
+    if "local" in features:
+        columns.append(local_descriptors(cloud.xyz, descriptor_spacing))
+    if not columns:
+        raise BadInputError(None, "a point classifier needs at least one feature")
+    return np.concatenate(columns, axis=1).astype(np.float32)
+
+
+@numba.njit(cache=True, parallel=True)
+def _forest(
+    x, roots, feature, threshold, left, right, missing_left, value, base, out
+):  # pragma: no cover
+    """Raw score of each row of ``x``: ``base`` plus the leaf value of every tree."""
+    for i in numba.prange(x.shape[0]):
+        s = base
+        for t in range(roots.size):
+            node = roots[t]
+            while left[node] >= 0:
+                v = x[i, feature[node]]
+                if np.isnan(v):
+                    node = left[node] if missing_left[node] else right[node]
+                elif v <= threshold[node]:
+                    node = left[node]
+                else:
+                    node = right[node]
+            s += value[node]
+        out[i] = s
+
+
+class TreeEnsemble(torch.nn.Module):
+    """Boosted trees as arrays: per node its feature, threshold, children (-1 at a leaf),
+    where a missing value goes, and its value; per tree its root. The probability of a row is
+    the logistic of ``base`` plus its leaf in every tree.
+
+    A point classifier (``pointwise``): :meth:`cloud_probs` scores every point of a cloud.
+    """
+
+    pointwise = True
+
+    def __init__(self, n_nodes: int, n_trees: int, n_features: int, features, base=0.0) -> None:
+        super().__init__()
+        self.hparams = {"kind": "gbm", "n_nodes": int(n_nodes), "n_trees": int(n_trees),
+                        "n_features": int(n_features), "features": list(features),
+                        "base": float(base)}  # fmt: skip
+        for name, dtype in (("feature", torch.int32), ("left", torch.int32),
+                            ("right", torch.int32), ("missing_left", torch.uint8)):  # fmt: skip
+            self.register_buffer(name, torch.zeros(n_nodes, dtype=dtype))
+        self.register_buffer("threshold", torch.zeros(n_nodes, dtype=torch.float64))
+        self.register_buffer("value", torch.zeros(n_nodes, dtype=torch.float64))
+        self.register_buffer("roots", torch.zeros(n_trees, dtype=torch.int64))
+
+    @classmethod
+    def from_hparams(cls, hparams: dict[str, Any]) -> TreeEnsemble:
+        h = hparams
+        return cls(h["n_nodes"], h["n_trees"], h["n_features"], h["features"], h["base"])
+
+    @classmethod
+    def from_sklearn(cls, est, features: Sequence[str]) -> TreeEnsemble:
+        """The trees of a fitted binary ``HistGradientBoostingClassifier`` (numeric features)."""
+        trees = [predictors[0].nodes for predictors in est._predictors]
+        sizes = np.array([len(t) for t in trees], np.int64)
+        offsets = np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        nodes = np.concatenate(trees)
+        base = float(np.asarray(est._baseline_prediction).reshape(-1)[0])
+        model = cls(len(nodes), len(trees), est.n_features_in_, features, base)
+        shift = np.repeat(offsets, sizes)
+        leaf = nodes["is_leaf"].astype(bool)
+        left = np.where(leaf, -1, nodes["left"].astype(np.int64) + shift)
+        right = np.where(leaf, -1, nodes["right"].astype(np.int64) + shift)
+        arrays = {"feature": nodes["feature_idx"], "left": left, "right": right,
+                  "missing_left": nodes["missing_go_to_left"], "threshold": nodes["num_threshold"],
+                  "value": nodes["value"], "roots": offsets}  # fmt: skip
+        for name, values in arrays.items():
+            buf = getattr(model, name)
+            buf.copy_(torch.from_numpy(np.asarray(values).astype(buf.numpy().dtype)))
+        return model
+
+    def predict_proba(self, x: np.ndarray) -> np.ndarray:
+        """(N,) probability of the positive class for (N, n_features) rows."""
+        x = np.ascontiguousarray(x, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != self.hparams["n_features"]:
+            raise BadInputError(
+                None, f"features have shape {x.shape}, trees need {self.hparams['n_features']}"
+            )
+        raw = np.empty(len(x))
+        names = ("roots", "feature", "threshold", "left", "right", "missing_left", "value")
+        arrays = [getattr(self, k).cpu().numpy() for k in names]
+        _forest(x, *arrays, self.hparams["base"], raw)
+        return 1.0 / (1.0 + np.exp(-raw))
+
+    def cloud_probs(self, cloud: PointCloud, descriptor_spacing: float | None) -> np.ndarray:
+        """(N,) float32 crack probability of every point of ``cloud``."""
+        feats = point_features(cloud, self.hparams["features"], descriptor_spacing)
+        return self.predict_proba(feats).astype(np.float32)
+
+    def forward(self, *args):  # pragma: no cover - no tiles: see cloud_probs
+        raise TypeError("a point classifier scores whole clouds: use cloud_probs")
+
+
+def _training_rows(clouds: Sequence[PointCloud], features, spacing, seed: int):
+    """Features and labels of an even random sample of the training clouds' points."""
+    feats, labels = [], []
+    total = sum(len(c) for c in clouds)
+    keep = min(1.0, MAX_TRAIN_POINTS / max(total, 1))
+    rng = np.random.default_rng(seed)
+    for cloud in clouds:
+        f = point_features(cloud, features, spacing)
+        take = rng.random(len(cloud)) < keep
+        feats.append(f[take])
+        labels.append(cloud.labels[take] > 0)
+    return np.concatenate(feats), np.concatenate(labels)
+
+
+def fit_gbm(clouds: Sequence[PointCloud], config: Config) -> TreeEnsemble:
+    """Gradient-boosted trees on :func:`point_features` of labelled ``clouds``."""
+    try:
+        from sklearn.ensemble import HistGradientBoostingClassifier
+    except ImportError:
+        raise MissingDependencyError("scikit-learn", "baselines") from None
+    features = config.model.features
+    x, y = _training_rows(clouds, features, config.tile.descriptor_spacing, config.train.seed)
+    if y.all() or not y.any():
+        raise BadInputError(None, "the training scans need both crack and surface points")
+    est = HistGradientBoostingClassifier(**GBM_SETTINGS, random_state=config.train.seed)
+    est.fit(x, y)
+    model = TreeEnsemble.from_sklearn(est, features)
+    check = x[:: max(1, len(x) // 2000)]
+    if not np.allclose(model.predict_proba(check), est.predict_proba(check)[:, 1], atol=1e-6):
+        raise RuntimeError("the trees read from scikit-learn do not reproduce its predictions")
+    return model
+
+
+def train_gbm(clouds: Sequence[PointCloud], config: Config, out_dir: str | Path) -> Path:
+    """Fit the gradient-boosting baseline on the training parts of ``clouds`` (split as a
+    network's run is, :func:`~pointcrack3d.dataset.split_scans`), choose its detection values
+    on the validation parts (:func:`~pointcrack3d.calibrate.calibrate_detection`), and write
+    ``out_dir/model.safetensors`` and ``out_dir/config.yaml``."""
+    from dataclasses import replace
+
+    from pointcrack3d.calibrate import calibrate_detection
+    from pointcrack3d.config import save_config
+    from pointcrack3d.dataset import split_scans, validation_clouds, with_instances
+    from pointcrack3d.model.file import ModelBundle, save_model
+
+    out = Path(out_dir)
+    for cloud in clouds:
+        if cloud.labels is None:
+            raise BadInputError(cloud.meta.get("path"), "training needs crack labels")
+    clouds = [with_instances(c) for c in clouds]
+    splits = split_scans(clouds, config)
+    parts = [c.subset(tr) for c, (tr, _) in zip(clouds, splits, strict=True)]
+    model = fit_gbm(parts, config)
+    meta = {
+        "trained_on": [str(c.meta.get("path", "<memory>")) for c in clouds],
+        "train_points": int(sum(len(p) for p in parts)),
+        "config": config_to_dict(config),
+        "settings": GBM_SETTINGS,
+    }
+    bundle = ModelBundle(model, tuple(config.model.features), {"scan_scaling": "robust"},
+                         config.tile, meta=meta)  # fmt: skip
+    val = validation_clouds(clouds, config, splits)
+    if val:
+        params, record = calibrate_detection(bundle, val, config)
+        bundle = replace(bundle, detection=params, meta={**meta, "calibration": record})
+    out.mkdir(parents=True, exist_ok=True)
+    save_config(config, out / "config.yaml")
+    return save_model(bundle, out / "model.safetensors", overwrite=True)
