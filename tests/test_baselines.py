@@ -1,0 +1,99 @@
+"""The gradient-boosting baseline: its trees, its features, its model file and its commands."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pointcrack3d.baselines import TreeEnsemble, point_feature_names, point_features
+
+
+def _fitted(seed=0, n=3000):
+    from sklearn.ensemble import HistGradientBoostingClassifier
+
+    rng = np.random.default_rng(seed)
+    x = rng.normal(size=(n, 5))
+    x[rng.random(x.shape) < 0.05] = np.nan  # missing values take the learnt side
+    y = (np.nan_to_num(x[:, 0]) + 0.5 * np.nan_to_num(x[:, 1]) ** 2 > 0.7) ^ (rng.random(n) < 0.1)
+    est = HistGradientBoostingClassifier(max_iter=40, random_state=seed).fit(x, y)
+    return est, x
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_trees_reproduce_scikit_learn(seed):
+    est, x = _fitted(seed)
+    model = TreeEnsemble.from_sklearn(est, ["rgb"])
+    np.testing.assert_allclose(model.predict_proba(x), est.predict_proba(x)[:, 1], atol=1e-9)
+
+
+def test_trees_by_hand():
+    # one stump: x0 <= 1 -> -2, else +3 (NaN goes right); base 0.5
+    model = TreeEnsemble(3, 1, 1, ["intensity"], base=0.5)
+    for name, values in {"feature": [0, 0, 0], "left": [1, -1, -1], "right": [2, -1, -1],
+                         "missing_left": [0, 0, 0], "threshold": [1.0, 0, 0],
+                         "value": [0.0, -2.0, 3.0], "roots": [0]}.items():  # fmt: skip
+        getattr(model, name).copy_(__import__("torch").tensor(values))
+    got = model.predict_proba(np.array([[0.0], [1.0], [1.5], [np.nan]]))
+    want = 1 / (1 + np.exp(-np.array([-1.5, -1.5, 3.5, 3.5])))
+    np.testing.assert_allclose(got, want)
+    with pytest.raises(Exception, match="trees need 1"):
+        model.predict_proba(np.zeros((2, 3)))
+
+
+def test_point_features_columns_and_units(tiny_cloud):
+    feats = point_features(tiny_cloud, ("rgb", "intensity", "local"))
+    names = point_feature_names(("rgb", "intensity", "local"))
+    assert feats.shape == (len(tiny_cloud), len(names)) and len(names) == 4 * 3 + 7
+    assert names[4] == "red_contrast_16" and names[-1] == "density"
+    units = tiny_cloud.subset(slice(None))
+    units.intensity = tiny_cloud.intensity * 2000 + 1600  # a scanner's own units
+    np.testing.assert_allclose(point_features(units, ("rgb", "intensity", "local")), feats,
+                               atol=1e-5)  # fmt: skip
+
+
+def test_gbm_model_file_round_trip_and_detect(tmp_path):
+    from pointcrack3d.baselines import fit_gbm
+    from pointcrack3d.config import Config
+    from pointcrack3d.detect import detect_cloud
+    from pointcrack3d.model.file import ModelBundle, load_model, save_model
+    from pointcrack3d.synth import make_scene
+
+    cloud = make_scene("tiny", seed=2).cloud
+    config = Config()
+    model = fit_gbm([cloud], config)
+    bundle = ModelBundle(model, config.model.features, {}, config.tile)
+    back = load_model(save_model(bundle, tmp_path / "gbm.safetensors"))
+    assert isinstance(back.model, TreeEnsemble)
+    want = model.cloud_probs(cloud, None)
+    found = detect_cloud(cloud, back)
+    np.testing.assert_array_equal(found.probs, want)
+    assert found.crack_ids.shape == (len(cloud),)
+
+
+def test_train_gbm_and_crossval_commands(tmp_path, capsys):
+    from pointcrack3d.cli import main
+    from pointcrack3d.io import write_cloud
+    from pointcrack3d.synth import make_scene
+
+    scans = [str(write_cloud(make_scene("tiny", seed=s).cloud, tmp_path / f"s{s}.ply"))
+             for s in (1, 2, 3)]  # fmt: skip
+    assert main(["train", *scans[:2], "-o", str(tmp_path / "run"), "--kind", "gbm"]) == 0
+    model = tmp_path / "run" / "model.safetensors"
+    assert model.is_file() and (tmp_path / "run" / "config.yaml").is_file()
+    out = tmp_path / "det"
+    assert main(["detect", scans[2], "--model", str(model), "-o", str(out), "--no-progress"]) == 0
+    assert (out / "s3.cracks.csv").is_file()
+    cv = tmp_path / "cv"
+    assert main(["crossval", *scans, "-o", str(cv), "--kind", "gbm", "--no-progress"]) == 0
+    lines = (cv / "crossval.csv").read_text().splitlines()
+    assert lines[0].startswith("fold,scan,kind,points,precision,recall,f1")
+    assert len(lines) == 4 and all(",gbm," in line for line in lines[1:])
+    assert sorted(p.name for p in cv.glob("fold-*")) == ["fold-1-s1", "fold-2-s2", "fold-3-s3"]
+    # a second run reuses every finished fold
+    before = (cv / "fold-2-s2" / "model.safetensors").stat().st_mtime_ns
+    assert main(["crossval", *scans, "-o", str(cv), "--kind", "gbm", "--no-progress"]) == 0
+    assert (cv / "fold-2-s2" / "model.safetensors").stat().st_mtime_ns == before
+    assert (cv / "crossval.csv").read_text().splitlines() == lines
+    capsys.readouterr()
+    assert main(["crossval", scans[0], "-o", str(tmp_path / "one"), "--kind", "gbm"]) == 1
+    assert "at least two" in capsys.readouterr().err
