@@ -23,7 +23,7 @@ from pointcrack3d.config import Config
 from pointcrack3d.errors import BadInputError
 
 #: Model kinds a fold can train.
-KINDS = ("network", "gbm")
+KINDS = ("network", "gbm", "mpfh")
 #: Columns of the cross-validation table, in order.
 COLUMNS = (
     "fold", "scan", "kind", "points", "precision", "recall", "f1", "best_threshold_f1",
@@ -52,10 +52,10 @@ def _fold_names(clouds: Sequence[PointCloud]) -> list[str]:
 
 
 def _train(kind: str, clouds, config: Config, folder: Path, init, progress: bool) -> Path:
-    if kind == "gbm":
-        from pointcrack3d.baselines import train_gbm
+    if kind != "network":
+        from pointcrack3d.baselines import train_baseline
 
-        return train_gbm(clouds, config, folder)
+        return train_baseline(clouds, config, folder, kind)
     from pointcrack3d.train import train_model
 
     resume = (folder / "last.ckpt").is_file()
@@ -93,7 +93,7 @@ def crossval(
     Args:
         clouds: Labelled scans, at least two.
         kind: "network" (:func:`~pointcrack3d.train.train_model`, from ``init`` when given)
-            or "gbm" (:func:`~pointcrack3d.baselines.train_gbm`).
+            or a baseline, "gbm" or "mpfh" (:func:`~pointcrack3d.baselines.train_baseline`).
         on_fold: Called with each fold's row as it is done.
     """
     if kind not in KINDS:

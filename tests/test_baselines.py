@@ -97,3 +97,22 @@ def test_train_gbm_and_crossval_commands(tmp_path, capsys):
     capsys.readouterr()
     assert main(["crossval", scans[0], "-o", str(tmp_path / "one"), "--kind", "gbm"]) == 1
     assert "at least two" in capsys.readouterr().err
+
+
+def test_mpfh_baseline_trains_saves_and_detects(tmp_path):
+    from pointcrack3d.baselines import PointMLP, mpfh_features
+    from pointcrack3d.cli import main
+    from pointcrack3d.detect import detect_cloud
+    from pointcrack3d.io import write_cloud
+    from pointcrack3d.model.file import load_model
+    from pointcrack3d.synth import make_scene
+
+    scan = write_cloud(make_scene("tiny", seed=4).cloud, tmp_path / "s.ply")
+    assert main(["train", str(scan), "-o", str(tmp_path / "run"), "--kind", "mpfh"]) == 0
+    bundle = load_model(tmp_path / "run" / "model.safetensors")
+    assert isinstance(bundle.model, PointMLP) and bundle.detection is not None
+    cloud = make_scene("tiny", seed=5).cloud
+    assert mpfh_features(cloud).shape == (len(cloud), 36)
+    found = detect_cloud(cloud, bundle)
+    np.testing.assert_array_equal(found.probs, bundle.model.cloud_probs(cloud, None))
+    assert 0 <= found.probs.min() and found.probs.max() <= 1

@@ -42,13 +42,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
             flush=True,
         )
 
-    if args.kind == "gbm":
-        from pointcrack3d.baselines import train_gbm
+    if args.kind != "network":
+        from pointcrack3d.baselines import train_baseline
 
         if args.init or args.resume:
             raise BadInputError(None, "--init and --resume apply to --kind network only")
         check_outputs([Path(args.out) / "model.safetensors"], False)
-        print(f"model: {train_gbm(clouds, config, args.out)}")
+        print(f"model: {train_baseline(clouds, config, args.out, args.kind)}")
         return 0
     if args.init and args.resume:
         print("note: --resume continues from the run's own copy of the model it started from")
@@ -217,8 +217,9 @@ def add_parsers(sub) -> None:
 def _add_kind(p) -> None:
     p.add_argument(
         "--kind",
-        choices=("network", "gbm"),
+        choices=("network", "gbm", "mpfh"),
         default="network",
-        help="what to train: the PointConv network (default) or the gradient-boosting "
-        "baseline on hand-made point features (needs scikit-learn: pointcrack3d[baselines])",
+        help="what to train: the PointConv network (default), or a baseline: gradient "
+        "boosting on hand-made point features (needs scikit-learn: pointcrack3d[baselines]) "
+        "or the paper's MPFH (point feature histograms and RGB, a small neural network)",
     )

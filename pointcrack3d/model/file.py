@@ -149,10 +149,11 @@ def _network_class(hparams: dict[str, Any]):
     """The class a model file's weights are for: the network, or a baseline's trees."""
     from pointcrack3d.model import PointConvSegNet
 
-    if isinstance(hparams, dict) and hparams.get("kind") == "gbm":
-        from pointcrack3d.baselines import TreeEnsemble
+    kind = hparams.get("kind") if isinstance(hparams, dict) else None
+    if kind in ("gbm", "mpfh"):
+        from pointcrack3d.baselines import PointMLP, TreeEnsemble
 
-        return TreeEnsemble
+        return TreeEnsemble if kind == "gbm" else PointMLP
     return PointConvSegNet
 
 
