@@ -47,6 +47,18 @@ def _cross(a0, a1, a2, b0, b1, b2):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, inline="always")
+def _direction(xyz, i, q):  # pragma: no cover - compiled
+    """The unit vector from point i to point q, and their distance (0: the vector is 0)."""
+    dx = xyz[q, 0] - xyz[i, 0]
+    dy = xyz[q, 1] - xyz[i, 1]
+    dz = xyz[q, 2] - xyz[i, 2]
+    dist = np.sqrt(dx * dx + dy * dy + dz * dz)
+    if dist == 0.0:
+        return 0.0, 0.0, 0.0, 0.0
+    return dx / dist, dy / dist, dz / dist, dist
+
+
+@numba.njit(cache=True, inline="always")
 def _bin(value, lo, hi, bins):  # pragma: no cover - compiled
     b = int((value - lo) / (hi - lo) * bins)
     return min(max(b, 0), bins - 1)
@@ -61,15 +73,9 @@ def _spfh(xyz, nrm, idx, bins, out):  # pragma: no cover - compiled
             q = idx[i, j]
             if q == i:
                 continue
-            dx = xyz[q, 0] - xyz[i, 0]
-            dy = xyz[q, 1] - xyz[i, 1]
-            dz = xyz[q, 2] - xyz[i, 2]
-            dist = np.sqrt(dx * dx + dy * dy + dz * dz)
+            dx, dy, dz, dist = _direction(xyz, i, q)
             if dist == 0.0:
                 continue
-            dx /= dist
-            dy /= dist
-            dz /= dist
             s = np.int64(i)
             t = np.int64(q)
             if (
@@ -111,10 +117,7 @@ def _fpfh(xyz, idx, spfh, bins, out):  # pragma: no cover - compiled
             q = idx[i, j]
             if q == i:
                 continue
-            dx = xyz[q, 0] - xyz[i, 0]
-            dy = xyz[q, 1] - xyz[i, 1]
-            dz = xyz[q, 2] - xyz[i, 2]
-            dist = np.sqrt(dx * dx + dy * dy + dz * dz)
+            dist = _direction(xyz, i, q)[3]
             if dist == 0.0:
                 continue
             wgt = 1.0 / dist
