@@ -40,6 +40,7 @@ train:
   augment_copies: 10
   jitter_sigma: 0.001
   jitter_clip: 0.005
+  feature_jitter: 0.0
   edge_distance: 0.15
   negatives: 0.0
   val_fraction: 0.3333333333333333

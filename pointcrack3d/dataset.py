@@ -388,3 +388,20 @@ def jitter(
     dtype = xyz.dtype if np.issubdtype(xyz.dtype, np.floating) else np.float64
     noise = np.clip(sigma * np.random.default_rng(rng).standard_normal(xyz.shape), -clip, clip)
     return (xyz + noise).astype(dtype)
+
+
+def jitter_features(feats: np.ndarray, columns: int, rng: RngLike, s: float) -> np.ndarray:
+    """(T, n, C) tile features with the first ``columns`` columns (colour and intensity)
+    stretched about each tile's mean by exp(N(0, s)) and shifted by N(0, s / 2), per tile and
+    column, and clipped to [0, 1]; the other columns as they were (a new array)."""
+    out = np.array(feats, dtype=np.float32, copy=True)
+    if s <= 0 or columns == 0 or out.size == 0:
+        return out
+    gen = np.random.default_rng(rng)
+    t = out.shape[0]
+    gain = np.exp(s * gen.standard_normal((t, 1, columns)))
+    shift = 0.5 * s * gen.standard_normal((t, 1, columns))
+    part = out[:, :, :columns]
+    mean = part.mean(axis=1, keepdims=True)
+    out[:, :, :columns] = np.clip(mean + (part - mean) * gain + shift, 0.0, 1.0)
+    return out

@@ -413,3 +413,21 @@ def test_calibration_splits_traces_where_that_finds_more_cracks():
     lone = PointCloud(xyz=one, labels=np.ones(121, np.int32), instance=np.ones(121, np.int32))
     angle, _ = _split_choice([lone], [np.ones(121)], values["params"], (0.0, 30.0), 0.95)
     assert angle == 0.0
+
+
+def test_feature_jitter_touches_colour_and_intensity_only():
+    from pointcrack3d.dataset import jitter_features
+
+    feats = np.random.default_rng(0).uniform(0.2, 0.8, (6, 50, 5)).astype(np.float32)
+    np.testing.assert_array_equal(jitter_features(feats, 4, 1, 0.0), feats)
+    out = jitter_features(feats, 4, 1, 0.3)
+    np.testing.assert_array_equal(out[:, :, 4:], feats[:, :, 4:])  # "local" columns unchanged
+    assert not np.allclose(out[:, :, :4], feats[:, :, :4])
+    assert out.min() >= 0 and out.max() <= 1
+    # within a tile and column the order of the points is kept (a stretch and a shift)
+    for t in range(6):
+        for c in range(4):
+            a, b = feats[t, :, c], out[t, :, c]
+            inside = (b > 0) & (b < 1)
+            assert (np.argsort(a[inside]) == np.argsort(b[inside])).all()
+    np.testing.assert_array_equal(jitter_features(feats, 4, 1, 0.3), out)  # seeded
