@@ -44,6 +44,7 @@ train:
   edge_distance: 0.15
   negatives: 0.0
   val_fraction: 0.3333333333333333
+  val_split: cracks
   crack_balance: 0.0
   point_f1_slack: 0.05
   seed: 0

@@ -101,7 +101,10 @@ class TrainConfig:
             each column on its own, drawn anew every epoch; 0 = off.
         edge_distance: Surface kept within this distance of a crack (crack-centred set).
         negatives: Share of the remaining surface blocks added as hard negatives (0 = paper).
-        val_fraction: Share of cracks held out for validation.
+        val_fraction: Share of cracks (or blocks) held out for validation.
+        val_split: "cracks": each scan's cracks are split by instance, each part with the
+            surface near it (the paper); "blocks": each scan is cut into cubes two tile sides
+            wide, each in whole to training or validation (for scans of one or two cracks).
         crack_balance: Exponent β of the per-crack loss weight (not in the paper): a point of
             a crack of n labelled points weighs (n_median / n)^β, clipped to [1,
             :data:`MAX_CRACK_WEIGHT`], n_median being the median crack size of the training
@@ -130,6 +133,7 @@ class TrainConfig:
     edge_distance: float = 0.15
     negatives: float = 0.0
     val_fraction: float = 1 / 3
+    val_split: str = "cracks"
     crack_balance: float = 0.0
     point_f1_slack: float = 0.05
     seed: int = 0
@@ -174,6 +178,7 @@ _RULES: dict[tuple[str, str], tuple[Any, str]] = {
     ("train", "edge_distance"): (lambda v: v > 0, "> 0 metres"),
     ("train", "negatives"): (lambda v: 0 <= v <= 1, "in [0, 1]"),
     ("train", "val_fraction"): (lambda v: 0 <= v < 1, "in [0, 1) (0: no validation)"),
+    ("train", "val_split"): (lambda v: v in ("cracks", "blocks"), "cracks or blocks"),
     ("train", "crack_balance"): (lambda v: v >= 0, ">= 0"),
     ("train", "point_f1_slack"): (lambda v: 0 <= v <= 1, "in [0, 1]"),
     ("train", "seed"): (lambda v: v >= 0, ">= 0"),

@@ -48,6 +48,26 @@ def test_split_keeps_cracks_whole_and_apart():
     assert dist.max() <= 0.01 + 0.05 + 1e-9
 
 
+@pytest.mark.parametrize("seed", range(5))
+def test_block_split_cuts_one_long_crack_into_both_parts(seed):
+    cloud = _strips(n_cracks=0)
+    cloud.instance[np.abs(cloud.xyz[:, 1] - 0.5) < 0.01] = 1  # one crack along the 3 m
+    cloud.labels = (cloud.instance > 0).astype(np.int32)
+    config = apply_overrides(Config(), ["train.val_split=blocks"])
+    train, val = split_training_points(cloud, config, np.random.default_rng(seed))
+    assert np.union1d(train, val).size == len(cloud) and np.intersect1d(train, val).size == 0
+    assert cloud.labels[train].any() and cloud.labels[val].any()
+    # whole cubes of two tile sides (1 m): a cube's points all go one way
+    cube = np.floor((cloud.xyz - cloud.xyz.min(axis=0)) / 1.0).astype(int)
+    side = np.zeros(len(cloud), bool)
+    side[val] = True
+    for key in np.unique(cube, axis=0):
+        inside = (cube == key).all(axis=1)
+        assert side[inside].all() or not side[inside].any()
+    with pytest.raises(ConfigError, match="val_split"):
+        apply_overrides(Config(), ["train.val_split=halves"])
+
+
 def test_negatives_add_whole_blocks_of_surface():
     cloud = _strips()
     config = apply_overrides(Config(), ["train.edge_distance=0.05", "train.negatives=1.0"])
