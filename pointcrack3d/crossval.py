@@ -16,8 +16,6 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.config import Config
 from pointcrack3d.errors import BadInputError
@@ -30,20 +28,6 @@ COLUMNS = (
     "best_threshold", "threshold", "n_true", "n_pred", "count_ratio", "cr_det", "cr_con",
     "cr_pre", "train_s", "detect_s",
 )  # fmt: skip
-#: Thresholds the best single threshold is searched among.
-THRESHOLDS = np.round(np.arange(0.02, 0.99, 0.02), 2)
-
-
-def best_threshold_f1(truth: np.ndarray, probs: np.ndarray) -> tuple[float, float]:
-    """The best point F1 of one threshold on ``probs`` (among :data:`THRESHOLDS`), and it."""
-    from pointcrack3d.metrics import point_metrics
-
-    best = (-1.0, math.nan)
-    for t in THRESHOLDS:
-        f1 = point_metrics(truth, probs >= t)["f1"]
-        if np.isfinite(f1) and f1 > best[0]:
-            best = (float(f1), float(t))
-    return best if best[0] >= 0 else (math.nan, math.nan)
 
 
 def _fold_names(clouds: Sequence[PointCloud]) -> list[str]:
@@ -73,9 +57,7 @@ def _score(test: PointCloud, bundle, config: Config) -> dict[str, Any]:
     seconds = time.perf_counter() - t0
     labelled = with_instances(test).with_fields(crack_prob=found.probs, crack_id=found.crack_ids)
     (row,), _ = evaluate_clouds([labelled], threshold=found.params.threshold)
-    f1, t = best_threshold_f1(test.labels > 0, found.probs)
-    return {**row, "best_threshold_f1": f1, "best_threshold": t, "detect_s": seconds,
-            "threshold": found.params.threshold}  # fmt: skip
+    return {**row, "detect_s": seconds}
 
 
 def crossval(

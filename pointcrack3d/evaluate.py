@@ -176,7 +176,7 @@ def _pair_scores(tables: Sequence[Sequence[Mapping[str, Any]]]) -> dict[str, flo
 
 
 def _scores(truth, pred, probs, widths, alpha, wide, threshold) -> dict[str, Any]:
-    from pointcrack3d.metrics import crack_metrics, point_metrics
+    from pointcrack3d.metrics import best_threshold, crack_metrics, point_metrics
 
     out: dict[str, Any] = {}
     out.update(crack_metrics(truth, pred, alpha=alpha, true_widths=widths, wide=wide))
@@ -184,6 +184,8 @@ def _scores(truth, pred, probs, widths, alpha, wide, threshold) -> dict[str, Any
     out.update(point_metrics(truth, pred))
     out.update({f"raw_{k}": v for k, v in point_metrics(truth, probs >= threshold).items()})
     out["threshold"] = float(threshold)
+    # What the operating point costs: the point F1 one threshold on the probabilities reaches.
+    out["best_threshold"], out["best_threshold_f1"] = best_threshold(truth > 0, probs)
     return out
 
 

@@ -1,10 +1,12 @@
 """Write docs/model-card.md from docs/model-card.template.md and evaluate's pooled scores.
 
-    python scripts/model_card.py WORKDIR [WORKDIR ...]
+    python scripts/model_card.py WORKDIR [WORKDIR ...] [--real REALWORK] [--crossval CVDIR ...]
 
 Each WORKDIR is one run of scripts/evaluate_default_model.sh (its metrics-all.json,
 true-widths-all.json and per-scan true-widths-test_*.json); each gives a section of the card,
-named by its seeds.
+named by its seeds. REALWORK is a run of scripts/evaluate_real.sh (the shipped model on real
+labelled scans, out of the box); each CVDIR a run of ``pointcrack3d crossval`` (its
+crossval.csv), for the section on training with a user's own scans.
 """
 
 from __future__ import annotations
@@ -70,7 +72,52 @@ def seeds(work: Path) -> str:
     return f"{numbers[0]}–{numbers[-1]}" if numbers else work.name
 
 
-def main(works: list[str]) -> None:
+def real_table(work: Path) -> str:
+    """Per real scan: the shipped model's point scores at its operating point, and the best
+    single threshold's F1 on its probabilities."""
+    head = "| scan | points | crack points | P | R | F1 | best threshold F1 | cracks |"
+    lines = [head, "| --- | --: | --: | --: | --: | --: | --: | --: |"]
+    for path in sorted(work.glob("metrics-*.json")):
+        if path.stem == "metrics-all":
+            continue
+        m = json.loads(path.read_text())
+        best = m.get("best_threshold_f1")
+        points, crack = m["tp"] + m["fp"] + m["fn"] + m["tn"], m["tp"] + m["fn"]
+        lines.append(
+            f"| {Path(m['cloud']).name} | {points} | {crack} | "
+            f"{_cell(m.get('precision'), 3)} | {_cell(m.get('recall'), 3)} | "
+            f"{_cell(m.get('f1'), 3)} | {_cell(best, 3)} | {m['n_pred']} for {m['n_true']} |"
+        )
+    return "\n".join(lines)
+
+
+def crossval_table(folder: Path) -> str:
+    """A crossval run's per-scan table (its crossval.csv) in Markdown."""
+    import csv
+
+    with open(folder / "crossval.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    shown = ("scan", "kind", "precision", "recall", "f1", "best_threshold_f1", "n_true",
+             "n_pred", "cr_det", "train_s")  # fmt: skip
+    lines = ["| " + " | ".join(shown) + " |", "|" + " --- |" * len(shown)]
+    for r in rows:
+        cells = [Path(r[c]).name if c == "scan" else r[c] for c in shown]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(args: list[str]) -> None:
+    works, real, cv = [], None, []
+    target = works
+    for arg in args:
+        if arg == "--real":
+            target = "real"
+        elif arg == "--crossval":
+            target = cv
+        elif target == "real":
+            real, target = Path(arg), works
+        else:
+            target.append(arg)
     text = (ROOT / "docs" / "model-card.template.md").read_text()
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
                             capture_output=True, text=True).stdout.strip()  # fmt: skip
@@ -78,6 +125,9 @@ def main(works: list[str]) -> None:
     text = text.replace("{{COMMIT}}", commit or "unknown")
     sections = [f"### Seeds {seeds(Path(w))}\n\n{table(Path(w))}" for w in works]
     text = text.replace("{{TABLES}}", "\n\n".join(sections) or "Not scored.")
+    text = text.replace("{{REAL}}", real_table(real) if real else "Not scored.")
+    cv_sections = [f"#### {Path(d).name}\n\n{crossval_table(Path(d))}" for d in cv]
+    text = text.replace("{{CROSSVAL}}", "\n\n".join(cv_sections) or "Not scored.")
     out = ROOT / "docs" / "model-card.md"
     out.write_text(text)
     print(f"wrote {out}")
