@@ -4,21 +4,22 @@
 # `python scripts/default_config.py`: do not edit by hand.
 tile:
   size: 0.5
-  n_points: 2048
+  n_points: 1024
   stride: 0.5
   sampling: voxel
-  min_points: 2048
+  min_points: 256
   descriptor_spacing: null
 model:
   features:
   - rgb
   - intensity
-  width: 1.0
+  - local
+  width: 0.25
   n_centroids:
-  - 2048
-  - 512
-  - 128
-  - 32
+  - 1024
+  - 256
+  - 64
+  - 16
   k_encoder: 32
   k_decoder: 16
   radii:
@@ -29,23 +30,23 @@ model:
   dropout: 0.5
   scan_scaling: robust
 train:
-  epochs: 101
+  epochs: 10
   batch_size: 5
   lr: 0.01
-  lr_step: 10
+  lr_step: 5
   lr_gamma: 0.5
   gamma: 4.0
   alpha: 0.75
   loss: focal
-  augment_copies: 10
+  augment_copies: 4
   jitter_sigma: 0.001
   jitter_clip: 0.005
   feature_jitter: 0.0
   edge_distance: 0.15
-  negatives: 0.0
+  negatives: 1.0
   val_fraction: 0.3333333333333333
   val_split: cracks
-  crack_balance: 0.0
+  crack_balance: 0.5
   point_f1_slack: 0.05
   seed: 0
   device: auto

@@ -4,6 +4,11 @@ The YAML file has one mapping per stage, keyed by the names in :class:`Config`; 
 are an error naming the key. The CLI overrides single values with ``--set stage.key=value``.
 ``configs/default.yaml`` is generated from these classes: ``python -m pointcrack3d.config``.
 
+The defaults are the recipe for training on a user's own scans on a CPU (chosen by
+leave-one-scan-out cross-validation on real labelled scans, docs/experiments.md): a
+quarter-width network on 1024-point tiles with the ``local`` shape descriptors, colour and
+intensity scaled per scan, 10 epochs. ``configs/paper.yaml`` sets the paper's values instead.
+
 :class:`DetectionParams` holds the values that turn probabilities into crack instances; it is
 validated once, when it is made, and travels in the model file.
 """
@@ -40,10 +45,10 @@ class TileConfig:
     """
 
     size: float = 0.5
-    n_points: int = 2048
+    n_points: int = 1024
     stride: float = 0.5
     sampling: str = "voxel"
-    min_points: int = 2048
+    min_points: int = 256
     descriptor_spacing: float | None = None
 
 
@@ -66,9 +71,9 @@ class ModelConfig:
             "none" (raw values, as models made before this option).
     """
 
-    features: tuple[str, ...] = ("rgb", "intensity")
-    width: float = 1.0
-    n_centroids: tuple[int, ...] = (2048, 512, 128, 32)
+    features: tuple[str, ...] = ("rgb", "intensity", "local")
+    width: float = 0.25
+    n_centroids: tuple[int, ...] = (1024, 256, 64, 16)
     k_encoder: int = 32
     k_decoder: int = 16
     radii: tuple[float, ...] = (0.1, 0.2, 0.4, 0.8)
@@ -118,23 +123,23 @@ class TrainConfig:
         threads: Torch threads (0 = leave torch's default).
     """
 
-    epochs: int = 101
+    epochs: int = 10
     batch_size: int = 5
     lr: float = 0.01
-    lr_step: int = 10
+    lr_step: int = 5
     lr_gamma: float = 0.5
     gamma: float = 4.0
     alpha: float = 0.75
     loss: str = "focal"
-    augment_copies: int = 10
+    augment_copies: int = 4
     jitter_sigma: float = 0.001
     jitter_clip: float = 0.005
     feature_jitter: float = 0.0
     edge_distance: float = 0.15
-    negatives: float = 0.0
+    negatives: float = 1.0
     val_fraction: float = 1 / 3
     val_split: str = "cracks"
-    crack_balance: float = 0.0
+    crack_balance: float = 0.5
     point_f1_slack: float = 0.05
     seed: int = 0
     device: str = "auto"

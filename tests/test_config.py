@@ -175,3 +175,18 @@ def test_values_out_of_range_are_refused_in_one_line_before_any_work(tmp_path, c
     err = capsys.readouterr().err
     assert words in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scan.ply"]  # nothing written
+
+
+def test_paper_config_holds_the_papers_training_values():
+    from pathlib import Path
+
+    from pointcrack3d.config import load_config
+
+    cfg = load_config(Path(__file__).parent.parent / "configs" / "paper.yaml")
+    assert (cfg.tile.size, cfg.tile.n_points) == (0.5, 2048)
+    assert cfg.model.width == 1.0 and cfg.model.features == ("rgb", "intensity")
+    assert cfg.model.n_centroids == (2048, 512, 128, 32)
+    t = cfg.train
+    assert (t.epochs, t.lr, t.lr_step, t.lr_gamma, t.batch_size) == (101, 0.01, 10, 0.5, 5)
+    assert (t.gamma, t.alpha, t.loss, t.augment_copies) == (4.0, 0.75, "focal", 10)
+    assert t.negatives == 0.0 and t.crack_balance == 0.0

@@ -76,7 +76,7 @@ def test_train_writes_the_run_folder(trained):
     assert cal["tile_threshold"] == float(best["val_threshold"]) and cal["val_cracks"] >= 1
     d = bundle.detection
     h, dp, ds, r, n = d.threshold, d.min_mean_prob, d.seed_threshold, d.radius, d.min_points
-    if cal["crack_score"] > 0:
+    if cal["point_f1"] > 0:  # some choice found crack points: one of the grid's
         assert abs(h - cal["tile_threshold"]) <= 0.08 + 1e-9 and (dp == 0 or h < dp <= h + 0.12)
         assert ds == 0 or h < ds <= h + 0.05 + 1e-9
         assert r in (0.04, 0.03, 0.02) and n in (20, 10, 5, 50, 100)

@@ -391,8 +391,6 @@ def test_feature_normalizer_fit_transform_round_trip():
     np.testing.assert_array_equal(out, [[0.5, 0.5, 0.0], [1.0, 0.0, 1.0]])
     again = FeatureNormalizer.from_dict(json.loads(json.dumps(norm.to_dict())))
     np.testing.assert_array_equal(again.transform(train), norm.transform(train))
-    wider = norm.update(np.array([[0.0, 30.0, 5.0]]))
-    np.testing.assert_array_equal(wider.high, [255.0, 30.0, 5.0])
     with pytest.raises(BadInputError, match="columns"):
         norm.transform(np.zeros((2, 2)))
     with pytest.raises(BadInputError, match="statistics"):

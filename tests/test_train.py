@@ -33,7 +33,7 @@ def _strips(n_cracks: int = 6, seed: int = 0) -> PointCloud:
 
 def test_split_keeps_cracks_whole_and_apart():
     cloud = _strips()
-    config = apply_overrides(Config(), ["train.edge_distance=0.05"])
+    config = apply_overrides(Config(), ["train.edge_distance=0.05", "train.negatives=0"])
     train, val = split_training_points(cloud, config, np.random.default_rng(1))
     assert np.intersect1d(train, val).size == 0
     train_ids = set(np.unique(cloud.instance[train])) - {0}
@@ -147,7 +147,8 @@ def test_training_tiles_carry_the_weights_of_their_points():
     cloud.instance[narrow] = 0
     cloud.labels[narrow] = 0
     base = ["train.edge_distance=0.05", "tile.n_points=256", "tile.min_points=64"]
-    base += ["model.features=[]", "train.val_fraction=0"]
+    base += ["model.features=[]", "train.val_fraction=0", "train.crack_balance=0"]
+    base += ["train.negatives=0"]
     plain = prepare_data([cloud], apply_overrides(Config(), base))[0]
     assert plain.weights is None
     config = apply_overrides(Config(), [*base, "train.crack_balance=1"])
