@@ -41,11 +41,9 @@ train:
   augment_copies: 4
   jitter_sigma: 0.001
   jitter_clip: 0.005
-  feature_jitter: 0.0
   edge_distance: 0.15
   negatives: 1.0
   val_fraction: 0.3333333333333333
-  val_split: cracks
   crack_balance: 0.5
   point_f1_slack: 0.05
   seed: 0

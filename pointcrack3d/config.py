@@ -100,16 +100,9 @@ class TrainConfig:
         augment_copies: Translated copies of each training cloud (U[0, 0.5] m shifts).
         jitter_sigma: Per-point jitter standard deviation in metres.
         jitter_clip: Per-point jitter clip in metres.
-        feature_jitter: Colour and intensity augmentation (not in the paper): each training
-            tile's colour and intensity columns are stretched about their tile mean by
-            exp(N(0, s)) and shifted by N(0, s / 2) (in the [0, 1] scale the network sees),
-            each column on its own, drawn anew every epoch; 0 = off.
         edge_distance: Surface kept within this distance of a crack (crack-centred set).
         negatives: Share of the remaining surface blocks added as hard negatives (0 = paper).
-        val_fraction: Share of cracks (or blocks) held out for validation.
-        val_split: "cracks": each scan's cracks are split by instance, each part with the
-            surface near it (the paper); "blocks": each scan is cut into cubes two tile sides
-            wide, each in whole to training or validation (for scans of one or two cracks).
+        val_fraction: Share of cracks held out for validation.
         crack_balance: Exponent β of the per-crack loss weight (not in the paper): a point of
             a crack of n labelled points weighs (n_median / n)^β, clipped to [1,
             :data:`MAX_CRACK_WEIGHT`], n_median being the median crack size of the training
@@ -134,11 +127,9 @@ class TrainConfig:
     augment_copies: int = 4
     jitter_sigma: float = 0.001
     jitter_clip: float = 0.005
-    feature_jitter: float = 0.0
     edge_distance: float = 0.15
     negatives: float = 1.0
     val_fraction: float = 1 / 3
-    val_split: str = "cracks"
     crack_balance: float = 0.5
     point_f1_slack: float = 0.05
     seed: int = 0
@@ -179,11 +170,9 @@ _RULES: dict[tuple[str, str], tuple[Any, str]] = {
     ("train", "augment_copies"): (lambda v: v >= 0, ">= 0"),
     ("train", "jitter_sigma"): (lambda v: v >= 0, ">= 0 metres"),
     ("train", "jitter_clip"): (lambda v: v >= 0, ">= 0 metres"),
-    ("train", "feature_jitter"): (lambda v: 0 <= v <= 2, "in [0, 2]"),
     ("train", "edge_distance"): (lambda v: v > 0, "> 0 metres"),
     ("train", "negatives"): (lambda v: 0 <= v <= 1, "in [0, 1]"),
     ("train", "val_fraction"): (lambda v: 0 <= v < 1, "in [0, 1) (0: no validation)"),
-    ("train", "val_split"): (lambda v: v in ("cracks", "blocks"), "cracks or blocks"),
     ("train", "crack_balance"): (lambda v: v >= 0, ">= 0"),
     ("train", "point_f1_slack"): (lambda v: 0 <= v <= 1, "in [0, 1]"),
     ("train", "seed"): (lambda v: v >= 0, ">= 0"),

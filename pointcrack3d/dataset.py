@@ -98,10 +98,6 @@ def split_training_points(
     the remaining surface, in blocks of one tile side, as hard negatives (0 = the paper's
     crack-centred set only); ``val_fraction`` of those blocks go to validation, so that its
     F1, which picks the best model and Δ_H, counts the false positives a whole scan gives.
-
-    With ``val_split: blocks`` the scan is cut instead into cubes of :data:`VAL_BLOCK_TILES`
-    tile sides, ``val_fraction`` of them (drawn at random) to validation with every point in
-    them and the rest to training: a scan of one long crack then gives both parts some of it.
     """
 
     tc = config.train
@@ -109,8 +105,6 @@ def split_training_points(
     ids = np.unique(inst[inst > 0])
     if ids.size == 0:
         raise BadInputError(cloud.meta.get("path"), "the scan has no crack points to train on")
-    if tc.val_split == "blocks":
-        return _split_blocks(cloud, inst > 0, config, rng)
     ids = rng.permutation(ids)
     n_val = int(round(ids.size * tc.val_fraction)) if ids.size > 1 else 0
     val_ids, train_ids = ids[:n_val], ids[n_val:]
@@ -132,29 +126,6 @@ def split_training_points(
         train_idx = np.union1d(train_idx, rest[(chosen & ~to_val)[block_of]])
         val_idx = np.union1d(val_idx, rest[to_val[block_of]])
     return np.sort(train_idx), np.sort(val_idx)
-
-
-#: Side of the blocks of ``val_split: blocks``, in tile sides.
-VAL_BLOCK_TILES = 2
-
-
-def _split_blocks(cloud: PointCloud, crack: np.ndarray, config: Config, rng: np.random.Generator):
-    """Training and validation indices of ``val_split: blocks`` (:func:`split_training_points`):
-    at least one validation block holds crack points when two or more blocks do."""
-    side = VAL_BLOCK_TILES * config.tile.size
-    cells = np.floor((cloud.xyz - cloud.xyz.min(axis=0)) / side).astype(np.int64)
-    _, block = np.unique(cells, axis=0, return_inverse=True)
-    block = block.reshape(-1)
-    n_blocks = int(block.max()) + 1
-    to_val = rng.random(n_blocks) < config.train.val_fraction
-    with_crack = np.unique(block[crack])
-    if config.train.val_fraction > 0 and with_crack.size >= 2:
-        if not to_val[with_crack].any():
-            to_val[rng.choice(with_crack)] = True
-        if to_val[with_crack].all():
-            to_val[rng.choice(with_crack)] = False
-    val = to_val[block]
-    return np.flatnonzero(~val), np.flatnonzero(val)
 
 
 def build_tiles(
@@ -417,20 +388,3 @@ def jitter(
     dtype = xyz.dtype if np.issubdtype(xyz.dtype, np.floating) else np.float64
     noise = np.clip(sigma * np.random.default_rng(rng).standard_normal(xyz.shape), -clip, clip)
     return (xyz + noise).astype(dtype)
-
-
-def jitter_features(feats: np.ndarray, columns: int, rng: RngLike, s: float) -> np.ndarray:
-    """(T, n, C) tile features with the first ``columns`` columns (colour and intensity)
-    stretched about each tile's mean by exp(N(0, s)) and shifted by N(0, s / 2), per tile and
-    column, and clipped to [0, 1]; the other columns as they were (a new array)."""
-    out = np.array(feats, dtype=np.float32, copy=True)
-    if s <= 0 or columns == 0 or out.size == 0:
-        return out
-    gen = np.random.default_rng(rng)
-    t = out.shape[0]
-    gain = np.exp(s * gen.standard_normal((t, 1, columns)))
-    shift = 0.5 * s * gen.standard_normal((t, 1, columns))
-    part = out[:, :, :columns]
-    mean = part.mean(axis=1, keepdims=True)
-    out[:, :, :columns] = np.clip(mean + (part - mean) * gain + shift, 0.0, 1.0)
-    return out

@@ -139,15 +139,8 @@ def _open_run(out: Path, resume: bool, init, config: Config):
 def _train_epoch(model, optim, tiles: TileSet, config: Config, rng, device, bar) -> float:
     """One pass over the tiles in the order of ``rng``, jittered; the mean training loss."""
     tc = config.train
-    from pointcrack3d.dataset import jitter, jitter_features
-    from pointcrack3d.features import FEATURE_COLUMNS
+    from pointcrack3d.dataset import jitter
 
-    # Colour and intensity come first among the features only if "local" is not before them.
-    colour = 0
-    for name in config.model.features:
-        if name == "local":
-            break
-        colour += FEATURE_COLUMNS[name]
     clip, sigma = tc.jitter_clip / config.tile.size, tc.jitter_sigma / config.tile.size
     bs = max(1, tc.batch_size)
     model.train()
@@ -159,10 +152,7 @@ def _train_epoch(model, optim, tiles: TileSet, config: Config, rng, device, bar)
             continue
         coords = jitter(tiles.coords[idx], rng, sigma=sigma, clip=clip)
         x = torch.from_numpy(coords.astype(np.float32)).to(device)
-        f = None
-        if tiles.feats.shape[2]:
-            feats = jitter_features(tiles.feats[idx], colour, rng, tc.feature_jitter)
-            f = torch.from_numpy(feats).to(device)
+        f = torch.from_numpy(tiles.feats[idx]).to(device) if tiles.feats.shape[2] else None
         y = torch.from_numpy(tiles.labels[idx]).to(device)
         w = None if tiles.weights is None else torch.from_numpy(tiles.weights[idx]).to(device)
         loss = _loss(model(x, f), y, config, w)

@@ -48,26 +48,6 @@ def test_split_keeps_cracks_whole_and_apart():
     assert dist.max() <= 0.01 + 0.05 + 1e-9
 
 
-@pytest.mark.parametrize("seed", range(5))
-def test_block_split_cuts_one_long_crack_into_both_parts(seed):
-    cloud = _strips(n_cracks=0)
-    cloud.instance[np.abs(cloud.xyz[:, 1] - 0.5) < 0.01] = 1  # one crack along the 3 m
-    cloud.labels = (cloud.instance > 0).astype(np.int32)
-    config = apply_overrides(Config(), ["train.val_split=blocks"])
-    train, val = split_training_points(cloud, config, np.random.default_rng(seed))
-    assert np.union1d(train, val).size == len(cloud) and np.intersect1d(train, val).size == 0
-    assert cloud.labels[train].any() and cloud.labels[val].any()
-    # whole cubes of two tile sides (1 m): a cube's points all go one way
-    cube = np.floor((cloud.xyz - cloud.xyz.min(axis=0)) / 1.0).astype(int)
-    side = np.zeros(len(cloud), bool)
-    side[val] = True
-    for key in np.unique(cube, axis=0):
-        inside = (cube == key).all(axis=1)
-        assert side[inside].all() or not side[inside].any()
-    with pytest.raises(ConfigError, match="val_split"):
-        apply_overrides(Config(), ["train.val_split=halves"])
-
-
 def test_negatives_add_whole_blocks_of_surface():
     cloud = _strips()
     config = apply_overrides(Config(), ["train.edge_distance=0.05", "train.negatives=1.0"])
@@ -434,21 +414,3 @@ def test_calibration_splits_traces_where_that_finds_more_cracks():
     lone = PointCloud(xyz=one, labels=np.ones(121, np.int32), instance=np.ones(121, np.int32))
     angle, _ = _split_choice([lone], [np.ones(121)], values["params"], (0.0, 30.0), 0.95)
     assert angle == 0.0
-
-
-def test_feature_jitter_touches_colour_and_intensity_only():
-    from pointcrack3d.dataset import jitter_features
-
-    feats = np.random.default_rng(0).uniform(0.2, 0.8, (6, 50, 5)).astype(np.float32)
-    np.testing.assert_array_equal(jitter_features(feats, 4, 1, 0.0), feats)
-    out = jitter_features(feats, 4, 1, 0.3)
-    np.testing.assert_array_equal(out[:, :, 4:], feats[:, :, 4:])  # "local" columns unchanged
-    assert not np.allclose(out[:, :, :4], feats[:, :, :4])
-    assert out.min() >= 0 and out.max() <= 1
-    # within a tile and column the order of the points is kept (a stretch and a shift)
-    for t in range(6):
-        for c in range(4):
-            a, b = feats[t, :, c], out[t, :, c]
-            inside = (b > 0) & (b < 1)
-            assert (np.argsort(a[inside]) == np.argsort(b[inside])).all()
-    np.testing.assert_array_equal(jitter_features(feats, 4, 1, 0.3), out)  # seeded
