@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pointcrack3d.fpfh import BINS, fpfh, normals
+from pointcrack3d.baselines.fpfh import BINS, fpfh, normals
 
 
 def _reference(xyz: np.ndarray, k: int) -> np.ndarray:

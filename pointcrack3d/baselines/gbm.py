@@ -1,30 +1,9 @@
-"""Point classifiers to set beside the network: gradient boosting on hand-made point features,
-and the paper's MPFH baseline.
-
-A baseline scores each point on its own, from features made by hand rather than learnt. The
-gradient-boosting baseline's features are:
-
-- the scan's colour and intensity, each scaled by the scan's own median and spread
-  (:func:`~pointcrack3d.features.robust_scale`: any scanner's units);
-- their contrast to the point's surroundings: the point's value minus the mean over its
-  :data:`CONTRAST_K` nearest points (a crack is darker than the rock around it);
-- the shape descriptors of :mod:`pointcrack3d.features` (curvature, linearity, offset from the
-  local plane, relative density).
-
-:func:`fit_gbm` fits scikit-learn's histogram gradient boosting on them. The fitted trees are
-kept as plain arrays (:class:`TreeEnsemble`, a torch module of buffers) in the same model file as
-a network, so ``detect``, ``calibrate``, ``evaluate`` and ``crossval`` run it as they run a
-network, and loading it runs no code from the file (no pickle).
-
-The MPFH baseline follows the paper's account of it (§IV-D): local surface histograms
-(:func:`~pointcrack3d.fpfh.fpfh`, over the 16 nearest points) and the point's RGB, classified
-by a small neural network (:class:`PointMLP`: two hidden layers of 64).
-"""
+"""Gradient boosting on hand-made point features: the features, the trees kept as arrays,
+and their fit (see :mod:`pointcrack3d.baselines`)."""
 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from pathlib import Path
 from typing import Any
 
 import numba
@@ -32,7 +11,7 @@ import numpy as np
 import torch
 
 from pointcrack3d.cloud import PointCloud
-from pointcrack3d.config import Config, config_to_dict
+from pointcrack3d.config import Config
 from pointcrack3d.errors import BadInputError, MissingDependencyError
 
 #: Neighbourhoods (k nearest points, the point included) the contrast columns are taken over.
@@ -49,8 +28,6 @@ GBM_SETTINGS = {
     "n_iter_no_change": 20,
 }
 _CHUNK = 65536
-#: The baselines :func:`train_baseline` fits.
-BASELINES = ("gbm", "mpfh")
 
 
 def point_feature_names(features: Sequence[str]) -> list[str]:
@@ -188,74 +165,7 @@ class TreeEnsemble(torch.nn.Module):
         raise TypeError("a point classifier scores whole clouds: use cloud_probs")
 
 
-def mpfh_features(cloud: PointCloud) -> np.ndarray:
-    """(N, 33 + 3) float32: FPFH over the 16 nearest points, and RGB / 255 (0 without)."""
-    from pointcrack3d.fpfh import fpfh
-
-    rgb = np.zeros((len(cloud), 3)) if cloud.rgb is None else cloud.rgb / 255.0
-    return np.concatenate([fpfh(cloud.xyz, MPFH_K), rgb], axis=1).astype(np.float32)
-
-
-#: Neighbours of the MPFH baseline's histograms, its hidden layers and its training.
-MPFH_K = 16
-MPFH_HIDDEN = 64
-MPFH_TRAINING = {"epochs": 20, "batch_size": 2048, "lr": 1e-3, "max_points": 500_000}
-
-
-class PointMLP(torch.nn.Module):
-    """The MPFH baseline's classifier: standardised features, two hidden ReLU layers, one logit.
-    A point classifier (``pointwise``): :meth:`cloud_probs` scores every point of a cloud."""
-
-    pointwise = True
-
-    def __init__(self, n_features: int, hidden: int = MPFH_HIDDEN) -> None:
-        super().__init__()
-        self.hparams = {"kind": "mpfh", "n_features": int(n_features), "hidden": int(hidden)}
-        self.register_buffer("mean", torch.zeros(n_features))
-        self.register_buffer("scale", torch.ones(n_features))
-        self.net = torch.nn.Sequential(
-            torch.nn.Linear(n_features, hidden), torch.nn.ReLU(),
-            torch.nn.Linear(hidden, hidden), torch.nn.ReLU(), torch.nn.Linear(hidden, 1),
-        )  # fmt: skip
-
-    @classmethod
-    def from_hparams(cls, hparams: dict[str, Any]) -> PointMLP:
-        return cls(hparams["n_features"], hparams["hidden"])
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.net((x - self.mean) / self.scale).squeeze(-1)
-
-    def cloud_probs(self, cloud: PointCloud, descriptor_spacing: float | None) -> np.ndarray:
-        """(N,) float32 crack probability of every point of ``cloud``."""
-        x = torch.from_numpy(mpfh_features(cloud))
-        with torch.inference_mode():
-            probs = [torch.sigmoid(self(x[i : i + _CHUNK])) for i in range(0, len(x), _CHUNK)]
-        return torch.cat(probs).numpy().astype(np.float32)
-
-
-def fit_mpfh(clouds: Sequence[PointCloud], config: Config) -> PointMLP:
-    """The MPFH baseline fitted on labelled ``clouds`` (Adam, binary cross-entropy)."""
-    t = MPFH_TRAINING
-    x, y = _training_rows(clouds, config.train.seed, mpfh_features, t["max_points"])
-    if y.all() or not y.any():
-        raise BadInputError(None, "the training scans need both crack and surface points")
-    torch.manual_seed(config.train.seed)
-    model = PointMLP(x.shape[1])
-    model.mean.copy_(torch.from_numpy(x.mean(axis=0)))
-    model.scale.copy_(torch.from_numpy(np.maximum(x.std(axis=0), 1e-6)))
-    xt, yt = torch.from_numpy(x), torch.from_numpy(y.astype(np.float32))
-    optim = torch.optim.Adam(model.parameters(), lr=t["lr"])
-    gen = torch.Generator().manual_seed(config.train.seed)
-    for _ in range(t["epochs"]):
-        for batch in torch.randperm(len(xt), generator=gen).split(t["batch_size"]):
-            loss = torch.nn.functional.binary_cross_entropy_with_logits(model(xt[batch]), yt[batch])
-            optim.zero_grad()
-            loss.backward()
-            optim.step()
-    return model.eval()
-
-
-def _training_rows(clouds: Sequence[PointCloud], seed: int, make, max_points: int):
+def training_rows(clouds: Sequence[PointCloud], seed: int, make, max_points: int):
     """Features (``make(cloud)``) and labels of an even random sample of the clouds' points."""
     feats, labels = [], []
     total = sum(len(c) for c in clouds)
@@ -276,7 +186,7 @@ def fit_gbm(clouds: Sequence[PointCloud], config: Config) -> TreeEnsemble:
     except ImportError:
         raise MissingDependencyError("scikit-learn", "baselines") from None
     features, spacing = config.model.features, config.tile.descriptor_spacing
-    x, y = _training_rows(
+    x, y = training_rows(
         clouds, config.train.seed, lambda c: point_features(c, features, spacing), MAX_TRAIN_POINTS
     )
     if y.all() or not y.any():
@@ -288,44 +198,3 @@ def fit_gbm(clouds: Sequence[PointCloud], config: Config) -> TreeEnsemble:
     if not np.allclose(model.predict_proba(check), est.predict_proba(check)[:, 1], atol=1e-6):
         raise RuntimeError("the trees read from scikit-learn do not reproduce its predictions")
     return model
-
-
-def train_baseline(
-    clouds: Sequence[PointCloud], config: Config, out_dir: str | Path, kind: str = "gbm"
-) -> Path:
-    """Fit a baseline ("gbm" or "mpfh") on the training parts of ``clouds`` (split as a
-    network's run is, :func:`~pointcrack3d.dataset.split_scans`), choose its detection values
-    on the validation parts (:func:`~pointcrack3d.calibrate.calibrate_detection`), and write
-    ``out_dir/model.safetensors`` and ``out_dir/config.yaml``."""
-    from dataclasses import replace
-
-    from pointcrack3d.calibrate import calibrate_detection
-    from pointcrack3d.config import save_config
-    from pointcrack3d.dataset import split_scans, validation_clouds, with_instances
-    from pointcrack3d.model.file import ModelBundle, save_model
-
-    out = Path(out_dir)
-    for cloud in clouds:
-        if cloud.labels is None:
-            raise BadInputError(cloud.meta.get("path"), "training needs crack labels")
-    clouds = [with_instances(c) for c in clouds]
-    splits = split_scans(clouds, config)
-    parts = [c.subset(tr) for c, (tr, _) in zip(clouds, splits, strict=True)]
-    if kind not in BASELINES:
-        raise BadInputError(None, f"unknown baseline {kind!r}; known: {list(BASELINES)}")
-    model = fit_gbm(parts, config) if kind == "gbm" else fit_mpfh(parts, config)
-    meta = {
-        "trained_on": [str(c.meta.get("path", "<memory>")) for c in clouds],
-        "train_points": int(sum(len(p) for p in parts)),
-        "config": config_to_dict(config),
-        "settings": GBM_SETTINGS if kind == "gbm" else MPFH_TRAINING,
-    }
-    bundle = ModelBundle(model, tuple(config.model.features), {"scan_scaling": "robust"},
-                         config.tile, meta=meta)  # fmt: skip
-    val = validation_clouds(clouds, config, splits)
-    if val:
-        params, record = calibrate_detection(bundle, val, config)
-        bundle = replace(bundle, detection=params, meta={**meta, "calibration": record})
-    out.mkdir(parents=True, exist_ok=True)
-    save_config(config, out / "config.yaml")
-    return save_model(bundle, out / "model.safetensors", overwrite=True)
