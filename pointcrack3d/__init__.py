@@ -11,6 +11,8 @@ The public verbs, one per pipeline stage::
 
     run = pc.train_model(clouds, pc.load_config(None), "runs/mine")   # labelled scans
     tuned = pc.calibrate_model(pc.load_model(run), labelled, config)  # choose detection values
+    base = pc.train_baseline(clouds, config, "runs/gbm", kind="gbm")  # a baseline beside it
+    rows = pc.crossval(clouds, config, "cv/net")                      # leave one scan out
     rows, tables = pc.evaluate_clouds(labelled_outputs)               # score detect's outputs
     scene = pc.make_scene("tiny", seed=0)                             # a simulated scan
 
@@ -41,6 +43,8 @@ _VERBS = {
     "detect_cloud": "pointcrack3d.detect",
     "train_model": "pointcrack3d.train",
     "calibrate_model": "pointcrack3d.calibrate",
+    "train_baseline": "pointcrack3d.baselines",
+    "crossval": "pointcrack3d.crossval",
     "cluster_cracks": "pointcrack3d.cluster",
     "measure_cracks": "pointcrack3d.measure",
     "point_metrics": "pointcrack3d.metrics",
