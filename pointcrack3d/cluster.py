@@ -105,5 +105,5 @@ def cluster_cracks(
         big &= mean_probabilities(labels, probs[idx]) >= params.min_mean_prob
     crack_ids[idx] = _ids_by_size(pts, labels, big)
     if params.split_angle and big.any():
-        return split_traces(xyz, crack_ids, radius, params.split_angle, params.min_points)
+        return split_traces(xyz, crack_ids, params.split_angle, params.min_points)
     return crack_ids

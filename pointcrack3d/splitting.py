@@ -16,7 +16,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from pointcrack3d.errors import BadInputError
-from pointcrack3d.linkage import _check_radius, _check_xyz, _ids_by_size, _per_point
+from pointcrack3d.linkage import _check_xyz, _ids_by_size, _per_point
 from pointcrack3d.skeleton import crack_groups, pca_axes, skeleton_2d
 
 __all__ = ["split_cluster", "split_traces"]
@@ -45,7 +45,6 @@ def split_cluster(pts: np.ndarray, angle: float) -> np.ndarray:
 def split_traces(
     xyz: np.ndarray,
     crack_ids: np.ndarray,
-    radius: float,
     split_angle: float = 30.0,
     min_points: int = 1,
 ) -> np.ndarray:
@@ -54,7 +53,6 @@ def split_traces(
     Args:
         xyz: Coordinates, (N, 3).
         crack_ids: Crack id per point, (N,); 0 = no crack.
-        radius: Δ_r in metres, as the cracks were clustered at (checked, for the callers).
         split_angle: Largest angle in degrees between two arms of one trace, in (0, 90).
         min_points: Δ_n: clusters of fewer than twice as many points are not cut.
 
@@ -63,7 +61,6 @@ def split_traces(
         numbers them.
     """
     xyz = _check_xyz(xyz)
-    _check_radius(radius)
     crack_ids = _per_point(xyz, crack_ids, "crack_ids")
     if not np.isfinite(split_angle) or not 0 < split_angle < 90:
         raise BadInputError(None, f"split_angle must be in (0, 90) degrees, got {split_angle!r}")

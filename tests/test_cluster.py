@@ -312,7 +312,7 @@ def test_split_traces_separates_crossing_cracks():
     assert np.unique(ids[far & (truth == 1)]).tolist() == [1]  # the longer crack first
     assert np.unique(ids[far & (truth == 2)]).tolist() == [2]
     assert np.unique(ids).tolist() == [1, 2]
-    np.testing.assert_array_equal(split_traces(xyz, whole, 0.02, 30.0, 5), ids)
+    np.testing.assert_array_equal(split_traces(xyz, whole, 30.0, 5), ids)
 
 
 def test_split_traces_keeps_a_tee_whole_a_branch_stays_with_its_crack():
@@ -366,5 +366,5 @@ def test_split_traces_off_and_bad_angles():
         with pytest.raises(ConfigError, match="split_angle"):
             cluster_cracks(xyz, probs, DetectionParams(0.5, 0.02, 5, split_angle=bad))
     with pytest.raises(BadInputError, match="split_angle"):
-        split_traces(xyz, np.ones(len(xyz)), 0.02, 0.0)
-    assert not split_traces(xyz, np.zeros(len(xyz)), 0.02).any()
+        split_traces(xyz, np.ones(len(xyz)), 0.0)
+    assert not split_traces(xyz, np.zeros(len(xyz))).any()
