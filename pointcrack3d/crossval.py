@@ -85,9 +85,12 @@ def crossval(
     for cloud in clouds:
         if cloud.labels is None:
             raise BadInputError(cloud.meta.get("path"), "cross-validation needs crack labels")
+    if init is not None and kind != "network":
+        raise BadInputError(None, f"--init applies to --kind network only, not {kind}")
     from pointcrack3d.model.file import load_model
 
     out = Path(out_dir)
+    _claim(out, clouds, config, kind, init)
     rows = []
     for i, (test, name) in enumerate(zip(clouds, _fold_names(clouds), strict=True)):
         folder = out / name
@@ -112,6 +115,38 @@ def crossval(
             on_fold(row)
     write_table(rows, out / "crossval.csv")
     return rows
+
+
+def _claim(out: Path, clouds, config: Config, kind: str, init) -> None:
+    """Record what this run is (``out/crossval.json``: kind, scans, init, configuration), or
+    refuse a folder that holds the folds of another run, before any work."""
+    from pointcrack3d.config import config_to_dict
+    from pointcrack3d.io.atomic import atomic_path
+
+    run = {
+        "kind": kind,
+        "scans": [str(c.meta.get("path", "")) for c in clouds],
+        "init": None if init is None else str(init),
+        "config": config_to_dict(config),
+    }
+    record = out / "crossval.json"
+    if record.is_file():
+        try:
+            before = json.loads(record.read_text())
+        except (OSError, json.JSONDecodeError):
+            before = None
+        if before != json.loads(json.dumps(run)):
+            raise BadInputError(
+                out,
+                "holds the folds of another cross-validation (other scans, kind, --init "
+                "or configuration); choose another folder or remove it",
+            )
+        return
+    if out.exists() and any(out.glob("fold-*")):
+        raise BadInputError(out, "holds fold folders but no crossval.json; choose another folder")
+    out.mkdir(parents=True, exist_ok=True)
+    with atomic_path(record, overwrite=True) as tmp:
+        tmp.write_text(json.dumps(run, indent=1))
 
 
 def write_table(rows: Sequence[dict[str, Any]], path: Path) -> Path:

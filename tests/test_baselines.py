@@ -97,6 +97,14 @@ def test_train_gbm_and_crossval_commands(tmp_path, capsys):
     capsys.readouterr()
     assert main(["crossval", scans[0], "-o", str(tmp_path / "one"), "--kind", "gbm"]) == 1
     assert "at least two" in capsys.readouterr().err
+    # the folds of one run are never taken for another's
+    for other in (["--kind", "mpfh"], ["--kind", "gbm", "--set", "train.seed=3"]):
+        assert main(["crossval", *scans, "-o", str(cv), *other, "--no-progress"]) == 1
+        assert "another cross-validation" in capsys.readouterr().err
+    assert main(["crossval", *scans[:2], "-o", str(cv), "--kind", "gbm"]) == 1
+    assert main(["crossval", *scans, "-o", str(tmp_path / "x"), "--kind", "gbm",
+                 "--init", str(model)]) == 1  # fmt: skip
+    assert "--init applies to --kind network only" in capsys.readouterr().err
 
 
 def test_mpfh_baseline_trains_saves_and_detects(tmp_path):
