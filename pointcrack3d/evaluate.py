@@ -52,10 +52,29 @@ def _truth_and_prediction(cloud: PointCloud) -> tuple[np.ndarray, np.ndarray, np
     real = measure_cracks(
         cloud.xyz, truth, probs=probs, surface_xyz=surface_near(cloud.xyz, truth > 0)
     )
-    found = measure_cracks(
-        cloud.xyz, pred, probs=probs, surface_xyz=surface_near(cloud.xyz, pred > 0)
-    )
+    found = _detected_table(cloud, pred)
+    if found is None:
+        found = measure_cracks(
+            cloud.xyz, pred, probs=probs, surface_xyz=surface_near(cloud.xyz, pred > 0)
+        )
     return truth, pred, probs, (real, found)
+
+
+def _detected_table(cloud: PointCloud, pred: np.ndarray) -> list | None:
+    """The crack table detect wrote beside a labelled cloud (``NAME.cracks.json`` beside
+    ``NAME.cracks.EXT``), when it has one row per predicted crack id; None otherwise (the
+    predicted cracks are then measured again)."""
+    from pointcrack3d.measure import read_crack_table
+
+    path = cloud.meta.get("path")
+    if not path or not Path(path).name.count(".cracks."):
+        return None
+    name = Path(path).name.split(".cracks.")[0]
+    rows = read_crack_table(Path(path).parent / f"{name}.cracks.json")
+    ids = np.unique(pred[pred > 0])
+    if rows is None or sorted(r.id for r in rows) != ids.tolist():
+        return None
+    return rows
 
 
 def _widths(measures) -> dict[int, float]:

@@ -380,6 +380,20 @@ def write_crack_table(
         Path(tmp).write_text(json.dumps(records, indent=2) + "\n")
 
 
+def read_crack_table(json_path: str | Path) -> list[CrackMeasure] | None:
+    """The rows of a crack table written by :func:`write_crack_table` (its JSON; no traces),
+    or None when the file is missing or not such a table."""
+    try:
+        records = json.loads(Path(json_path).read_text())
+        rows = [
+            CrackMeasure(**{k: math.nan if rec[k] is None else rec[k] for k in TABLE_COLUMNS})
+            for rec in records
+        ]
+    except (OSError, ValueError, TypeError, KeyError):
+        return None
+    return rows
+
+
 def surface_near(
     xyz: np.ndarray, crack_mask: np.ndarray, radius: float = SURFACE_REACH
 ) -> np.ndarray:

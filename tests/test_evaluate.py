@@ -197,3 +197,29 @@ def test_true_lengths_and_widths_from_a_table_are_compared_with_the_matched_crac
     assert rows[0]["median_length_ratio"] == pytest.approx(0.5, abs=0.01)
     with pytest.raises(BadInputError, match="length table"):
         evaluate_clouds([_labelled()], true_lengths=[{}, {}])
+
+
+def test_evaluate_reads_detects_crack_table_and_measures_again_without_it(tmp_path):
+    import json as _json
+
+    from pointcrack3d.cli import main
+    from pointcrack3d.evaluate import evaluate_clouds
+    from pointcrack3d.io import read_cloud, write_cloud
+    from pointcrack3d.synth import make_scene
+
+    scan = write_cloud(make_scene("tiny", seed=3).cloud, tmp_path / "t.ply")
+    assert main(["detect", str(scan), "-o", str(tmp_path / "out"), "--no-progress"]) == 0
+    labelled = tmp_path / "out" / "t.cracks.ply"
+    table = tmp_path / "out" / "t.cracks.json"
+    written = {r["id"]: r["total_length_m"] for r in _json.loads(table.read_text())}
+
+    def lengths():
+        _, (real,) = evaluate_clouds([read_cloud(labelled)])
+        return {r["pred_id"]: r["pred_length_m"] for r in real if r["pred_id"]}
+
+    from_table = lengths()
+    assert from_table and all(from_table[k] == written[k] for k in from_table)
+    table.write_text("[]")  # a table that does not match the cloud's ids: measured again
+    again = lengths()
+    assert again.keys() == from_table.keys()
+    np.testing.assert_allclose(list(again.values()), list(from_table.values()), rtol=1e-5)
