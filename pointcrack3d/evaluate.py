@@ -69,7 +69,7 @@ def _detected_table(cloud: PointCloud, pred: np.ndarray) -> list | None:
     path = cloud.meta.get("path")
     if not path or not Path(path).name.count(".cracks."):
         return None
-    name = Path(path).name.split(".cracks.")[0]
+    name = Path(path).name.rsplit(".cracks.", 1)[0]
     rows = read_crack_table(Path(path).parent / f"{name}.cracks.json")
     ids = np.unique(pred[pred > 0])
     if rows is None or sorted(r.id for r in rows) != ids.tolist():

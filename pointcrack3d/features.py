@@ -279,7 +279,8 @@ def robust_scale(values: np.ndarray, sample: int = ROBUST_SAMPLE) -> np.ndarray:
     The scale is the scan's own, so the result does not depend on the units (any positive
     scale and offset of a column give the same values). Where the MAD is 0 (over half the
     points share one value) the interquartile range, then the standard deviation stands in;
-    a constant column gives 0.5. NaN stays NaN and does not enter the statistics.
+    a constant column gives 0.5. A missing value (NaN) does not enter the statistics and
+    becomes 0.5, the scan's median; a column of NaN only, 0.5 throughout.
     """
     v = np.asarray(values, dtype=np.float64)
     flat = v.reshape(len(v), -1)
@@ -299,10 +300,10 @@ def robust_scale(values: np.ndarray, sample: int = ROBUST_SAMPLE) -> np.ndarray:
         if not spread > 0:
             spread = float(ref.std())
         if not spread > 0:
-            out[:, c] = np.where(np.isnan(flat[:, c]), np.nan, 0.5)
+            out[:, c] = 0.5
             continue
         z = np.clip((flat[:, c] - med) / spread, -ROBUST_CLIP, ROBUST_CLIP)
-        out[:, c] = 0.5 + z / (2 * ROBUST_CLIP)
+        out[:, c] = np.nan_to_num(0.5 + z / (2 * ROBUST_CLIP), nan=0.5)
     return out.reshape(v.shape)
 
 

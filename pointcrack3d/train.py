@@ -368,13 +368,19 @@ def _calibrate_best(path: Path, val_clouds: Sequence[PointCloud], config: Config
 def load_init(path: str | Path, config: Config) -> tuple[ModelBundle, Config]:
     """The model to fine-tune and ``config`` with its tile and model sections (see
     :func:`train_model`'s ``init``)."""
+    from pointcrack3d.features import FeatureNormalizer
     from pointcrack3d.model.file import load_model
 
     path = Path(path)
     bundle = load_model(path)
+    if getattr(bundle.model, "pointwise", False):
+        raise BadInputError(path, "--init needs a network's model file, not a baseline's")
     model_cfg = bundle.model.config
     if tuple(bundle.features) != tuple(model_cfg.features):
         raise BadInputError(path, "the model's features and its architecture disagree")
+    if bundle.features:  # the per-scan rule is the feature scaling's, which the run keeps
+        scaling = FeatureNormalizer.from_dict(bundle.normalizer).scan_scaling
+        model_cfg = replace(model_cfg, scan_scaling=scaling)
     return bundle, replace(config, tile=bundle.tile, model=model_cfg)
 
 

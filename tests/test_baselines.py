@@ -124,3 +124,58 @@ def test_mpfh_baseline_trains_saves_and_detects(tmp_path):
     found = detect_cloud(cloud, bundle)
     np.testing.assert_array_equal(found.probs, bundle.model.cloud_probs(cloud, None))
     assert 0 <= found.probs.min() and found.probs.max() <= 1
+
+
+def test_baseline_training_features_are_the_whole_scans(tiny_cloud):
+    from pointcrack3d.baselines.gbm import training_rows
+
+    cloud = tiny_cloud.subset(slice(None))
+    cloud.labels = (np.arange(len(cloud)) % 3 == 0).astype(np.int32)
+    rows = [np.arange(0, len(cloud), 2)]
+    x, y = training_rows([cloud], rows, 0, lambda c: point_features(c, ("rgb", "intensity")), 10**6)
+    whole = point_features(cloud, ("rgb", "intensity"))
+    np.testing.assert_array_equal(x, whole[rows[0]])  # as detection sees those points
+    np.testing.assert_array_equal(y, cloud.labels[rows[0]] > 0)
+
+
+def test_init_with_a_baseline_and_mpfh_without_colour_are_refused(tmp_path, capsys):
+    from pointcrack3d.baselines import mpfh_features
+    from pointcrack3d.cli import main
+    from pointcrack3d.errors import BadInputError
+    from pointcrack3d.io import write_cloud
+    from pointcrack3d.synth import make_scene
+
+    cloud = make_scene("tiny", seed=1).cloud
+    scan = write_cloud(cloud, tmp_path / "s.ply")
+    assert main(["train", str(scan), "-o", str(tmp_path / "gbm"), "--kind", "gbm"]) == 0
+    capsys.readouterr()
+    base = str(tmp_path / "gbm" / "model.safetensors")
+    assert main(["train", str(scan), "-o", str(tmp_path / "net"), "--init", base]) == 1
+    err = capsys.readouterr().err
+    assert "--init needs a network's model file" in err and "Traceback" not in err
+    cloud.rgb = None
+    with pytest.raises(BadInputError, match="MPFH baseline needs colour"):
+        mpfh_features(cloud)
+
+
+def test_evaluate_takes_the_table_of_its_own_run(tmp_path):
+    from pointcrack3d.evaluate import _detected_table
+    from pointcrack3d.io import read_cloud, write_cloud
+    from pointcrack3d.measure import write_crack_table
+    from pointcrack3d.synth import make_scene
+
+    cloud = make_scene("tiny", seed=1).cloud
+    ids = np.zeros(len(cloud), np.int32)
+    ids[:10] = 1
+    path = write_cloud(cloud.with_fields(crack_id=ids, crack_prob=np.zeros(len(cloud))),
+                       tmp_path / "a.cracks.cracks.ply")  # fmt: skip
+    from pointcrack3d.measure import CrackMeasure
+
+    def row(width):
+        return CrackMeasure(1, 10, 0.0, 0.0, 0.0, 1.0, 1.0, 0, width, width, 0.0, 0.0, 0.5)
+
+    write_crack_table([row(0.1)], tmp_path / "a.cracks.csv", tmp_path / "a.cracks.json")
+    write_crack_table([row(9.9)], tmp_path / "a.cracks.cracks.csv",
+                      tmp_path / "a.cracks.cracks.json")  # fmt: skip
+    got = _detected_table(read_cloud(path), ids)
+    assert [r.width_max_m for r in got] == [9.9]

@@ -42,8 +42,9 @@ def test_robust_scale_degenerate_columns():
     v[:7, 2], v[7:, 2] = 1.0, [0.0, 5.0, np.nan]  # MAD 0: the IQR, then the std stand in
     got = robust_scale(v)
     assert (got[:, :2] == 0.5).all()
-    assert np.isfinite(got[:9, 2]).all() and np.isnan(got[9, 2])
+    assert np.isfinite(got[:, 2]).all() and got[9, 2] == 0.5  # a missing value: the median
     assert got[8, 2] > 0.5 > got[7, 2]
+    assert (robust_scale(np.full(4, np.nan)) == 0.5).all()
 
 
 def test_cloud_features_scaled_per_scan(tiny_cloud):

@@ -62,13 +62,13 @@ def train_baseline(
             raise BadInputError(cloud.meta.get("path"), "training needs crack labels")
     clouds = [with_instances(c) for c in clouds]
     splits = split_scans(clouds, config)
-    parts = [c.subset(tr) for c, (tr, _) in zip(clouds, splits, strict=True)]
+    rows = [tr for tr, _ in splits]  # features of the whole scans, taken at these points
     if kind not in BASELINES:
         raise BadInputError(None, f"unknown baseline {kind!r}; known: {list(BASELINES)}")
-    model = fit_gbm(parts, config) if kind == "gbm" else fit_mpfh(parts, config)
+    model = fit_gbm(clouds, config, rows) if kind == "gbm" else fit_mpfh(clouds, config, rows)
     meta = {
         "trained_on": [str(c.meta.get("path", "<memory>")) for c in clouds],
-        "train_points": int(sum(len(p) for p in parts)),
+        "train_points": int(sum(len(r) for r in rows)),
         "config": config_to_dict(config),
         "settings": GBM_SETTINGS if kind == "gbm" else MPFH_TRAINING,
     }

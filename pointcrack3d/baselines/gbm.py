@@ -12,7 +12,7 @@ import torch
 
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.config import Config
-from pointcrack3d.errors import BadInputError, MissingDependencyError
+from pointcrack3d.errors import BadInputError, MissingDependencyError, PointCrackError
 
 #: Neighbourhoods (k nearest points, the point included) the contrast columns are taken over.
 CONTRAST_K = (16, 64)
@@ -165,36 +165,53 @@ class TreeEnsemble(torch.nn.Module):
         raise TypeError("a point classifier scores whole clouds: use cloud_probs")
 
 
-def training_rows(clouds: Sequence[PointCloud], seed: int, make, max_points: int):
-    """Features (``make(cloud)``) and labels of an even random sample of the clouds' points."""
+def training_rows(clouds: Sequence[PointCloud], rows, seed: int, make, max_points: int):
+    """Features and labels of an even random sample of the points ``rows`` (per cloud, indices;
+    None: every point) of the clouds. The features (``make(cloud)``) are made on the whole
+    cloud, as detection makes them, and then taken at those points."""
+    rows = [np.arange(len(c)) for c in clouds] if rows is None else rows
     feats, labels = [], []
-    total = sum(len(c) for c in clouds)
+    total = sum(len(r) for r in rows)
     keep = min(1.0, max_points / max(total, 1))
     rng = np.random.default_rng(seed)
-    for cloud in clouds:
+    for cloud, index in zip(clouds, rows, strict=True):
         f = make(cloud)
-        take = rng.random(len(cloud)) < keep
+        take = np.asarray(index)[rng.random(len(index)) < keep]
         feats.append(f[take])
         labels.append(cloud.labels[take] > 0)
     return np.concatenate(feats), np.concatenate(labels)
 
 
-def fit_gbm(clouds: Sequence[PointCloud], config: Config) -> TreeEnsemble:
-    """Gradient-boosted trees on :func:`point_features` of labelled ``clouds``."""
+def fit_gbm(clouds: Sequence[PointCloud], config: Config, rows=None) -> TreeEnsemble:
+    """Gradient-boosted trees on :func:`point_features` of labelled ``clouds``, at the points
+    ``rows`` (per cloud, indices; None: all)."""
     try:
         from sklearn.ensemble import HistGradientBoostingClassifier
     except ImportError:
         raise MissingDependencyError("scikit-learn", "baselines") from None
     features, spacing = config.model.features, config.tile.descriptor_spacing
     x, y = training_rows(
-        clouds, config.train.seed, lambda c: point_features(c, features, spacing), MAX_TRAIN_POINTS
+        clouds,
+        rows,
+        config.train.seed,
+        lambda c: point_features(c, features, spacing),
+        MAX_TRAIN_POINTS,
     )
     if y.all() or not y.any():
         raise BadInputError(None, "the training scans need both crack and surface points")
     est = HistGradientBoostingClassifier(**GBM_SETTINGS, random_state=config.train.seed)
     est.fit(x, y)
-    model = TreeEnsemble.from_sklearn(est, features)
     check = x[:: max(1, len(x) // 2000)]
-    if not np.allclose(model.predict_proba(check), est.predict_proba(check)[:, 1], atol=1e-6):
-        raise RuntimeError("the trees read from scikit-learn do not reproduce its predictions")
+    try:  # scikit-learn's tree arrays are not public API: check that they read back right
+        model = TreeEnsemble.from_sklearn(est, features)
+        same = np.allclose(model.predict_proba(check), est.predict_proba(check)[:, 1], atol=1e-6)
+    except (AttributeError, KeyError, IndexError, ValueError, TypeError):
+        same = False
+    if not same:
+        import sklearn
+
+        raise PointCrackError(
+            f"the trees of scikit-learn {sklearn.__version__} could not be read back (made "
+            "with 1.4-1.9): install an earlier scikit-learn for the gbm baseline"
+        )
     return model

@@ -16,10 +16,18 @@ from pointcrack3d.errors import BadInputError
 
 
 def mpfh_features(cloud: PointCloud) -> np.ndarray:
-    """(N, 33 + 3) float32: FPFH over the 16 nearest points, and RGB / 255 (0 without)."""
+    """(N, 33 + 3) float32: FPFH over the 16 nearest points, and RGB / 255.
+
+    Raises:
+        BadInputError: The cloud has no colour.
+    """
     from pointcrack3d.baselines.fpfh import fpfh
 
-    rgb = np.zeros((len(cloud), 3)) if cloud.rgb is None else cloud.rgb / 255.0
+    if cloud.rgb is None:
+        raise BadInputError(
+            cloud.meta.get("path"), "the MPFH baseline needs colour (rgb) and the cloud has none"
+        )
+    rgb = cloud.rgb / 255.0
     return np.concatenate([fpfh(cloud.xyz, MPFH_K), rgb], axis=1).astype(np.float32)
 
 
@@ -54,16 +62,17 @@ class PointMLP(torch.nn.Module):
 
     def cloud_probs(self, cloud: PointCloud, descriptor_spacing: float | None) -> np.ndarray:
         """(N,) float32 crack probability of every point of ``cloud``."""
-        x = torch.from_numpy(mpfh_features(cloud))
+        x = torch.from_numpy(mpfh_features(cloud)).to(self.mean.device)
         with torch.inference_mode():
             probs = [torch.sigmoid(self(x[i : i + _CHUNK])) for i in range(0, len(x), _CHUNK)]
-        return torch.cat(probs).numpy().astype(np.float32)
+        return torch.cat(probs).cpu().numpy().astype(np.float32)
 
 
-def fit_mpfh(clouds: Sequence[PointCloud], config: Config) -> PointMLP:
-    """The MPFH baseline fitted on labelled ``clouds`` (Adam, binary cross-entropy)."""
+def fit_mpfh(clouds: Sequence[PointCloud], config: Config, rows=None) -> PointMLP:
+    """The MPFH baseline fitted on labelled ``clouds`` at the points ``rows`` (per cloud,
+    indices; None: all) (Adam, binary cross-entropy)."""
     t = MPFH_TRAINING
-    x, y = training_rows(clouds, config.train.seed, mpfh_features, t["max_points"])
+    x, y = training_rows(clouds, rows, config.train.seed, mpfh_features, t["max_points"])
     if y.all() or not y.any():
         raise BadInputError(None, "the training scans need both crack and surface points")
     torch.manual_seed(config.train.seed)

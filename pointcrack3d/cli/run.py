@@ -171,7 +171,7 @@ def _detected_threshold(cloud: Path) -> float | None:
     NAME.cracks.config.yaml, or an older release's detect.config.yaml), None without one."""
     from pointcrack3d.config import load_config
 
-    name = cloud.name.split(".cracks.")[0] if ".cracks." in cloud.name else cloud.stem
+    name = cloud.name.rsplit(".cracks.", 1)[0] if ".cracks." in cloud.name else cloud.stem
     for beside in (
         cloud.parent / f"{name}.cracks.config.yaml",
         cloud.parent / "detect.config.yaml",

@@ -39,7 +39,7 @@ def _ranges(values, names) -> str:
     values = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
     parts = []
     for name, col in zip(names, values.T, strict=True):
-        lo, p1, p99, hi = np.percentile(col, [0, 1, 99, 100])
+        lo, p1, p99, hi = np.nanpercentile(col, [0, 1, 99, 100])
         parts.append(f"{name} {lo:.4g} to {hi:.4g} (1-99%: {p1:.4g} to {p99:.4g})".strip())
     return "yes: " + "; ".join(parts)
 
