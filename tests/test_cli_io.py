@@ -236,3 +236,14 @@ def test_detect_keeps_points_with_nan_coordinates_in_input_order(tiny_scan, tmp_
     err = capsys.readouterr().err
     assert "cannot store" in err and "Traceback" not in err
     assert not list((tmp_path / "las").glob("*.las"))
+
+
+def test_info_on_a_model_file_lists_its_features_training_ranges(capsys):
+    from pointcrack3d.model.file import default_model_path
+
+    assert main(["info", str(default_model_path())]) == 0
+    out = capsys.readouterr().out
+    assert "kind       network" in out and "per-scan   none" in out
+    assert "trained on intensity 0 to 1" in out and "detection  Δ_H 0.51" in out
+    assert main(["info", "missing.safetensors"]) == 1
+    assert "no such model file" in capsys.readouterr().err

@@ -71,10 +71,39 @@ def _describe(path: str, cloud) -> None:
     print(f"  fields     {fields}")
 
 
+def _describe_model(path: str) -> None:
+    """A model file: its kind, features, per-scan rule, training range of each feature column
+    and detection values (to set beside a scan's ranges)."""
+    from pointcrack3d.features import FeatureNormalizer, column_names
+    from pointcrack3d.model.file import load_model
+
+    bundle = load_model(path)
+    print(f"{path}")
+    print(f"  kind       {bundle.model.hparams.get('kind', 'network')}")
+    print(f"  features   {', '.join(bundle.features) or '-'}")
+    if bundle.features and not getattr(bundle.model, "pointwise", False):
+        norm = FeatureNormalizer.from_dict(bundle.normalizer)
+        print(f"  per-scan   {norm.scan_scaling}")
+        names = column_names(bundle.features)
+        for name, lo, hi in zip(names, norm.low, norm.high, strict=True):
+            print(f"  trained on {name} {lo:.4g} to {hi:.4g}")
+    if bundle.detection is not None:
+        from pointcrack3d.cli.learn import detection_text
+
+        print(f"  detection  {detection_text(bundle.detection)}")
+    trained = bundle.meta.get("trained_on")
+    if trained:
+        print(f"  scans      {len(trained)} ({', '.join(Path(t).name for t in trained[:4])}"
+              f"{', ...' if len(trained) > 4 else ''})")  # fmt: skip
+
+
 def _cmd_info(args: argparse.Namespace) -> int:
     status = 0
     for path in args.files:
         try:
+            if Path(path).suffix.lower() == ".safetensors":
+                _describe_model(path)
+                continue
             cloud = read_input(path, args)
         except PointCrackError as exc:
             print(f"pointcrack3d info: error: {exc}", file=sys.stderr)
@@ -146,10 +175,12 @@ def add_parsers(sub) -> None:
     )
     synth.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     synth.set_defaults(func=_cmd_synth)
-    info = sub.add_parser("info", help="summarise point-cloud files",
-                          description="Points, bounds, fields, median point spacing and which of "
-                          "colour, intensity and labels each file has.")  # fmt: skip
-    info.add_argument("files", nargs="+", metavar="FILE", help="point-cloud files")
+    info = sub.add_parser("info", help="summarise point-cloud and model files",
+                          description="Points, bounds, fields, median point spacing, the range of "
+                          "colour and intensity, and the labels of each point-cloud file; of a "
+                          "model file (.safetensors) its kind, features, per-scan rule, the "
+                          "range each feature was trained on, its detection values.")  # fmt: skip
+    info.add_argument("files", nargs="+", metavar="FILE", help="point-cloud or model files")
     add_input_arguments(info)
     info.set_defaults(func=_cmd_info)
     convert = sub.add_parser("convert", help="convert a point cloud to another format",
