@@ -241,6 +241,13 @@ def _detect_finite(
     return Detection(probs, crack_ids, cracks, params, timings)
 
 
+def detection_name(path: str | Path) -> str | None:
+    """The NAME of a file :func:`detection_outputs` names (``NAME.cracks.EXT``; the last
+    ``.cracks.`` counts, as NAME may hold one), or None for another file."""
+    name = Path(path).name
+    return name.rsplit(".cracks.", 1)[0] if ".cracks." in name else None
+
+
 def detection_outputs(out_dir: str | Path, stem: str, suffix: str) -> dict[str, Path]:
     """The files ``detect`` writes for one scan: labelled cloud, crack table CSV and JSON, the
     traces as GeoJSON and DXF, and the resolved configuration it was detected with."""

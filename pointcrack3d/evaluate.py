@@ -64,12 +64,13 @@ def _detected_table(cloud: PointCloud, pred: np.ndarray) -> list | None:
     """The crack table detect wrote beside a labelled cloud (``NAME.cracks.json`` beside
     ``NAME.cracks.EXT``), when it has one row per predicted crack id; None otherwise (the
     predicted cracks are then measured again)."""
+    from pointcrack3d.detect import detection_name
     from pointcrack3d.measure import read_crack_table
 
     path = cloud.meta.get("path")
-    if not path or not Path(path).name.count(".cracks."):
+    name = detection_name(path) if path else None
+    if name is None:
         return None
-    name = Path(path).name.rsplit(".cracks.", 1)[0]
     rows = read_crack_table(Path(path).parent / f"{name}.cracks.json")
     ids = np.unique(pred[pred > 0])
     if rows is None or sorted(r.id for r in rows) != ids.tolist():

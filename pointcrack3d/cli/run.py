@@ -170,8 +170,9 @@ def _detected_threshold(cloud: Path) -> float | None:
     """The Δ_H in the configuration detect wrote beside a labelled cloud (NAME.cracks.*:
     NAME.cracks.config.yaml, or an older release's detect.config.yaml), None without one."""
     from pointcrack3d.config import load_config
+    from pointcrack3d.detect import detection_name
 
-    name = cloud.name.rsplit(".cracks.", 1)[0] if ".cracks." in cloud.name else cloud.stem
+    name = detection_name(cloud) or cloud.stem
     for beside in (
         cloud.parent / f"{name}.cracks.config.yaml",
         cloud.parent / "detect.config.yaml",
