@@ -144,13 +144,7 @@ def add_parsers(sub) -> None:
         help="fine-tune this model file (e.g. the shipped one) instead of starting from random "
         "weights; its tile, network and feature settings replace the config's",
     )
-    _add_kind(p)
-    add_config_option(p, "train.epochs", metavar="N")
-    add_config_option(p, "train.device", choices=("cpu", "cuda", "auto"))
-    add_config_option(p, "train.seed", metavar="N")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    add_config_arguments(p)
-    add_input_arguments(p)
+    _add_training_options(p)
     p.set_defaults(func=_cmd_train)
 
     p = sub.add_parser(
@@ -164,13 +158,7 @@ def add_parsers(sub) -> None:
     p.add_argument("data", nargs="+", metavar="SCAN", help="labelled scans, at least two")
     p.add_argument("-o", "--out", required=True, metavar="DIR", help="output folder")
     p.add_argument("--init", metavar="MODEL", help="fine-tune this model file in every fold")
-    _add_kind(p)
-    add_config_option(p, "train.epochs", metavar="N")
-    add_config_option(p, "train.device", choices=("cpu", "cuda", "auto"))
-    add_config_option(p, "train.seed", metavar="N")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    add_config_arguments(p)
-    add_input_arguments(p)
+    _add_training_options(p)
     p.set_defaults(func=_cmd_crossval)
 
     p = sub.add_parser(
@@ -214,7 +202,9 @@ def add_parsers(sub) -> None:
     p.set_defaults(func=_cmd_calibrate)
 
 
-def _add_kind(p) -> None:
+def _add_training_options(p) -> None:
+    """The options ``train`` and ``crossval`` share: what to train, the training values that
+    have flags of their own, the configuration and the input field mapping."""
     p.add_argument(
         "--kind",
         choices=("network", "gbm", "mpfh"),
@@ -223,3 +213,9 @@ def _add_kind(p) -> None:
         "boosting on hand-made point features (needs scikit-learn: pointcrack3d[baselines]) "
         "or the paper's MPFH (point feature histograms and RGB, a small neural network)",
     )
+    add_config_option(p, "train.epochs", metavar="N")
+    add_config_option(p, "train.device", choices=("cpu", "cuda", "auto"))
+    add_config_option(p, "train.seed", metavar="N")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_config_arguments(p)
+    add_input_arguments(p)
