@@ -148,8 +148,8 @@ def write_cloud(
     if fmt not in WRITE_FORMATS:
         raise BadInputError(path, f"cannot write {fmt} files; writable: {list(WRITE_FORMATS)}")
     validate_cloud(cloud, str(path), allow_nonfinite=True)
-    if fmt in ("las", "laz") and cloud.xyz.size and not np.isfinite(cloud.xyz).all():
-        bad = int((~np.isfinite(cloud.xyz).all(axis=1)).sum())
+    bad = int((~np.isfinite(cloud.xyz).all(axis=1)).sum()) if fmt in ("las", "laz") else 0
+    if bad:
         raise BadInputError(
             path,
             f"{bad} points have NaN or infinite coordinates, which LAS cannot store; "

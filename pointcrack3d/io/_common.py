@@ -228,7 +228,11 @@ def finish(
 
 def drop_nonfinite(cloud: PointCloud, stacklevel: int = 3) -> PointCloud:
     """The cloud without its points with NaN or infinite coordinates, counted in
-    ``meta["dropped_nonfinite"]`` and reported with a RuntimeWarning."""
+    ``meta["dropped_nonfinite"]`` and reported with a RuntimeWarning (:func:`finish` has
+    counted them in ``meta["nonfinite"]``)."""
+    if cloud.meta.get("nonfinite") == 0:  # the common case: nothing to look for again
+        cloud.meta["dropped_nonfinite"] = 0
+        return cloud
     finite = np.isfinite(cloud.xyz).all(axis=1)
     n_bad = int(len(cloud) - np.count_nonzero(finite))
     if not n_bad:
