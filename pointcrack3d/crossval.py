@@ -151,14 +151,10 @@ def _claim(out: Path, clouds, config: Config, kind: str, init) -> None:
 
 def write_table(rows: Sequence[dict[str, Any]], path: Path) -> Path:
     """The rows as CSV (:data:`COLUMNS`), written atomically."""
-    from pointcrack3d.io.atomic import atomic_path
+    from pointcrack3d.io.atomic import write_csv
 
-    lines = [",".join(COLUMNS)]
-    for row in rows:
-        lines.append(",".join(_cell(row[c]) for c in COLUMNS))
-    with atomic_path(path, overwrite=True) as tmp:
-        tmp.write_text("\n".join(lines) + "\n")
-    return path
+    cells = ([_cell(row[c]) for c in COLUMNS] for row in rows)
+    return write_csv(path, COLUMNS, cells, overwrite=True)
 
 
 def _cell(value: Any) -> str:

@@ -92,18 +92,13 @@ def real_table(work: Path) -> str:
 
 
 def crossval_table(folder: Path) -> str:
-    """A crossval run's per-scan table (its crossval.csv) in Markdown."""
+    """A crossval run's per-scan table (its crossval.csv) in Markdown, as crossval prints it."""
     import csv
 
+    from pointcrack3d.crossval import table_markdown
+
     with open(folder / "crossval.csv", newline="") as fh:
-        rows = list(csv.DictReader(fh))
-    shown = ("scan", "kind", "precision", "recall", "f1", "best_threshold_f1", "n_true",
-             "n_pred", "cr_det", "train_s")  # fmt: skip
-    lines = ["| " + " | ".join(shown) + " |", "|" + " --- |" * len(shown)]
-    for r in rows:
-        cells = [Path(r[c]).name if c == "scan" else r[c] for c in shown]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+        return table_markdown(list(csv.DictReader(fh)))
 
 
 def main(args: list[str]) -> None:
