@@ -55,6 +55,7 @@ def predict_cloud(
     device: str | torch.device = "cpu",
     progress: bool = False,
     timings: dict[str, float] | None = None,
+    block: BlockContext | None = None,
 ) -> np.ndarray:
     """Crack probability of every point of ``cloud``.
 
@@ -66,6 +67,12 @@ def predict_cloud(
         n_points: Points per tile (default: the model's training tiles').
         timings: If given, seconds spent tiling (with the input features), in the network
             and merging are added to it under "tile", "network" and "merge".
+        block: When ``cloud`` is a block of a larger scan (:mod:`pointcrack3d.blocks`): the
+            scan's tile grid and statistics, and the cubes to run; the points those cubes do
+            not cover get NaN.
+
+    Each cube's samples are seeded by its place on the grid (``iter_tiles(cube_seeds=True)``),
+    so a cube gives the same probabilities whichever other cubes the cloud holds.
 
     Returns:
         (N,) float32 in [0, 1].
@@ -93,11 +100,25 @@ def predict_cloud(
     if bundle.features:
         normalizer = FeatureNormalizer.from_dict(bundle.normalizer)
         source = CloudFeatures(
-            cloud, bundle.features, bundle.tile.descriptor_spacing, normalizer.scan_scaling
+            cloud,
+            bundle.features,
+            bundle.tile.descriptor_spacing,
+            normalizer.scan_scaling,
+            scan_stats=None if block is None else block.scan_stats,
+            origin=None if block is None else block.origin,
         )
         check = RangeCheck(normalizer, bundle.features)
     merger = ProbabilityMerger(len(cloud))
-    tiles = iter_tiles(cloud.xyz, tile_cfg, rng=0, for_training=False, stride=stride)
+    tiles = iter_tiles(
+        cloud.xyz,
+        tile_cfg,
+        rng=0,
+        for_training=False,
+        stride=stride,
+        anchor=None if block is None else block.anchor,
+        cubes=None if block is None else block.cubes,
+        cube_seeds=True,
+    )
     bar = tqdm(desc="tiles", unit="tile", disable=not progress, leave=False)
     network = bundle.model.to(device).eval()
     spent = {"tile": 0.0, "network": 0.0, "merge": 0.0}
@@ -127,14 +148,38 @@ def predict_cloud(
             spent["merge"] += now - clock
             clock = now
     bar.close()
+    if block is not None:
+        if block.check is not None and check is not None:
+            block.check.merge(check)
+        check = None
     for message in check.messages() if check is not None else ():
         warnings.warn(f"{cloud.meta.get('path', 'cloud')}: {message}", RuntimeWarning, stacklevel=2)
-    result = merger.result()
+    result = merger.result() if block is None else merger.partial()
     spent["merge"] += time.perf_counter() - clock
     if timings is not None:
         for key, value in spent.items():
             timings[key] = timings.get(key, 0.0) + value
     return result
+
+
+@dataclass(frozen=True)
+class BlockContext:
+    """What a block of a scan needs of the whole scan to give the whole scan's probabilities.
+
+    Attributes:
+        anchor: (3,) the scan's tile grid anchor.
+        cubes: ``(lo, hi)`` cube index ranges of the tiles to run.
+        origin: (3,) the scan's minimum corner (the descriptors' frame).
+        scan_stats: The scan's :func:`~pointcrack3d.features.scan_statistics`.
+        check: A :class:`~pointcrack3d.features.RangeCheck` the block's counts are added to
+            (None: not checked).
+    """
+
+    anchor: np.ndarray
+    cubes: tuple[np.ndarray, np.ndarray]
+    origin: np.ndarray
+    scan_stats: dict
+    check: object | None = None
 
 
 def detection_params(config: DetectConfig, bundle: ModelBundle) -> DetectionParams:

@@ -36,6 +36,7 @@ scaling of the cloud (down to the 1 µm floor).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -44,6 +45,7 @@ import numpy as np
 
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.errors import BadInputError, ConfigError
+from pointcrack3d.sampling import mix64
 
 __all__ = [
     "DESCRIPTOR_NAMES",
@@ -57,7 +59,9 @@ __all__ = [
     "cloud_features",
     "column_names",
     "local_descriptors",
+    "robust_apply",
     "robust_scale",
+    "robust_stats",
     "thin_to_spacing",
 ]
 
@@ -134,16 +138,11 @@ def _shape_kernel(xyz, pts, idx, ks, out):  # pragma: no cover - compiled
             out[q, c + 1] = (l2 - l1) / l2 if l2 > 0 else 0.0
 
 
-def _mix(bits: np.ndarray) -> np.ndarray:
-    """splitmix64's finaliser of uint64 ``bits`` (wrapping arithmetic)."""
-    z = bits + np.uint64(0x9E3779B97F4A7C15)
-    z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-    z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-    return z ^ (z >> np.uint64(31))
-
-
-def thin_to_spacing(xyz: np.ndarray, spacing: float) -> np.ndarray:
-    """Indices (sorted) of one point per occupied cube of side ``spacing``.
+def thin_to_spacing(
+    xyz: np.ndarray, spacing: float, origin: np.ndarray | None = None
+) -> np.ndarray:
+    """Indices (sorted) of one point per occupied cube of side ``spacing``, the cubes' corners
+    on a grid anchored at ``origin`` (default: the points' minimum corner).
 
     The point kept in each cube is the one whose coordinates hash lowest: a pseudo-random
     choice that depends on the points, not on their order, and not on where in its cube a
@@ -154,10 +153,11 @@ def thin_to_spacing(xyz: np.ndarray, spacing: float) -> np.ndarray:
     if len(xyz) == 0:
         return np.zeros(0, np.int64)
     # Cube indices per axis, compared as rows: no combined key to overflow on a wide survey.
-    cell = np.floor((xyz - xyz.min(axis=0)) / spacing).astype(np.int64)
+    origin = xyz.min(axis=0) if origin is None else np.asarray(origin, np.float64)
+    cell = np.floor((xyz - origin) / spacing).astype(np.int64)
     with np.errstate(over="ignore"):
         bits = (xyz + 0.0).view(np.uint64)  # + 0.0: -0.0 hashes as 0.0
-        h = _mix(_mix(_mix(bits[:, 0]) ^ bits[:, 1]) ^ bits[:, 2])
+        h = mix64(mix64(mix64(bits[:, 0]) ^ bits[:, 1]) ^ bits[:, 2])
     order = np.lexsort((np.arange(len(xyz)), h, cell[:, 2], cell[:, 1], cell[:, 0]))
     first = np.ones(order.size, bool)
     first[1:] = False
@@ -175,7 +175,7 @@ class LocalShape:
     spacing of each point is kept once computed.
 
     Args:
-        xyz: (N, 3) coordinates (float64; the cloud's minimum corner is removed first).
+        xyz: (N, 3) coordinates (float64; ``origin`` is removed first).
         spacing: When given (metres, > 0), neighbourhoods are drawn from the cloud thinned to
             one point per cube of that side (:func:`thin_to_spacing`), so that a scan denser
             than that is described at the same scale as one at that spacing: k nearest points
@@ -183,19 +183,26 @@ class LocalShape:
             scanner's noise, the same in millimetres, weighs more there. A scan sparser than
             ``spacing`` is barely thinned. None: every point (the columns are then unchanged
             by uniform scaling, module docstring).
+        origin: The corner the coordinates are taken from and the thinning's cubes are
+            anchored at (default: the cloud's minimum corner; a block of a scan passes the
+            scan's, so that its descriptors are the scan's).
     """
 
-    def __init__(self, xyz: np.ndarray, spacing: float | None = None) -> None:
+    def __init__(
+        self, xyz: np.ndarray, spacing: float | None = None, origin: np.ndarray | None = None
+    ) -> None:
         from pykdtree.kdtree import KDTree
 
         xyz = np.asarray(xyz, dtype=np.float64)
         self.n = len(xyz)
-        local = np.ascontiguousarray(xyz - xyz.min(axis=0)) if self.n else xyz
+        if self.n and origin is None:
+            origin = xyz.min(axis=0)
+        local = np.ascontiguousarray(xyz - origin) if self.n else xyz
         self._query_xyz = local
         if spacing is not None and self.n:
             if not (np.isfinite(spacing) and spacing > 0):
                 raise ConfigError(f"tile.descriptor_spacing must be > 0 or none, got {spacing!r}")
-            local = np.ascontiguousarray(local[thin_to_spacing(local, spacing)])
+            local = np.ascontiguousarray(local[thin_to_spacing(local, spacing, np.zeros(3))])
         self._local = local  # the neighbourhood pool
         self.n_pool = len(local)
         self._tree = KDTree(self._local) if self.n_pool >= 2 else None
@@ -272,25 +279,18 @@ def column_names(names: Sequence[str]) -> list[str]:
     return out
 
 
-def robust_scale(values: np.ndarray, sample: int = ROBUST_SAMPLE) -> np.ndarray:
-    """Per column of (N,) or (N, C) ``values``: (v - median) / (1.4826 MAD), clipped to
-    ±:data:`ROBUST_CLIP` and mapped linearly to [0, 1] (0.5 at the median), float32.
-
-    The scale is the scan's own, so the result does not depend on the units (any positive
-    scale and offset of a column give the same values). Where the MAD is 0 (over half the
-    points share one value) the interquartile range, then the standard deviation stands in;
-    a constant column gives 0.5. A missing value (NaN) does not enter the statistics and
-    becomes 0.5, the scan's median; a column of NaN only, 0.5 throughout.
-    """
-    v = np.asarray(values, dtype=np.float64)
-    flat = v.reshape(len(v), -1)
+def robust_stats(values: np.ndarray, sample: int = ROBUST_SAMPLE) -> list[tuple[float, float]]:
+    """Per column of (N,) or (N, C) ``values``, the (centre, spread) :func:`robust_scale`
+    uses: the median and 1.4826 MAD of every ``max(1, N // sample)``-th value; NaN spread for
+    a column without finite values, 0 for a constant one (see :func:`robust_scale`)."""
+    flat = np.asarray(values, dtype=np.float64).reshape(len(values), -1)
     step = max(1, len(flat) // sample) if sample else 1
-    out = np.empty(flat.shape, np.float32)
+    stats = []
     for c in range(flat.shape[1]):
         ref = flat[::step, c]
         ref = ref[np.isfinite(ref)]
         if ref.size == 0:
-            out[:, c] = 0.5
+            stats.append((0.0, math.nan))
             continue
         med = float(np.median(ref))
         spread = 1.4826 * float(np.median(np.abs(ref - med)))
@@ -299,12 +299,34 @@ def robust_scale(values: np.ndarray, sample: int = ROBUST_SAMPLE) -> np.ndarray:
             spread = float(q3 - q1) / 1.349
         if not spread > 0:
             spread = float(ref.std())
-        if not spread > 0:
-            out[:, c] = 0.5
-            continue
-        z = np.clip((flat[:, c] - med) / spread, -ROBUST_CLIP, ROBUST_CLIP)
-        out[:, c] = np.nan_to_num(0.5 + z / (2 * ROBUST_CLIP), nan=0.5)
+        stats.append((med, spread if spread > 0 else 0.0))
+    return stats
+
+
+def robust_apply(values: np.ndarray, stats: Sequence[tuple[float, float]]) -> np.ndarray:
+    """``values`` scaled by the per-column ``stats`` of :func:`robust_stats`, float32."""
+    v = np.asarray(values, dtype=np.float64)
+    flat = v.reshape(len(v), -1)
+    out = np.full(flat.shape, 0.5, np.float32)
+    for c, (med, spread) in enumerate(stats):
+        if spread > 0:
+            z = np.clip((flat[:, c] - med) / spread, -ROBUST_CLIP, ROBUST_CLIP)
+            out[:, c] = np.nan_to_num(0.5 + z / (2 * ROBUST_CLIP), nan=0.5)
     return out.reshape(v.shape)
+
+
+def robust_scale(values: np.ndarray, sample: int = ROBUST_SAMPLE) -> np.ndarray:
+    """Per column of (N,) or (N, C) ``values``: (v - median) / (1.4826 MAD), clipped to
+    ±:data:`ROBUST_CLIP` and mapped linearly to [0, 1] (0.5 at the median), float32.
+
+    The scale is the scan's own, so the result does not depend on the units (any positive
+    scale and offset of a column give the same values). Where the MAD is 0 (over half the
+    points share one value) the interquartile range, then the standard deviation stands in;
+    a constant column gives 0.5. A missing value (NaN) does not enter the statistics and
+    becomes 0.5, the scan's median; a column of NaN only, 0.5 throughout. The statistics come
+    from every ``max(1, N // sample)``-th value (:func:`robust_stats`).
+    """
+    return robust_apply(values, robust_stats(values, sample))
 
 
 class CloudFeatures:
@@ -314,7 +336,9 @@ class CloudFeatures:
     :data:`~pointcrack3d.descriptors.DESCRIPTOR_NAMES` columns, computed from the whole cloud
     only for the points asked for (detection needs them only at the tiles' samples). With
     ``scan_scaling="robust"`` colour and intensity are first scaled by the whole scan's
-    statistics (:func:`robust_scale`).
+    statistics (:func:`robust_scale`). A block of a larger scan passes the scan's
+    ``scan_stats`` (name -> :func:`robust_stats`, see :func:`scan_statistics`) and ``origin``
+    (see :class:`LocalShape`), so its features are those of the whole scan.
 
     Raises:
         ConfigError: A name is not a known feature.
@@ -327,6 +351,8 @@ class CloudFeatures:
         names: Sequence[str],
         descriptor_spacing: float | None = None,
         scan_scaling: str = "none",
+        scan_stats: dict[str, list[tuple[float, float]]] | None = None,
+        origin: np.ndarray | None = None,
     ) -> None:
         if scan_scaling not in SCAN_SCALINGS:
             raise ConfigError(
@@ -339,7 +365,7 @@ class CloudFeatures:
             if name not in FEATURE_COLUMNS:
                 raise ConfigError(f"unknown feature {name!r}; known: {sorted(FEATURE_COLUMNS)}")
             if name == "local":
-                self._shape = self._shape or LocalShape(cloud.xyz, descriptor_spacing)
+                self._shape = self._shape or LocalShape(cloud.xyz, descriptor_spacing, origin)
                 self._columns.append(None)
                 continue
             value = getattr(cloud, name)
@@ -350,7 +376,10 @@ class CloudFeatures:
                     f"with {name} or a model trained without it",
                 )
             value = np.asarray(value).reshape(len(cloud), -1)
-            self._columns.append(robust_scale(value) if scan_scaling == "robust" else value)
+            if scan_scaling == "robust":
+                stats = robust_stats(value) if scan_stats is None else scan_stats[name]
+                value = robust_apply(value, stats)
+            self._columns.append(value)
         self.n_columns = sum(FEATURE_COLUMNS[name] for name in self.names)
 
     def take(self, index: np.ndarray) -> np.ndarray:
@@ -363,6 +392,16 @@ class CloudFeatures:
             out[:, col : col + width] = self._shape.at(index) if values is None else values[index]
             col += width
         return out
+
+
+def scan_statistics(cloud: PointCloud, names: Sequence[str]) -> dict:
+    """name -> :func:`robust_stats` of the colour / intensity features among ``names``."""
+    out = {}
+    for name in names:
+        value = getattr(cloud, name, None) if name in ("rgb", "intensity") else None
+        if value is not None:
+            out[name] = robust_stats(np.asarray(value).reshape(len(cloud), -1))
+    return out
 
 
 def cloud_features(
@@ -465,6 +504,13 @@ class RangeCheck:
         if len(raw):
             self.low = np.minimum(self.low, raw.min(axis=0))
             self.high = np.maximum(self.high, raw.max(axis=0))
+
+    def merge(self, other: RangeCheck) -> None:
+        """Add the counts of ``other`` (another part of the same scan)."""
+        self.n += other.n
+        self.outside += other.outside
+        self.low = np.minimum(self.low, other.low)
+        self.high = np.maximum(self.high, other.high)
 
     def messages(self) -> list[str]:
         """One line per column whose values fell outside the training range too often."""

@@ -394,38 +394,64 @@ def read_crack_table(json_path: str | Path) -> list[CrackMeasure] | None:
     return rows
 
 
+class SurfaceCells:
+    """The grid cells of side ``radius`` within one cell (26 neighbours) of a crack point; the
+    grid has a corner ``2 * radius`` below the crack points' lowest corner.
+
+    Built from the crack points alone, so a scan read in chunks or blocks can pick its
+    surface points near the cracks (:meth:`near`) one part at a time.
+    """
+
+    def __init__(self, crack_xyz: np.ndarray, radius: float = SURFACE_REACH) -> None:
+        crack_xyz = np.asarray(crack_xyz, dtype=np.float64).reshape(-1, 3)
+        self.radius = float(radius)
+        self.empty = len(crack_xyz) == 0
+        if self.empty:
+            return
+        self.origin = crack_xyz.min(axis=0) - 2 * self.radius
+        cells = np.floor((crack_xyz - self.origin) / self.radius).astype(np.int64)
+        self.lo = cells.min(axis=0) - 1  # the dilated cells lie in [lo, hi] on every axis
+        self.hi = cells.max(axis=0) + 1
+        self.span = self.hi - self.lo + 1
+        d = np.arange(-1, 2)
+        grid = np.stack(np.meshgrid(d, d, d, indexing="ij"), axis=-1).reshape(-1, 3)
+        dilated = (cells[:, None, :] + grid[None]).reshape(-1, 3)
+        self.keys = np.unique(self._key(dilated))
+
+    def _key(self, cells: np.ndarray) -> np.ndarray:
+        c = cells - self.lo
+        return (c[:, 0] * self.span[1] + c[:, 1]) * self.span[2] + c[:, 2]
+
+    def near(self, xyz: np.ndarray) -> np.ndarray:
+        """(N,) bool: the points of ``xyz`` in one of the cells."""
+        xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+        out = np.zeros(len(xyz), dtype=bool)
+        if self.empty or not len(xyz):
+            return out
+        with np.errstate(invalid="ignore"):
+            cells = np.floor((xyz - self.origin) / self.radius)
+            inside = ((cells >= self.lo) & (cells <= self.hi)).all(axis=1)
+        if inside.any():
+            out[inside] = np.isin(self._key(cells[inside].astype(np.int64)), self.keys)
+        return out
+
+
 def surface_near(
     xyz: np.ndarray, crack_mask: np.ndarray, radius: float = SURFACE_REACH
 ) -> np.ndarray:
-    """Non-crack points in the grid cell of a crack point or in one of its 26 neighbours.
-
-    The cells have side ``radius`` and a corner at the crack points' lowest corner.
+    """Non-crack points in the grid cell of a crack point or in one of its 26 neighbours
+    (:class:`SurfaceCells`).
 
     A cheap superset of the surface within ``radius`` of any crack, to pass as
     ``surface_xyz`` to :func:`measure_cracks` without building a tree over a whole scan.
 
     Returns:
-        (S, 3) float64 coordinates.
+        (S, 3) float64 coordinates, in input order.
     """
     crack_mask = np.asarray(crack_mask, dtype=bool)
     if not crack_mask.any():
         return np.zeros((0, 3))
-    origin = xyz[crack_mask].min(axis=0) - 2 * radius
-    cells = np.floor((xyz - origin) / radius).astype(np.int64)
-    span = cells.max(axis=0) + 2
-    np.maximum(cells, -1, out=cells)
-
-    def key(c: np.ndarray) -> np.ndarray:
-        c = np.clip(c + 1, 0, span)
-        return (c[:, 0] * (span[1] + 1) + c[:, 1]) * (span[2] + 1) + c[:, 2]
-
-    # Crack cells lie at least one cell inside the clipped range, so their neighbours' keys are
-    # their own plus a fixed offset.
-    crack_keys = np.unique(key(cells[crack_mask]))
-    d = np.arange(-1, 2)
-    offsets = ((d[:, None, None] * (span[1] + 1) + d[None, :, None]) * (span[2] + 1)) + d
-    dilated = np.unique((crack_keys[:, None] + offsets.ravel()[None]).ravel())
-    surface = ~crack_mask
+    cells = SurfaceCells(xyz[crack_mask], radius)
     near = np.zeros(len(xyz), dtype=bool)
-    near[surface] = np.isin(key(cells[surface]), dilated)
+    near[~crack_mask] = cells.near(xyz[~crack_mask])
     return xyz[near]

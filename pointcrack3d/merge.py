@@ -52,6 +52,11 @@ class ProbabilityMerger:
         """(N,) int32 number of tiles that covered each point so far."""
         return self._counts
 
+    def partial(self) -> np.ndarray:
+        """(N,) float32 mean probability over the covering tiles, NaN where none covered."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return (self._sums / self._counts).astype(np.float32)
+
     def result(self) -> np.ndarray:
         """(N,) float32 mean probability over the covering tiles.
 

@@ -36,6 +36,15 @@ _S32 = np.uint64(32)
 _INV53 = 1.0 / 9007199254740992.0
 
 
+def mix64(bits: np.ndarray) -> np.ndarray:
+    """splitmix64's finaliser of uint64 ``bits`` (wrapping arithmetic), vectorised."""
+    with np.errstate(over="ignore"):
+        z = bits + _GAMMA
+        z = (z ^ (z >> _S30)) * _MIX1
+        z = (z ^ (z >> _S27)) * _MIX2
+        return z ^ (z >> _S31)
+
+
 @numba.njit(cache=True)
 def _next_u64(state: np.ndarray) -> np.uint64:
     state[0] = state[0] + _GAMMA

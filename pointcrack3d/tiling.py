@@ -31,6 +31,7 @@ from pointcrack3d.sampling import (  # noqa: F401 (voxel_sample, random_sample: 
     RngLike,
     _generator,
     _voxel_batch,
+    mix64,
     random_sample,
     voxel_sample,
 )
@@ -112,6 +113,9 @@ def iter_tiles(
     rng: RngLike = None,
     for_training: bool = False,
     stride: float | None = None,
+    anchor: np.ndarray | None = None,
+    cubes: tuple[np.ndarray, np.ndarray] | None = None,
+    cube_seeds: bool = False,
 ) -> Iterator[Tile]:
     """The occupied cubes of a cloud, each down-sampled to ``config.n_points`` (paper §III-A).
 
@@ -126,17 +130,28 @@ def iter_tiles(
         rng: Generator or seed of the sampling's random choices.
         for_training: Skip cubes with fewer than ``config.min_points`` points.
         stride: Overrides ``config.stride`` (0 < stride <= size).
+        anchor: (3,) grid anchor (default: ``floor(min / stride) * stride`` of ``xyz``); a
+            block of a larger scan passes the scan's, so its cubes are the scan's cubes.
+        cubes: ``(lo, hi)``, (3,) int each: only the cubes whose index on the grid
+            (``floor((origin - anchor) / stride)``) lies in ``[lo, hi)`` are yielded.
+        cube_seeds: Seed each cube's sampling from ``rng`` (an int) and the cube's index, so
+            that a cube's samples do not depend on the other cubes of the cloud (detection by
+            blocks gives the samples of the whole scan). Default: one draw from ``rng`` per
+            cube, in the order the cubes come.
 
     Yields:
         :class:`Tile` objects, slab by slab along the cloud's longest axis.
     """
     xyz, d, s = _validated(xyz, config, stride)
-    gen = _generator(rng)
+    if cube_seeds and (isinstance(rng, bool) or not isinstance(rng, int | np.integer)):
+        raise ConfigError(f"cube_seeds needs an int seed, got rng={rng!r}")
+    gen = int(rng) if cube_seeds else _generator(rng)
     n = int(config.n_points)
     min_members = max(int(config.min_points), 1) if for_training else 1
     reach = max(int(math.ceil(d / s - 1e-9)), 1)  # most cubes per point per axis
     lo_xyz = xyz.min(axis=0)
-    anchor = np.floor(lo_xyz / s) * s
+    anchor = np.floor(lo_xyz / s) * s if anchor is None else np.asarray(anchor, np.float64)
+    box = None if cubes is None else tuple(np.asarray(c, np.int64).reshape(3) for c in cubes)
     a = int(np.argmax(xyz.max(axis=0) - lo_xyz))
     b, c = [k for k in range(3) if k != a]
 
@@ -148,6 +163,8 @@ def iter_tiles(
     n_slabs = len(bounds) - 1
     del j
     for ka in range(1 - reach, n_slabs):
+        if box is not None and not box[0][a] <= ka + j0 < box[1][a]:
+            continue
         first = bounds[max(ka, 0)]
         last = bounds[min(ka + reach, n_slabs)]
         if last <= first:
@@ -159,11 +176,20 @@ def iter_tiles(
         if slab.size == 0:
             continue
         yield from _slab_tiles(
-            xyz, slab, anchor, (a, b, c), ka + j0, d, s, n, reach, min_members, config.sampling, gen
-        )
+            xyz, slab, anchor, (a, b, c), ka + j0, d, s, n, reach, min_members, config.sampling,
+            gen, box,
+        )  # fmt: skip
 
 
-def _slab_tiles(xyz, slab, anchor, axes, ka, d, s, n, reach, min_members, sampling, gen):
+def cube_seed_values(seed: int, cube: np.ndarray) -> np.ndarray:
+    """(T,) int64 seeds of cubes (T, 3) on the grid: a hash of ``seed`` and the index."""
+    with np.errstate(over="ignore"):
+        bits = cube.astype(np.int64).view(np.uint64)
+        h = mix64(mix64(mix64(np.uint64(seed) ^ bits[:, 0]) ^ bits[:, 1]) ^ bits[:, 2])
+    return (h >> np.uint64(1)).astype(np.int64)
+
+
+def _slab_tiles(xyz, slab, anchor, axes, ka, d, s, n, reach, min_members, sampling, gen, box):
     """The tiles of one slab of cubes (fixed cube index ``ka`` along axis ``axes[0]``)."""
     a, b, c = axes
     q = xyz[slab] - anchor
@@ -189,7 +215,12 @@ def _slab_tiles(xyz, slab, anchor, axes, ka, d, s, n, reach, min_members, sampli
     cuts = np.flatnonzero(np.diff(key)) + 1
     starts = np.concatenate([[0], cuts, [key.size]])
     sizes = np.diff(starts)
-    keep = np.flatnonzero(sizes >= min_members)
+    keep = sizes >= min_members
+    if box is not None:
+        kb_t = key[starts[:-1]] // width + kb0
+        kc_t = key[starts[:-1]] % width + kc0
+        keep &= (box[0][b] <= kb_t) & (kb_t < box[1][b]) & (box[0][c] <= kc_t) & (kc_t < box[1][c])
+    keep = np.flatnonzero(keep)
     if keep.size == 0:
         return
     if keep.size < sizes.size:
@@ -204,11 +235,13 @@ def _slab_tiles(xyz, slab, anchor, axes, ka, d, s, n, reach, min_members, sampli
     origins_local = cube * s
     members_all = slab[flat]
     n_tiles = keep.size
+    seeds = cube_seed_values(gen, cube) if isinstance(gen, int) else None
     if sampling == "voxel":
         samples = np.empty((n_tiles, n), np.int64)
         owners = np.empty(flat.size, np.int64)
         n_real = np.empty(n_tiles, np.int64)
-        seeds = gen.integers(0, 2**63 - 1, n_tiles, dtype=np.int64)
+        if seeds is None:
+            seeds = gen.integers(0, 2**63 - 1, n_tiles, dtype=np.int64)
         _voxel_batch(q, flat, starts, origins_local, d, n, seeds, samples, owners, n_real)
     for t in range(n_tiles):
         lo, hi = starts[t], starts[t + 1]
@@ -218,7 +251,8 @@ def _slab_tiles(xyz, slab, anchor, axes, ka, d, s, n, reach, min_members, sampli
             owner = owners[lo:hi]
             real = int(n_real[t])
         else:
-            local, owner = random_sample(q[flat[lo:hi]] - origins_local[t], n, gen)
+            draw = gen if seeds is None else np.random.default_rng(int(seeds[t]))
+            local, owner = random_sample(q[flat[lo:hi]] - origins_local[t], n, draw)
             sample = members[local]
             real = min(int(hi - lo), n)
         yield Tile(

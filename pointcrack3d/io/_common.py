@@ -119,16 +119,17 @@ def to_int32(path: Path, values: np.ndarray, name: str) -> np.ndarray:
     return values.astype(np.int32)
 
 
-def scale_rgb(rgb: np.ndarray) -> np.ndarray:
+def scale_rgb(rgb: np.ndarray, peak: float | None = None) -> np.ndarray:
     """Colour (N, 3) of any dtype to uint8.
 
     uint8 is kept; integers whose maximum is above 255 are taken as 16-bit and divided by 257
     (rounded); other integers are taken as 8-bit; floats whose maximum is at most 1 are taken
-    as 0..1 and multiplied by 255, other floats as 0..255.
+    as 0..1 and multiplied by 255, other floats as 0..255. ``peak``: the maximum to decide by
+    (a chunk of a file passes the whole file's), default ``rgb``'s own.
     """
     if rgb.dtype == np.uint8:
         return rgb
-    top = float(rgb.max()) if rgb.size else 0.0
+    top = peak if peak is not None else float(rgb.max()) if rgb.size else 0.0
     if rgb.dtype.kind in "iu":
         if top > 255:
             return np.round(rgb.astype(np.float64) / 257.0).clip(0, 255).astype(np.uint8)
@@ -151,6 +152,8 @@ def assemble(
     xyz: np.ndarray | None = None,
     rgb: np.ndarray | None = None,
     meta: dict | None = None,
+    rgb_peak: float | None = None,
+    whole: bool = True,
 ) -> PointCloud:
     """Build a PointCloud from the file's columns by name (see the package docstring).
 
@@ -164,6 +167,9 @@ def assemble(
         xyz: Coordinates (N, 3) if the reader already has them; else taken from x/y/z columns.
         rgb: Colour (N, 3) if the reader already has it; else taken from red/green/blue columns.
         meta: Extra facts for ``meta``.
+        rgb_peak: The colour maximum :func:`scale_rgb` decides by (default: this rgb's).
+        whole: False for a chunk of a file (:mod:`pointcrack3d.io.chunks`): no labels file,
+            and a chunk without a finite point is no error.
     """
     columns = dict(columns)
     source_names: dict[str, str] = {}
@@ -177,9 +183,10 @@ def assemble(
     if rgb is None:
         keys = [_find(columns, names) for names in (RED_NAMES, GREEN_NAMES, BLUE_NAMES)]
         if None not in keys:
-            rgb = scale_rgb(np.column_stack([columns.pop(k) for k in keys]))  # type: ignore[arg-type]
+            rgb = np.column_stack([columns.pop(k) for k in keys])  # type: ignore[arg-type]
+            rgb = scale_rgb(rgb, rgb_peak)
     else:
-        rgb = scale_rgb(rgb)
+        rgb = scale_rgb(rgb, rgb_peak)
     attrs: dict[str, np.ndarray | None] = {"intensity": None, "labels": None, "instance": None}
     for attr, choice, defaults in (
         ("intensity", intensity_field, INTENSITY_NAMES),
@@ -207,6 +214,9 @@ def assemble(
     if source_names:
         info["source_names"] = source_names
     cloud = PointCloud(xyz=xyz, rgb=rgb, fields=columns, meta=info, **attrs)
+    if not whole:
+        cloud.meta.update({"path": str(path), "format": fmt})
+        return cloud
     return finish(path, fmt, cloud, labels_file)
 
 

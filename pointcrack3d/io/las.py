@@ -37,6 +37,88 @@ _SKIP = {"X", "Y", "Z", "red", "green", "blue"}
 _CHUNK = 1_000_000
 
 
+class LasLayout:
+    """What a LAS header says about reading its points: the dimensions to offer, whether it
+    has colour, and the attributes record our writer left (None for another writer's file).
+    """
+
+    def __init__(self, header) -> None:
+        fmt = header.point_format
+        self.standard = [d for d in fmt.standard_dimension_names if d not in _SKIP]
+        self.extra = list(fmt.extra_dimension_names)
+        self.has_rgb = "red" in fmt.dimension_names
+        self.compressed = header.are_points_compressed
+        self.written = None
+        for vlr in header.vlrs:
+            if vlr.user_id == _VLR_USER:
+                try:
+                    self.written = json.loads(bytes(vlr.record_data).decode("utf-8"))
+                except ValueError:
+                    self.written = None
+        self.meta = {"las_version": str(header.version), "las_point_format": fmt.id,
+                     "las_scales": list(map(float, header.scales)),
+                     "las_offsets": list(map(float, header.offsets))}  # fmt: skip
+
+    @property
+    def format(self) -> str:
+        return "laz" if self.compressed else "las"
+
+    def columns(self, chunk) -> tuple[np.ndarray, np.ndarray | None, dict[str, np.ndarray]]:
+        """xyz (float64), raw rgb (uint16 or None) and the other columns of a point record."""
+        xyz = np.column_stack([chunk.x, chunk.y, chunk.z]).astype(np.float64)
+        rgb = None
+        if self.has_rgb:
+            rgb = np.column_stack([chunk.red, chunk.green, chunk.blue]).astype(np.uint16)
+        return xyz, rgb, {d: np.array(chunk[d]) for d in [*self.standard, *self.extra]}
+
+    def keep(self, columns: dict[str, np.ndarray], nonzero: set[str]) -> None:
+        """Drop from ``columns`` the standard dimensions the file does not really hold: those
+        our writer did not record, or in another writer's file those all zero (``nonzero``:
+        the dimensions with a value other than 0 anywhere in the file)."""
+        keep_standard = None if self.written is None else set(self.written.get("standard", []))
+        for d in self.standard:
+            if d in ("intensity", "classification") and self.written is None:
+                continue
+            if (d not in keep_standard) if keep_standard is not None else (d not in nonzero):
+                del columns[d]
+
+    def rgb_kept(self) -> bool:
+        return self.has_rgb and (self.written is None or self.written.get("rgb", True))
+
+
+def open_las(path: Path):
+    """laspy's reader of ``path`` and the file's point count, checked against its size."""
+    size = path.stat().st_size
+    try:
+        # Extended VLRs are not needed, and their 64-bit lengths would let a damaged header
+        # ask for any amount of memory.
+        reader = laspy.open(path, read_evlrs=False)
+    except (laspy.LaspyException, ValueError, OSError, EOFError, MemoryError) as exc:
+        raise BadInputError(path, f"not a readable LAS/LAZ file ({exc})") from None
+    header = reader.header
+    count = int(header.point_count)
+    available = size - header.offset_to_point_data
+    # a compressed point takes at least a few bits; 64x is far beyond real LAZ ratios
+    check_count(path, count, available * (64 if header.are_points_compressed else 1),
+                header.point_format.size, "point count")  # fmt: skip
+    return reader, count
+
+
+def las_chunks(path: Path, reader, count: int, chunk_points: int):
+    """The point records of an open LAS reader, ``chunk_points`` at a time; a damaged body
+    or a count short of the header's is one :class:`BadInputError`."""
+    read = 0
+    try:
+        for chunk in reader.chunk_iterator(chunk_points):
+            read += len(chunk)
+            yield chunk
+    except (laspy.LaspyException, ValueError, OSError, EOFError, RuntimeError,
+            MemoryError) as exc:  # fmt: skip
+        raise BadInputError(path, f"corrupt or truncated point data ({exc})") from None
+    if read != count:
+        raise BadInputError(path, f"truncated: header says {count} points, read {read}")
+
+
 def read_las(path: str | os.PathLike[str], **mapping) -> PointCloud:
     """Read a ``.las`` or ``.laz`` file into a PointCloud.
 
@@ -48,75 +130,29 @@ def read_las(path: str | os.PathLike[str], **mapping) -> PointCloud:
         BadInputError: Not a LAS file, truncated body, header count beyond the file, no points.
     """
     path = Path(path)
-    size = path.stat().st_size
-    try:
-        # Extended VLRs are not needed, and their 64-bit lengths would let a damaged header
-        # ask for any amount of memory.
-        reader = laspy.open(path, read_evlrs=False)
-    except (laspy.LaspyException, ValueError, OSError, EOFError, MemoryError) as exc:
-        raise BadInputError(path, f"not a readable LAS/LAZ file ({exc})") from None
+    reader, count = open_las(path)
     with reader:
-        header = reader.header
-        count = int(header.point_count)
-        point_size = header.point_format.size
-        compressed = header.are_points_compressed
-        available = size - header.offset_to_point_data
-        # a compressed point takes at least a few bits; 64x is far beyond real LAZ ratios
-        check_count(path, count, available * (64 if compressed else 1),
-                    point_size, "point count")  # fmt: skip
-        fmt = header.point_format
-        standard = [d for d in fmt.standard_dimension_names if d not in _SKIP]
-        extra = list(fmt.extra_dimension_names)
-        has_rgb = "red" in fmt.dimension_names
-        parts: dict[str, list[np.ndarray]] = {d: [] for d in [*standard, *extra]}
+        layout = LasLayout(reader.header)
+        parts: dict[str, list[np.ndarray]] = {d: [] for d in [*layout.standard, *layout.extra]}
         xyz_parts, rgb_parts = [], []
-        read = 0
-        try:
-            for chunk in reader.chunk_iterator(_CHUNK):
-                xyz_parts.append(np.column_stack([chunk.x, chunk.y, chunk.z]).astype(np.float64))
-                if has_rgb:
-                    rgb_parts.append(
-                        np.column_stack([chunk.red, chunk.green, chunk.blue]).astype(np.uint16)
-                    )
-                for d in parts:
-                    parts[d].append(np.array(chunk[d]))
-                read += len(chunk)
-        except (laspy.LaspyException, ValueError, OSError, EOFError, RuntimeError,
-                MemoryError) as exc:  # fmt: skip
-            raise BadInputError(path, f"corrupt or truncated point data ({exc})") from None
-        if read != count:
-            raise BadInputError(path, f"truncated: header says {count} points, read {read}")
-        written = None
-        for vlr in header.vlrs:
-            if vlr.user_id == _VLR_USER:
-                try:
-                    written = json.loads(bytes(vlr.record_data).decode("utf-8"))
-                except ValueError:
-                    written = None
-        scales, offsets = list(map(float, header.scales)), list(map(float, header.offsets))
-        version = str(header.version)
+        for chunk in las_chunks(path, reader, count, _CHUNK):
+            xyz, rgb, columns = layout.columns(chunk)
+            xyz_parts.append(xyz)
+            if rgb is not None:
+                rgb_parts.append(rgb)
+            for d, values in columns.items():
+                parts[d].append(values)
     columns = {d: np.concatenate(p) if p else np.empty(0) for d, p in parts.items()}
-    keep_standard = None if written is None else set(written.get("standard", []))
-    for d in standard:
-        if d in ("intensity", "classification") and written is None:
-            continue
-        if keep_standard is not None:
-            if d not in keep_standard:
-                del columns[d]
-        elif not columns[d].any():
-            del columns[d]
+    layout.keep(columns, {d for d, v in columns.items() if v.any()})
     xyz = np.concatenate(xyz_parts) if xyz_parts else np.empty((0, 3))
     rgb = None
-    if has_rgb and (written is None or written.get("rgb", True)):
+    if layout.rgb_kept():
         rgb = np.concatenate(rgb_parts) if rgb_parts else np.empty((0, 3), np.uint16)
-    meta = {"las_version": version, "las_point_format": fmt.id,
-            "las_scales": scales, "las_offsets": offsets}  # fmt: skip
-    return assemble(path, "laz" if compressed else "las", columns, xyz=xyz, rgb=rgb, meta=meta,
+    return assemble(path, layout.format, columns, xyz=xyz, rgb=rgb, meta=dict(layout.meta),
                     **mapping)  # fmt: skip
 
 
-def _scale_offset(xyz: np.ndarray, meta: dict) -> tuple[np.ndarray, np.ndarray]:
-    lo, hi = xyz.min(axis=0), xyz.max(axis=0)
+def _scale_offset(lo: np.ndarray, hi: np.ndarray, meta: dict) -> tuple[np.ndarray, np.ndarray]:
     limit = 2**31 - 2
     old_s, old_o = meta.get("las_scales"), meta.get("las_offsets")
     if old_s is not None and old_o is not None:
@@ -138,6 +174,36 @@ def _scale_offset(xyz: np.ndarray, meta: dict) -> tuple[np.ndarray, np.ndarray]:
     return scale, offset
 
 
+class LasSummary:
+    """What a LAS header needs of the whole cloud: the coordinates' range, whether intensity
+    and labels fit LAS's own fields, and intensity's range; gathered a chunk at a time."""
+
+    def __init__(self) -> None:
+        self.lo, self.hi = np.full(3, np.inf), np.full(3, -np.inf)
+        self.intensity_fits = self.labels_fit = True
+        self.intensity_span = [np.inf, -np.inf]
+
+    @classmethod
+    def of(cls, cloud: PointCloud) -> LasSummary:
+        summary = cls()
+        summary.update(cloud)
+        return summary
+
+    def update(self, cloud: PointCloud) -> None:
+        """Add a chunk of the cloud."""
+        if len(cloud):
+            self.lo = np.minimum(self.lo, cloud.xyz.min(axis=0))
+            self.hi = np.maximum(self.hi, cloud.xyz.max(axis=0))
+        if cloud.intensity is not None:
+            self.intensity_fits &= _fits(cloud.intensity, 0, 65535)
+            finite = cloud.intensity[np.isfinite(cloud.intensity)]
+            if finite.size:
+                self.intensity_span = [min(self.intensity_span[0], float(finite.min())),
+                                       max(self.intensity_span[1], float(finite.max()))]  # fmt: skip
+        if cloud.labels is not None:
+            self.labels_fit &= _fits(cloud.labels, 0, 255)
+
+
 def _fits(values: np.ndarray, lo: float, hi: float, whole: bool = True) -> bool:
     if values.size == 0:
         return True
@@ -146,88 +212,114 @@ def _fits(values: np.ndarray, lo: float, hi: float, whole: bool = True) -> bool:
     return bool(values.min() >= lo and values.max() <= hi)
 
 
-def _scaled_intensity(values: np.ndarray) -> tuple[np.ndarray, list[float]]:
-    """Intensity that is not whole numbers in 0..65535 mapped linearly onto 0..65535 (its
-    finite range; NaN to 0), for LAS's own field, and that range."""
+def _scaled_intensity(values: np.ndarray, span: list[float]) -> np.ndarray:
+    """Intensity that is not whole numbers in 0..65535 mapped linearly from its finite range
+    ``span`` onto 0..65535 (NaN to 0), for LAS's own field."""
     finite = np.isfinite(values)
-    lo = float(values[finite].min()) if finite.any() else 0.0
-    hi = float(values[finite].max()) if finite.any() else 0.0
+    lo, hi = span
     scale = 65535.0 / (hi - lo) if hi > lo else 0.0
     scaled = np.where(finite, np.round((np.where(finite, values, lo) - lo) * scale), 0)
-    return scaled.astype(np.uint16), [lo, hi]
+    return scaled.clip(0, 65535).astype(np.uint16)
+
+
+class LasPlan:
+    """The header of a LAS file for a cloud like ``template`` with the whole cloud's
+    ``summary``, and its point records, a chunk at a time (see the module docstring)."""
+
+    def __init__(self, template: PointCloud, path: Path, summary: LasSummary) -> None:
+        self.path = path
+        fmt_id = 7 if template.rgb is not None else 6
+        header = laspy.LasHeader(point_format=fmt_id, version="1.4")
+        lo = np.where(np.isfinite(summary.lo), summary.lo, 0.0)
+        hi = np.where(np.isfinite(summary.hi), summary.hi, 0.0)
+        self.scale, self.offset = _scale_offset(lo, hi, template.meta)
+        header.scales, header.offsets = self.scale, self.offset
+        standard_names = set(header.point_format.standard_dimension_names) - _SKIP
+        record: dict = {"rgb": template.rgb is not None, "standard": []}
+        self.std: dict[str, object] = {}  # LAS name -> how to get the values from a chunk
+        self.extra: dict[str, object] = {}
+        self.header_intensity = None
+        self.summary = summary
+        if template.intensity is not None:
+            if summary.intensity_fits:
+                self.std["intensity"] = lambda c: c.intensity.astype(np.uint16)
+            else:
+                self.extra["scalar_intensity"] = lambda c: c.intensity
+                lo, hi = summary.intensity_span
+                self.header_intensity = [lo, hi] if lo <= hi else [0.0, 0.0]
+                record["intensity_scaled_from"] = [float(v) for v in self.header_intensity]
+        if template.labels is not None:
+            if summary.labels_fit:
+                self.std["classification"] = lambda c: c.labels.astype(np.uint8)
+            else:
+                self.extra["scalar_label"] = lambda c: c.labels
+        if template.instance is not None:
+            self.extra["instance"] = lambda c: c.instance
+        dims = {n.lower() for n in header.point_format.dimension_names}
+        for name, value in template.fields.items():
+            get = _field_getter(name)
+            if name in standard_names:
+                if name in self.std:
+                    raise BadInputError(path, f"field '{name}' clashes with the LAS {name}")
+                self.std[name] = get
+            elif name in self.extra or name.lower() in dims:
+                raise BadInputError(path, f"field '{name}' clashes with a LAS dimension name")
+            elif len(name.encode("utf-8")) > 32:
+                raise BadInputError(path, f"field name '{name}' is longer than LAS's 32 bytes")
+            else:
+                self.extra[name] = get
+        params = []
+        for name, get in self.extra.items():
+            value = get(template)
+            if value.dtype.kind not in "iuf" or value.dtype.itemsize > 8:
+                raise BadInputError(path, f"field '{name}' has dtype {value.dtype}, not storable")
+            shape = value.shape[1:]
+            if len(shape) > 1 or (shape and not 1 <= shape[0] <= 3):
+                raise BadInputError(path, f"field '{name}' has shape {value.shape}; LAS extra "
+                                    "bytes hold 1 to 3 values per point")  # fmt: skip
+            type_str = (f"{shape[0]}" if shape else "") + value.dtype.str[1:]
+            params.append(laspy.ExtraBytesParams(name=name, type=type_str))
+        if params:
+            header.add_extra_dims(params)
+        record["standard"] = sorted(self.std)
+        header.vlrs.append(laspy.VLR(_VLR_USER, 1, "attributes written",
+                                     json.dumps(record).encode("utf-8")))  # fmt: skip
+        self.header = header
+
+    def points(self, cloud: PointCloud) -> laspy.ScaleAwarePointRecord:
+        """The point records of ``cloud`` (the whole cloud or a chunk of it)."""
+        points = laspy.ScaleAwarePointRecord.zeros(len(cloud), header=self.header)
+        ints = np.round((cloud.xyz - self.offset) / self.scale)
+        points.X, points.Y, points.Z = (ints[:, k].astype(np.int32) for k in range(3))
+        if cloud.rgb is not None:
+            rgb16 = cloud.rgb.astype(np.uint16) * 257
+            points.red, points.green, points.blue = rgb16[:, 0], rgb16[:, 1], rgb16[:, 2]
+        for name, get in {**self.std, **self.extra}.items():
+            try:
+                points[name] = get(cloud)
+            except (OverflowError, ValueError, TypeError) as exc:
+                raise BadInputError(
+                    self.path, f"field '{name}' does not fit LAS '{name}' ({exc})"
+                ) from None
+        if self.header_intensity is not None:
+            points.intensity = _scaled_intensity(cloud.intensity, self.header_intensity)
+        return points
+
+
+def _field_getter(name: str):
+    def get(cloud: PointCloud) -> np.ndarray:
+        value = cloud.fields[name]
+        return value.astype(np.uint8) if value.dtype == np.bool_ else value
+
+    return get
 
 
 def write_las(cloud: PointCloud, path: str | os.PathLike[str], *, compressed: bool) -> Path:
     """Write ``cloud`` as LAS 1.4 (or LAZ when ``compressed``) to exactly ``path``."""
     path = Path(path)
-    fmt_id = 7 if cloud.rgb is not None else 6
-    header = laspy.LasHeader(point_format=fmt_id, version="1.4")
-    scale, offset = _scale_offset(cloud.xyz, cloud.meta)
-    header.scales, header.offsets = scale, offset
-    standard_names = set(header.point_format.standard_dimension_names) - _SKIP
-    record = {"rgb": cloud.rgb is not None, "standard": []}
-    std: dict[str, np.ndarray] = {}
-    extra: dict[str, np.ndarray] = {}
-    header_intensity = None
-    if cloud.intensity is not None:
-        if _fits(cloud.intensity, 0, 65535):
-            std["intensity"] = cloud.intensity.astype(np.uint16)
-        else:
-            extra["scalar_intensity"] = cloud.intensity
-            scaled, span = _scaled_intensity(cloud.intensity)
-            header_intensity = scaled  # for other LAS tools; read back from the extra bytes
-            record["intensity_scaled_from"] = span
-    if cloud.labels is not None:
-        if _fits(cloud.labels, 0, 255):
-            std["classification"] = cloud.labels.astype(np.uint8)
-        else:
-            extra["scalar_label"] = cloud.labels
-    if cloud.instance is not None:
-        extra["instance"] = cloud.instance
-    for name, value in cloud.fields.items():
-        if value.dtype == np.bool_:
-            value = value.astype(np.uint8)
-        if name in standard_names:
-            if name in std:
-                raise BadInputError(path, f"field '{name}' clashes with the LAS {name}")
-            std[name] = value
-        elif name in extra or name.lower() in {
-            n.lower() for n in header.point_format.dimension_names
-        }:
-            raise BadInputError(path, f"field '{name}' clashes with a LAS dimension name")
-        elif len(name.encode("utf-8")) > 32:
-            raise BadInputError(path, f"field name '{name}' is longer than LAS's 32 bytes")
-        else:
-            extra[name] = value
-    params = []
-    for name, value in extra.items():
-        if value.dtype.kind not in "iuf" or value.dtype.itemsize > 8:
-            raise BadInputError(path, f"field '{name}' has dtype {value.dtype}, not storable")
-        shape = value.shape[1:]
-        if len(shape) > 1 or (shape and not 1 <= shape[0] <= 3):
-            raise BadInputError(path, f"field '{name}' has shape {value.shape}; LAS extra "
-                                "bytes hold 1 to 3 values per point")  # fmt: skip
-        type_str = (f"{shape[0]}" if shape else "") + value.dtype.str[1:]
-        params.append(laspy.ExtraBytesParams(name=name, type=type_str))
-    if params:
-        header.add_extra_dims(params)
-    record["standard"] = sorted(std)
-    header.vlrs.append(laspy.VLR(_VLR_USER, 1, "attributes written",
-                                 json.dumps(record).encode("utf-8")))  # fmt: skip
-    las = laspy.LasData(header)
-    las.points = laspy.ScaleAwarePointRecord.zeros(len(cloud), header=header)
-    ints = np.round((cloud.xyz - offset) / scale)
-    las.X, las.Y, las.Z = (ints[:, k].astype(np.int32) for k in range(3))
-    if cloud.rgb is not None:
-        rgb16 = cloud.rgb.astype(np.uint16) * 257
-        las.red, las.green, las.blue = rgb16[:, 0], rgb16[:, 1], rgb16[:, 2]
-    for name, value in {**std, **extra}.items():
-        try:
-            las[name] = value
-        except (OverflowError, ValueError, TypeError) as exc:
-            raise BadInputError(path, f"field '{name}' does not fit LAS '{name}' ({exc})") from None
-    if header_intensity is not None:
-        las.intensity = header_intensity
+    plan = LasPlan(cloud, path, LasSummary.of(cloud))
+    las = laspy.LasData(plan.header)
+    las.points = plan.points(cloud)
     backend = laspy.LazBackend.Lazrs if compressed else None
     with open(path, "wb") as f:
         las.write(f, do_compress=compressed, laz_backend=backend)
