@@ -118,6 +118,7 @@ def predict_cloud(
         anchor=None if block is None else block.anchor,
         cubes=None if block is None else block.cubes,
         cube_seeds=True,
+        axis=None if block is None else block.axis,
     )
     bar = tqdm(desc="tiles", unit="tile", disable=not progress, leave=False)
     network = bundle.model.to(device).eval()
@@ -171,6 +172,7 @@ class BlockContext:
         cubes: ``(lo, hi)`` cube index ranges of the tiles to run.
         origin: (3,) the scan's minimum corner (the descriptors' frame).
         scan_stats: The scan's :func:`~pointcrack3d.features.scan_statistics`.
+        axis: The scan's longest axis (the tiles' slab axis).
         check: A :class:`~pointcrack3d.features.RangeCheck` the block's counts are added to
             (None: not checked).
     """
@@ -179,6 +181,7 @@ class BlockContext:
     cubes: tuple[np.ndarray, np.ndarray]
     origin: np.ndarray
     scan_stats: dict
+    axis: int
     check: object | None = None
 
 

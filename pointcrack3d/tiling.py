@@ -116,6 +116,7 @@ def iter_tiles(
     anchor: np.ndarray | None = None,
     cubes: tuple[np.ndarray, np.ndarray] | None = None,
     cube_seeds: bool = False,
+    axis: int | None = None,
 ) -> Iterator[Tile]:
     """The occupied cubes of a cloud, each down-sampled to ``config.n_points`` (paper §III-A).
 
@@ -138,6 +139,8 @@ def iter_tiles(
             that a cube's samples do not depend on the other cubes of the cloud (detection by
             blocks gives the samples of the whole scan). Default: one draw from ``rng`` per
             cube, in the order the cubes come.
+        axis: The axis the slabs are cut along (default: the cloud's longest); a block of a
+            scan passes the scan's, so that each cube lists its points in the scan's order.
 
     Yields:
         :class:`Tile` objects, slab by slab along the cloud's longest axis.
@@ -152,7 +155,7 @@ def iter_tiles(
     lo_xyz = xyz.min(axis=0)
     anchor = np.floor(lo_xyz / s) * s if anchor is None else np.asarray(anchor, np.float64)
     box = None if cubes is None else tuple(np.asarray(c, np.int64).reshape(3) for c in cubes)
-    a = int(np.argmax(xyz.max(axis=0) - lo_xyz))
+    a = int(np.argmax(xyz.max(axis=0) - lo_xyz)) if axis is None else int(axis)
     b, c = [k for k in range(3) if k != a]
 
     j = np.floor((xyz[:, a] - anchor[a]) / s).astype(np.int64)

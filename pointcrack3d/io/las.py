@@ -198,8 +198,8 @@ class LasSummary:
             self.intensity_fits &= _fits(cloud.intensity, 0, 65535)
             finite = cloud.intensity[np.isfinite(cloud.intensity)]
             if finite.size:
-                self.intensity_span = [min(self.intensity_span[0], float(finite.min())),
-                                       max(self.intensity_span[1], float(finite.max()))]  # fmt: skip
+                lo, hi = self.intensity_span
+                self.intensity_span = [min(lo, float(finite.min())), max(hi, float(finite.max()))]
         if cloud.labels is not None:
             self.labels_fit &= _fits(cloud.labels, 0, 255)
 
@@ -256,7 +256,7 @@ class LasPlan:
         if template.instance is not None:
             self.extra["instance"] = lambda c: c.instance
         dims = {n.lower() for n in header.point_format.dimension_names}
-        for name, value in template.fields.items():
+        for name in template.fields:
             get = _field_getter(name)
             if name in standard_names:
                 if name in self.std:

@@ -66,6 +66,45 @@ def _read_header(path: Path, f) -> tuple[str, list, int, int]:
     return fmt, elements, stop + 1, text.count("\n")
 
 
+def ply_vertices(path: Path, f) -> tuple:
+    """The vertex element of an open PLY file: (format, properties, count, header size, header
+    lines, elements, vertex index) with the vertex element checked."""
+    fmt, elements, header_bytes, header_lines = _read_header(path, f)
+    names = [e[0] for e in elements]
+    if "vertex" not in names:
+        raise BadInputError(path, "PLY file has no 'vertex' element")
+    index = names.index("vertex")
+    _, count, props = elements[index]
+    if any(t is None for _, t in props):
+        raise BadInputError(path, "list properties on the vertex element are not supported")
+    if len({p for p, _ in props}) != len(props):
+        raise BadInputError(path, "the vertex element repeats a property name")
+    return fmt, props, count, header_bytes, header_lines, elements, index
+
+
+def binary_body(path: Path, size: int, vertices: tuple) -> tuple[int, np.dtype]:
+    """Where the vertex body of a binary PLY file starts and its record dtype (the size of
+    the file checked)."""
+    fmt, props, count, header_bytes, _, elements, index = vertices
+    order = "<" if fmt == "binary_little_endian" else ">"
+    offset = header_bytes
+    for name, n_before, before in elements[:index]:
+        if any(t is None for _, t in before):
+            raise BadInputError(path, f"cannot skip element '{name}' with list properties")
+        offset += n_before * np.dtype([(p, order + t) for p, t in before]).itemsize
+    dtype = np.dtype([(p, order + t) for p, t in props])
+    check_count(path, count, size - offset, dtype.itemsize, "'element vertex'")
+    _warn_trailing(path, size, offset + count * dtype.itemsize, elements[index + 1 :], order)
+    return offset, dtype
+
+
+def body_columns(body: np.ndarray) -> dict[str, np.ndarray]:
+    """The columns of (a slice of) a binary vertex body, in native byte order."""
+    return {
+        p: body[p].astype(body[p].dtype.newbyteorder("="), copy=False) for p in body.dtype.names
+    }
+
+
 def read_ply(path: str | os.PathLike[str], **mapping) -> PointCloud:
     """Read the vertices of a PLY file (binary or ASCII) into a PointCloud.
 
@@ -79,37 +118,17 @@ def read_ply(path: str | os.PathLike[str], **mapping) -> PointCloud:
     path = Path(path)
     size = path.stat().st_size
     with open(path, "rb") as f:
-        fmt, elements, header_bytes, header_lines = _read_header(path, f)
-        names = [e[0] for e in elements]
-        if "vertex" not in names:
-            raise BadInputError(path, "PLY file has no 'vertex' element")
-        index = names.index("vertex")
-        _, count, props = elements[index]
-        if any(t is None for _, t in props):
-            raise BadInputError(path, "list properties on the vertex element are not supported")
-        if len({p for p, _ in props}) != len(props):
-            raise BadInputError(path, "the vertex element repeats a property name")
+        vertices = ply_vertices(path, f)
+        fmt, _, count, header_bytes, header_lines, elements, index = vertices
         if fmt == "ascii":
             columns, extra = _read_ascii(path, f, elements, index, header_bytes, header_lines)
         else:
-            order = "<" if fmt == "binary_little_endian" else ">"
-            offset = header_bytes
-            for name, n_before, before in elements[:index]:
-                if any(t is None for _, t in before):
-                    raise BadInputError(path, f"cannot skip element '{name}' with list properties")
-                offset += n_before * np.dtype([(p, order + t) for p, t in before]).itemsize
-            dtype = np.dtype([(p, order + t) for p, t in props])
-            check_count(path, count, size - offset, dtype.itemsize, "'element vertex'")
+            offset, dtype = binary_body(path, size, vertices)
             f.seek(offset)
             body = np.fromfile(f, dtype=dtype, count=count)
             if body.shape[0] != count:  # pragma: no cover - size checked above
                 raise BadInputError(path, "truncated PLY body")
-            columns = {p: body[p].astype(body[p].dtype.newbyteorder("="), copy=False)
-                       for p, _ in props}  # fmt: skip
-            extra = {}
-            _warn_trailing(
-                path, size, offset + count * dtype.itemsize, elements[index + 1 :], order
-            )
+            columns, extra = body_columns(body), {}
     return assemble(path, "ply", columns, meta={"ply_format": fmt, **extra}, **mapping)
 
 
@@ -155,13 +174,8 @@ def _read_ascii(path, f, elements, index, header_bytes, header_lines):
     return columns, {}
 
 
-def write_ply(cloud: PointCloud, path: str | os.PathLike[str]) -> Path:
-    """Write ``cloud`` as binary little-endian PLY to exactly ``path`` (no atomic rename here).
-
-    Coordinates are doubles; rgb as uchar red/green/blue; every other attribute and field in
-    its own dtype (int64/uint64 are refused: PLY has no 64-bit integers).
-    """
-    path = Path(path)
+def ply_columns(cloud: PointCloud, path: Path) -> list[tuple[str, np.ndarray]]:
+    """The (property name, values) columns :func:`write_ply` writes for ``cloud``."""
     cols: list[tuple[str, np.ndarray]] = [
         ("x", cloud.xyz[:, 0]), ("y", cloud.xyz[:, 1]), ("z", cloud.xyz[:, 2]),
     ]  # fmt: skip
@@ -177,12 +191,27 @@ def write_ply(cloud: PointCloud, path: str | os.PathLike[str]) -> Path:
         if not name or any(c.isspace() for c in name):
             raise BadInputError(path, f"field name '{name}' cannot be a PLY property name")
         cols.append((name, value))
-    body = little_endian_body(cols)
+    return cols
+
+
+def ply_header(cols: list[tuple[str, np.ndarray]], count: int) -> bytes:
+    """The header of a binary little-endian PLY file of ``count`` vertices with ``cols``."""
     lines = ["ply", "format binary_little_endian 1.0", "comment written by pointcrack3d",
-             f"element vertex {len(cloud)}"]  # fmt: skip
+             f"element vertex {count}"]  # fmt: skip
     lines += [f"property {_NAMES[v.dtype.str[1:]]} {name}" for name, v in cols]
     lines.append("end_header\n")
+    return "\n".join(lines).encode("ascii")
+
+
+def write_ply(cloud: PointCloud, path: str | os.PathLike[str]) -> Path:
+    """Write ``cloud`` as binary little-endian PLY to exactly ``path`` (no atomic rename here).
+
+    Coordinates are doubles; rgb as uchar red/green/blue; every other attribute and field in
+    its own dtype (int64/uint64 are refused: PLY has no 64-bit integers).
+    """
+    path = Path(path)
+    cols = ply_columns(cloud, path)
     with open(path, "wb") as f:
-        f.write("\n".join(lines).encode("ascii"))
-        body.tofile(f)
+        f.write(ply_header(cols, len(cloud)))
+        little_endian_body(cols).tofile(f)
     return path

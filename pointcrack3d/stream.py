@@ -1,0 +1,555 @@
+"""Detection of a scan of any size, block by block, in bounded memory, on one or more processes.
+
+The scan is read in chunks (:mod:`pointcrack3d.io.chunks`) three times:
+
+1. **Survey.** The points' count, extent and occupied tile cubes; from them the blocks.
+2. **Buckets.** Each point goes to a temporary file of every block whose region holds it: a
+   block is a box of ``side`` × ``side`` × ``side`` tile cubes (its core) on the scan's tile
+   grid, and its region adds the cubes of the tiles that cover its core and a halo for the
+   shape descriptors' neighbourhoods (:data:`DESCRIPTOR_HALO`). Every ``N // 1e6``-th point's
+   colour and intensity are kept for the per-scan scaling, as a whole-scan run takes them.
+3. **Blocks.** Each block runs the network on the tiles that cover its core, with the scan's
+   tile grid, cube seeds, slab axis, descriptor frame and scaling statistics, and keeps the
+   probabilities of its core points: the probabilities of a whole-scan run. Blocks run one after
+   another, or on Dask workers (:func:`dask_client`).
+
+The crack candidates (points at or above Δ_H) of all blocks are then clustered together as a
+whole-scan run clusters them, a third pass writes the labelled cloud chunk by chunk and
+gathers the surface near the cracks, and the cracks are measured. The result equals the
+whole-scan run's (:func:`pointcrack3d.detect.detect_cloud`): the same ``crack_prob`` (to
+float rounding of the mean over a point's tiles), the same crack ids and the same table,
+wherever every descriptor neighbourhood lies within the halo.
+
+Memory holds one block (and, in the parent, the candidates and the surface near cracks), so
+the block side is chosen from ``memory_limit`` and the points per cube.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from pointcrack3d.cloud import PointCloud
+from pointcrack3d.config import DetectConfig, DetectionParams
+from pointcrack3d.errors import BadInputError, ConfigError
+from pointcrack3d.model.file import ModelBundle
+
+#: Metres beyond a block's tiles within which its points' descriptor neighbourhoods are
+#: taken to lie (the 64 nearest points and their 8 nearest: a few centimetres at 2–10 mm).
+DESCRIPTOR_HALO = 0.15
+#: Memory of the process before any block: Python, PyTorch, the model (measured:
+#: ``python benchmarks/stream.py``).
+BASE_BYTES = 600 * 2**20
+#: Peak memory per point of a block's region while it runs (measured, as above).
+BLOCK_BYTES_PER_POINT = 400
+#: Peak memory per point of a whole-scan run (measured, as above).
+WHOLE_BYTES_PER_POINT = 220
+#: Default ``--memory-limit``: a laptop's share.
+DEFAULT_MEMORY_LIMIT = 4 * 2**30
+
+_UNITS = {"": 1, "b": 1, "k": 2**10, "kb": 2**10, "m": 2**20, "mb": 2**20, "g": 2**30,
+          "gb": 2**30, "t": 2**40, "tb": 2**40}  # fmt: skip
+
+
+def parse_size(text: str | int) -> int:
+    """Bytes of a size such as ``4GB``, ``512MB``, ``1.5g`` or ``1000000`` (binary units)."""
+    if isinstance(text, int) and not isinstance(text, bool):
+        value, unit = float(text), ""
+    else:
+        match = re.fullmatch(r"\s*([0-9]*\.?[0-9]+)\s*([a-zA-Z]*)\s*", str(text))
+        if not match or match.group(2).lower() not in _UNITS:
+            raise ConfigError(f"--memory-limit {text!r}: expected a size such as 4GB or 512MB")
+        value, unit = float(match.group(1)), match.group(2).lower()
+    size = int(value * _UNITS[unit])
+    if size <= 0:
+        raise ConfigError(f"--memory-limit {text!r}: must be more than 0 bytes")
+    return size
+
+
+def _size(n: float) -> str:
+    return f"{n / 2**30:.1f} GB" if n >= 2**30 else f"{n / 2**20:.0f} MB"
+
+
+@dataclass(frozen=True)
+class BlockGrid:
+    """Blocks of ``side`` tile cubes a side on a scan's tile grid.
+
+    A point's cube is ``floor((xyz - anchor) / stride)`` per axis, as tiling computes it; its
+    block is ``cube // side``. The region of block ``b`` spans the cubes
+    ``[b * side - ext, (b + 1) * side + ext)`` per axis, ``ext = reach - 1 + halo``: every
+    tile covering a core point and its descriptor halo.
+    """
+
+    anchor: np.ndarray
+    stride: float
+    side: int
+    reach: int
+    halo: int
+
+    @property
+    def ext(self) -> int:
+        return self.reach - 1 + self.halo
+
+    def cubes(self, xyz: np.ndarray) -> np.ndarray:
+        """(N, 3) int64 cube of each point."""
+        return np.floor((np.asarray(xyz, np.float64) - self.anchor) / self.stride).astype(np.int64)
+
+    def regions(self, cubes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(point, block) pairs: every block whose region holds each point, points in order."""
+        lo = np.floor_divide(cubes - self.ext, self.side)
+        hi = np.floor_divide(cubes + self.ext, self.side)
+        n = hi - lo + 1
+        reps = n.prod(axis=1)
+        point = np.repeat(np.arange(len(cubes)), reps)
+        within = np.arange(point.size) - np.repeat(np.cumsum(reps) - reps, reps)
+        ny, nz = n[point, 1], n[point, 2]
+        block = np.stack(
+            [lo[point, 0] + within // (ny * nz), lo[point, 1] + (within // nz) % ny,
+             lo[point, 2] + within % nz], axis=1,
+        )  # fmt: skip
+        return point, block
+
+    def tile_box(self, block: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Cube index range ``[lo, hi)`` of the tiles that cover the core of ``block``."""
+        block = np.asarray(block, np.int64)
+        return block * self.side - (self.reach - 1), (block + 1) * self.side
+
+
+def plan_side(counts: dict, grid: BlockGrid, budget_points: int) -> int:
+    """The largest block side (in cubes) whose every region holds at most ``budget_points``
+    points, from the points per occupied cube; 1 when none does."""
+    cubes = np.array(list(counts), np.int64).reshape(-1, 3)
+    side = max(1, int(np.ptp(cubes, axis=0).max()) + 1 if len(cubes) else 1)
+    while True:
+        trial = BlockGrid(grid.anchor, grid.stride, side, grid.reach, grid.halo)
+        _, worst = _worst(counts, trial)
+        if worst <= budget_points or side == 1:
+            return side
+        side = max(1, int(side * max(0.5, min(0.9, math.sqrt(budget_points / worst)))))
+
+
+@dataclass
+class ScanSurvey:
+    """What the first pass learns of a scan."""
+
+    n: int = 0
+    n_finite: int = 0
+    lo: np.ndarray = field(default_factory=lambda: np.full(3, np.inf))
+    hi: np.ndarray = field(default_factory=lambda: np.full(3, -np.inf))
+    cubes: dict = field(default_factory=dict)  # absolute cube (floor(xyz / stride)) -> points
+
+
+def survey(reader, stride: float) -> ScanSurvey:
+    """Pass 1 over ``reader`` (:class:`~pointcrack3d.io.chunks.ChunkReader`)."""
+    out = ScanSurvey()
+    for xyz in reader.survey():
+        out.n += len(xyz)
+        xyz = xyz[np.isfinite(xyz).all(axis=1)]
+        out.n_finite += len(xyz)
+        if not len(xyz):
+            continue
+        out.lo = np.minimum(out.lo, xyz.min(axis=0))
+        out.hi = np.maximum(out.hi, xyz.max(axis=0))
+        keys, counts = np.unique(np.floor(xyz / stride).astype(np.int64), axis=0,
+                                 return_counts=True)  # fmt: skip
+        for key, count in zip(map(tuple, keys), counts.tolist(), strict=True):
+            out.cubes[key] = out.cubes.get(key, 0) + count
+    return out
+
+
+@dataclass
+class StreamResult:
+    """What :func:`detect_file` found and did."""
+
+    cracks: list
+    params: DetectionParams
+    n_points: int
+    n_nonfinite: int
+    n_blocks: int
+    side_m: float
+    timings: dict = field(default_factory=dict)
+
+
+class _Buckets:
+    """Per block, the points of its region in files of a temporary folder, in scan order."""
+
+    COLUMNS = ("index", "xyz", "rgb", "intensity")
+
+    def __init__(self, folder: Path, rgb: bool, intensity: bool) -> None:
+        self.folder, self.rgb, self.intensity = folder, rgb, intensity
+        self.blocks: dict[tuple, int] = {}
+
+    def _path(self, block: tuple, column: str) -> Path:
+        return self.folder / f"{block[0]}_{block[1]}_{block[2]}.{column}"
+
+    def add(self, block_keys: np.ndarray, index: np.ndarray, cloud: PointCloud) -> None:
+        order = np.lexsort(block_keys.T[::-1])
+        keys = block_keys[order]
+        cuts = np.flatnonzero((np.diff(keys, axis=0) != 0).any(axis=1)) + 1
+        for part in np.split(order, cuts):
+            if not part.size:
+                continue
+            block = tuple(int(v) for v in block_keys[part[0]])
+            self.blocks[block] = self.blocks.get(block, 0) + part.size
+            columns = {"index": index[part], "xyz": cloud.xyz[part]}
+            if self.rgb:
+                columns["rgb"] = cloud.rgb[part]
+            if self.intensity:
+                columns["intensity"] = cloud.intensity[part]
+            for name, values in columns.items():
+                with open(self._path(block, name), "ab") as f:
+                    np.ascontiguousarray(values).tofile(f)
+
+    def load(self, block: tuple) -> tuple[np.ndarray, PointCloud]:
+        """Scan indices and the cloud of the points of ``block``'s region; files removed."""
+        read = {}
+        for name, dtype in (("index", np.int64), ("xyz", np.float64), ("rgb", np.uint8),
+                            ("intensity", np.float32)):  # fmt: skip
+            path = self._path(block, name)
+            if path.exists():
+                read[name] = np.fromfile(path, dtype=dtype)
+                path.unlink()
+        cloud = PointCloud(
+            xyz=read["xyz"].reshape(-1, 3),
+            rgb=read["rgb"].reshape(-1, 3) if "rgb" in read else None,
+            intensity=read.get("intensity"),
+        )
+        return read["index"], cloud
+
+
+def run_block(
+    cloud: PointCloud,
+    core: np.ndarray,
+    bundle: ModelBundle,
+    params: DetectionParams,
+    context,
+    batch_size: int,
+    device: str,
+    threads: int | None = None,
+) -> tuple[np.ndarray, object, dict]:
+    """The probabilities of the ``core`` points of one block's region ``cloud``, the block's
+    feature range counts and its timings (runs on a Dask worker as well)."""
+    import torch
+
+    from pointcrack3d.detect import predict_cloud, resolve_device
+
+    if threads:
+        torch.set_num_threads(threads)
+    timings: dict[str, float] = {}
+    probs = predict_cloud(
+        cloud,
+        bundle,
+        stride=params.stride,
+        n_points=params.n_points,
+        batch_size=batch_size,
+        device=resolve_device(device),
+        timings=timings,
+        block=context,
+    )
+    core_probs = probs[core]
+    if np.isnan(core_probs).any():  # pragma: no cover - every core point lies in a tile
+        raise RuntimeError("a core point of a block was covered by no tile")
+    return core_probs, context.check, timings
+
+
+def dask_client(address: str | None, workers: int | None):
+    """A dask.distributed client: of the scheduler at ``address``, or of a local cluster of
+    ``workers`` processes with one thread each; None when neither is given."""
+    if not address and not workers:
+        return None
+    try:
+        from dask.distributed import Client, LocalCluster
+    except ImportError:
+        from pointcrack3d.errors import MissingDependencyError
+
+        raise MissingDependencyError("dask.distributed", "dask") from None
+    if address:
+        try:
+            return Client(address, timeout="20s")
+        except (OSError, TimeoutError, ValueError) as exc:
+            raise ConfigError(f"--dask {address}: cannot reach the scheduler ({exc})") from None
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise ConfigError(f"--workers must be a whole number >= 1, got {workers!r}")
+    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                           dashboard_address=None)  # fmt: skip
+    return Client(cluster)
+
+
+def detect_file(
+    path: str | Path,
+    bundle: ModelBundle,
+    config: DetectConfig,
+    outputs: dict[str, Path],
+    *,
+    memory_limit: int = DEFAULT_MEMORY_LIMIT,
+    block_size: float | None = None,
+    client=None,
+    overwrite: bool = False,
+    progress: bool = False,
+    mapping: dict | None = None,
+    output_format: str | None = None,
+) -> StreamResult:
+    """Detect the scan at ``path`` block by block and write ``outputs`` (module docstring).
+
+    Args:
+        memory_limit: Bytes the process may use; sets the block side unless ``block_size``.
+        block_size: Block side in metres (rounded to whole tile strides).
+        client: A dask.distributed client to run the blocks on (None: this process).
+        mapping: Field choices for reading (as :func:`~pointcrack3d.io.read_cloud`).
+
+    Raises:
+        ConfigError: ``memory_limit`` is below what one block of one tile needs.
+    """
+    from pointcrack3d.cluster import cluster_cracks
+    from pointcrack3d.detect import BlockContext, detection_params, with_descriptor_spacing
+    from pointcrack3d.features import FeatureNormalizer, RangeCheck, robust_stats
+    from pointcrack3d.io.chunks import CHUNK_POINTS, ChunkReader, ChunkWriter
+    from pointcrack3d.io.las import LasSummary
+    from pointcrack3d.io.traces import write_dxf, write_geojson
+    from pointcrack3d.measure import SurfaceCells, measure_cracks, write_crack_table
+
+    if getattr(bundle.model, "pointwise", False):
+        raise ConfigError("detection by blocks runs network models; a baseline runs whole scans")
+    clock = {"read": 0.0, "tile": 0.0, "network": 0.0, "merge": 0.0, "cluster": 0.0,
+             "measure": 0.0, "write": 0.0}  # fmt: skip
+    params = detection_params(config, bundle)
+    bundle = with_descriptor_spacing(bundle, config.descriptor_spacing)
+    s = float(params.stride or bundle.tile.stride)
+    d = float(bundle.tile.size)
+    reach = max(int(math.ceil(d / s - 1e-9)), 1)
+    features = tuple(bundle.features or ())
+    halo = int(math.ceil(DESCRIPTOR_HALO / s)) if "local" in features else 0
+    spare = memory_limit - BASE_BYTES
+    chunk_points = int(min(CHUNK_POINTS, max(10_000, spare // 2 // 200))) if spare > 0 else 10_000
+
+    t0 = time.perf_counter()
+    mapping = dict(mapping or {})
+    reader = ChunkReader(path, chunk_points, **mapping)
+    found = survey(reader, s)
+    if found.n_finite == 0:
+        raise BadInputError(path, "the cloud has no points with finite xyz")
+    out_fmt = output_format or Path(outputs["cloud"]).suffix.lstrip(".")
+    if found.n > found.n_finite and out_fmt.lower() in ("las", "laz"):
+        raise BadInputError(outputs["cloud"], f"{found.n - found.n_finite} points have NaN or "
+                            "infinite coordinates, which LAS cannot store; write PLY, PCD, XYZ "
+                            "or NPZ")  # fmt: skip
+    anchor = np.floor(found.lo / s) * s
+    axis = int(np.argmax(found.hi - found.lo))
+    grid = BlockGrid(anchor, s, 1, reach, halo)
+    shift = np.round(anchor / s).astype(np.int64)
+    counts = {tuple(np.array(k) - shift): v for k, v in found.cubes.items()}
+    _, worst_one = _worst(counts, grid)
+    need = BASE_BYTES + BLOCK_BYTES_PER_POINT * worst_one
+    if block_size is None:
+        if memory_limit < need:
+            raise ConfigError(
+                f"--memory-limit {_size(memory_limit)} is below what one block of one tile needs "
+                f"here (about {_size(need)}: {_size(BASE_BYTES)} for the model and "
+                f"{worst_one:,} points); give at least {_size(need * 1.2)}"
+            )
+        side = plan_side(counts, grid, (memory_limit - BASE_BYTES) // BLOCK_BYTES_PER_POINT)
+        if client is not None:  # enough blocks to keep every worker busy
+            n_workers = max(1, len(client.scheduler_info().get("workers", {})))
+            while side > 1 and _n_blocks(counts, side) < 2 * n_workers:
+                side = max(1, side // 2)
+    else:
+        if not (math.isfinite(block_size) and block_size > 0):
+            raise ConfigError(f"--block-size must be > 0 metres, got {block_size!r}")
+        side = max(1, int(round(block_size / s)))
+    grid = BlockGrid(anchor, s, side, reach, halo)
+    clock["read"] += time.perf_counter() - t0
+
+    need_rgb = "rgb" in features
+    need_intensity = "intensity" in features
+    scratch = Path(tempfile.mkdtemp(prefix=".pointcrack3d-blocks-", dir=outputs["cloud"].parent))
+    try:
+        t0 = time.perf_counter()
+        buckets = _Buckets(scratch, need_rgb, need_intensity)
+        step = max(1, found.n_finite // _robust_sample())
+        samples: dict[str, list] = {"rgb": [], "intensity": []}
+        summary = LasSummary()
+        done = finite_done = 0
+        for chunk in reader:
+            finite = np.isfinite(chunk.xyz).all(axis=1)
+            index = done + np.flatnonzero(finite)
+            part = chunk.subset(finite)
+            summary.update(part)
+            for name in ("rgb", "intensity"):
+                values = getattr(part, name)
+                if name in features and values is None:
+                    raise BadInputError(path, f"the model needs feature '{name}' but the cloud "
+                                        f"has no {name}; use a scan with {name} or a model "
+                                        "trained without it")  # fmt: skip
+                if values is not None and name in features:
+                    at = np.flatnonzero((finite_done + np.arange(len(part))) % step == 0)
+                    samples[name].append(np.asarray(values[at]).reshape(len(at), -1))
+            point, block = grid.regions(grid.cubes(part.xyz))
+            buckets.add(block, index[point], part.subset(point))
+            done += len(chunk)
+            finite_done += len(part)
+        stats = {k: robust_stats(np.concatenate(v), sample=0) for k, v in samples.items() if v}
+        clock["read"] += time.perf_counter() - t0
+
+        normalizer = FeatureNormalizer.from_dict(bundle.normalizer) if features else None
+        check = RangeCheck(normalizer, features) if features else None
+        probs = np.lib.format.open_memmap(scratch / "probs.npy", mode="w+", dtype=np.float32,
+                                          shape=(found.n,))  # fmt: skip
+        probs[:] = np.nan
+        cand_index, cand_xyz, cand_prob = [], [], []
+        blocks = sorted(buckets.blocks)
+        futures = None
+        if client is not None:
+            remote_bundle = client.scatter(bundle, broadcast=True)
+
+        def job(block):
+            t1 = time.perf_counter()
+            index, cloud = buckets.load(block)
+            core = (np.floor_divide(grid.cubes(cloud.xyz), side) == np.array(block)).all(axis=1)
+            context = BlockContext(
+                anchor=anchor, cubes=grid.tile_box(np.array(block)), origin=found.lo,
+                scan_stats=stats, axis=axis,
+                check=RangeCheck(normalizer, features) if features else None,
+            )  # fmt: skip
+            clock["read"] += time.perf_counter() - t1
+            return index[core], cloud, core, context
+
+        def take(index, cloud_xyz, core_probs, block_check, timings):
+            probs[index] = core_probs
+            hit = core_probs >= params.threshold
+            cand_index.append(index[hit])
+            cand_xyz.append(cloud_xyz[hit])
+            cand_prob.append(core_probs[hit])
+            if check is not None and block_check is not None:
+                check.merge(block_check)
+            for key, value in timings.items():
+                clock[key] = clock.get(key, 0.0) + value
+
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(blocks), desc="blocks", unit="block", disable=not progress,
+                   leave=False)  # fmt: skip
+        if client is None:
+            for block in blocks:
+                index, cloud, core, context = job(block)
+                if not core.any():
+                    bar.update(1)
+                    continue
+                result = run_block(cloud, core, bundle, params, context, config.batch_size,
+                                   config.device)  # fmt: skip
+                take(index, cloud.xyz[core], *result)
+                bar.update(1)
+        else:
+            from dask.distributed import as_completed
+
+            pending, futures = list(blocks), {}
+            limit = 2 * max(1, len(client.scheduler_info().get("workers", {})))
+            running = as_completed()
+            while pending or futures:
+                while pending and len(futures) < limit:
+                    index, cloud, core, context = job(pending.pop(0))
+                    if not core.any():
+                        bar.update(1)
+                        continue
+                    fut = client.submit(run_block, cloud, core, remote_bundle, params, context,
+                                        config.batch_size, "cpu", 1, pure=False)  # fmt: skip
+                    futures[fut] = (index, cloud.xyz[core])
+                    running.add(fut)
+                if not futures:
+                    break
+                fut = next(running)
+                index, xyz = futures.pop(fut)
+                take(index, xyz, *fut.result())
+                bar.update(1)
+        bar.close()
+        if check is not None:
+            import warnings
+
+            for message in check.messages():
+                warnings.warn(f"{path}: {message}", RuntimeWarning, stacklevel=2)
+
+        t0 = time.perf_counter()
+        cand_index = np.concatenate(cand_index) if cand_index else np.zeros(0, np.int64)
+        order = np.argsort(cand_index, kind="stable")
+        cand_index = cand_index[order]
+        cand_xyz = np.concatenate(cand_xyz)[order] if len(order) else np.zeros((0, 3))
+        cand_prob = np.concatenate(cand_prob)[order] if len(order) else np.zeros(0, np.float32)
+        crack_ids = (
+            cluster_cracks(cand_xyz, cand_prob, params)
+            if len(cand_index)
+            else np.zeros(0, np.int32)
+        )
+        clock["cluster"] += time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        cracked = crack_ids > 0
+        cells = SurfaceCells(cand_xyz[cracked])
+        writer = ChunkWriter(outputs["cloud"], found.n, summary, overwrite=overwrite,
+                             format=output_format)  # fmt: skip
+        surface = []
+        done = 0
+        try:
+            for chunk in reader:
+                n = len(chunk)
+                chunk_probs = np.array(probs[done : done + n])
+                chunk_ids = np.zeros(n, np.int32)
+                lo, hi = np.searchsorted(cand_index, [done, done + n])
+                chunk_ids[cand_index[lo:hi] - done] = crack_ids[lo:hi]
+                writer.write(chunk.with_fields(crack_prob=chunk_probs, crack_id=chunk_ids))
+                finite = np.isfinite(chunk.xyz).all(axis=1)
+                pick = finite & (chunk_ids == 0)
+                pick[pick] = cells.near(chunk.xyz[pick])
+                surface.append(chunk.xyz[pick])
+                done += n
+            writer.close()
+        except BaseException:
+            writer.abort()
+            raise
+        clock["write"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        surface_xyz = np.concatenate(surface) if surface else np.zeros((0, 3))
+        cracks = measure_cracks(cand_xyz, crack_ids, cand_prob, surface_xyz=surface_xyz)
+        clock["measure"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        write_crack_table(cracks, outputs["csv"], outputs["json"], overwrite=overwrite)
+        if "geojson" in outputs:
+            write_geojson(cracks, outputs["geojson"], overwrite=overwrite)
+        if "dxf" in outputs:
+            write_dxf(cracks, outputs["dxf"], overwrite=overwrite)
+        clock["write"] += time.perf_counter() - t0
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    return StreamResult(cracks, params, found.n, found.n - found.n_finite, len(blocks),
+                        side * s, clock)  # fmt: skip
+
+
+def _robust_sample() -> int:
+    from pointcrack3d.features import ROBUST_SAMPLE
+
+    return ROBUST_SAMPLE
+
+
+def _worst(counts: dict, grid: BlockGrid) -> tuple[int, int]:
+    """The number of blocks and the most points in one block's region."""
+    cubes = np.array(list(counts), np.int64).reshape(-1, 3)
+    weight = np.array(list(counts.values()), np.int64)
+    point, block = grid.regions(cubes)
+    _, inverse = np.unique(block, axis=0, return_inverse=True)
+    per = np.bincount(inverse.reshape(-1), weights=weight[point])
+    return len(per), int(per.max(initial=0))
+
+
+def _n_blocks(counts: dict, side: int) -> int:
+    cubes = np.array(list(counts), np.int64).reshape(-1, 3)
+    return len(np.unique(np.floor_divide(cubes, side), axis=0))
+
+
+def estimated_whole_bytes(n_points: int) -> int:
+    """Peak memory of a whole-scan run of ``n_points`` points (measured constants)."""
+    return BASE_BYTES + WHOLE_BYTES_PER_POINT * int(n_points)
