@@ -368,7 +368,9 @@ def detect_file(
 
     need_rgb = "rgb" in features
     need_intensity = "intensity" in features
-    scratch = Path(tempfile.mkdtemp(prefix=".pointcrack3d-blocks-", dir=outputs["cloud"].parent))
+    folder = Path(outputs["cloud"]).parent
+    folder.mkdir(parents=True, exist_ok=True)
+    scratch = Path(tempfile.mkdtemp(prefix=".pointcrack3d-blocks-", dir=folder))
     try:
         t0 = time.perf_counter()
         buckets = _Buckets(scratch, need_rgb, need_intensity)

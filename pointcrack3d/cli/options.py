@@ -152,20 +152,23 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def read_input(path: str, args: argparse.Namespace, nonfinite: str = "drop"):
-    """Read ``path`` with the field mapping given by :func:`add_input_arguments` flags."""
-    from pointcrack3d.io import read_cloud
-
+def input_mapping(args: argparse.Namespace) -> dict:
+    """The field choices of :func:`add_input_arguments` flags, as ``read_cloud`` takes them."""
     columns = getattr(args, "columns", None)
-    return read_cloud(
-        path,
+    return dict(
         intensity_field=getattr(args, "intensity_field", None),
         label_field=getattr(args, "label_field", None),
         instance_field=getattr(args, "instance_field", None),
         labels_file=getattr(args, "labels_file", None),
         columns=None if columns is None else [c.strip() for c in columns.split(",")],
-        nonfinite=nonfinite,
     )
+
+
+def read_input(path: str, args: argparse.Namespace, nonfinite: str = "drop"):
+    """Read ``path`` with the field mapping given by :func:`add_input_arguments` flags."""
+    from pointcrack3d.io import read_cloud
+
+    return read_cloud(path, nonfinite=nonfinite, **input_mapping(args))
 
 
 def check_outputs(paths, overwrite: bool) -> None:

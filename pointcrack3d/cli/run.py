@@ -13,6 +13,7 @@ from pointcrack3d.cli.options import (
     add_config_option,
     add_input_arguments,
     check_outputs,
+    input_mapping,
     read_input,
     resolve_config,
 )
@@ -76,55 +77,114 @@ def _check_storable(cloud, target: Path) -> None:
         )
 
 
-def _report(scan: str, cloud, detection, outputs, timings: dict) -> None:
-    n_crack = int((detection.crack_ids > 0).sum())
+def _report(scan: str, outputs, n_points, n_nonfinite, cracks, n_crack, timings) -> None:
     print(
-        f"{scan}: {len(cloud)} points, {len(detection.cracks)} cracks "
-        f"({n_crack} crack points) -> {outputs['cloud']}"
+        f"{scan}: {n_points} points, {len(cracks)} cracks ({n_crack} crack points) -> "
+        f"{outputs['cloud']}"
     )
-    if cloud.meta.get("nonfinite"):
+    if n_nonfinite:
         print(
-            f"  {cloud.meta['nonfinite']} points with NaN or infinite coordinates kept as they "
+            f"  {n_nonfinite} points with NaN or infinite coordinates kept as they "
             "were, with crack_prob NaN and crack_id 0"
         )
     print("  seconds: " + ", ".join(f"{k} {v:.2f}" for k, v in timings.items()))
-    for crack in detection.cracks[:10]:
+    for crack in cracks[:10]:
         print(
             f"  crack {crack.id}: {crack.n_points} points, length {crack.length_m:.2f} m, "
             f"width mean {crack.width_mean_m * 100:.1f} cm, max {crack.width_max_m * 100:.1f}"
             f" cm, trend {crack.trend_deg:.0f}°, plunge {crack.plunge_deg:.0f}°"
         )
-    if len(detection.cracks) > 10:
-        print(f"  ... {len(detection.cracks) - 10} more in {outputs['csv']}")
+    if len(cracks) > 10:
+        print(f"  ... {len(cracks) - 10} more in {outputs['csv']}")
 
 
 def _cmd_detect(args: argparse.Namespace) -> int:
     from pointcrack3d.config import save_config
     from pointcrack3d.detect import detect_cloud, resolve_device, resolved_config, write_detection
     from pointcrack3d.model.file import default_model_path, load_model
+    from pointcrack3d.stream import dask_client, parse_size
 
     config = resolve_config(args)
     plans = _plan(args)
+    memory_limit = parse_size(args.memory_limit)
     model_path = Path(args.model) if args.model else default_model_path()
     bundle = load_model(model_path, device=resolve_device(config.detect.device))
     # Bad detection values are refused here, before any network time or file.
     config = replace(config, detect=resolved_config(config.detect, bundle))
-    for scan, outputs, complete in plans:
-        _remove_stale(outputs)
-        if not complete and any(p.exists() for p in outputs.values()):
-            print(f"{scan}: completing the outputs a stopped run left in {outputs['cloud'].parent}")
-        t0 = time.perf_counter()
-        cloud = read_input(scan, args, nonfinite="keep")  # a row for every input point
-        t_read = time.perf_counter() - t0
-        _check_storable(cloud, outputs["cloud"])
-        detection = detect_cloud(cloud, bundle, config.detect, progress=not args.no_progress)
-        t0 = time.perf_counter()
-        write_detection(cloud, detection, outputs, overwrite=args.overwrite or not complete)
-        save_config(config, outputs["config"])  # last: the scan's outputs are complete
-        timings = {"read": t_read, **detection.timings, "write": time.perf_counter() - t0}
-        _report(scan, cloud, detection, outputs, timings)
+    forced = args.block_size is not None or args.workers or args.dask
+    if forced and getattr(bundle.model, "pointwise", False):
+        from pointcrack3d.errors import ConfigError
+
+        raise ConfigError("--block-size, --workers and --dask run network models; "
+                          f"{model_path} is a baseline, which runs whole scans")  # fmt: skip
+    client = dask_client(args.dask, args.workers)
+    try:
+        for scan, outputs, complete in plans:
+            _remove_stale(outputs)
+            if not complete and any(p.exists() for p in outputs.values()):
+                print(f"{scan}: completing the outputs a stopped run left in "
+                      f"{outputs['cloud'].parent}")  # fmt: skip
+            overwrite = args.overwrite or not complete
+            if forced or _too_big(scan, memory_limit, bundle):
+                result = _detect_blocks(scan, args, bundle, config, outputs, memory_limit,
+                                        client, overwrite)  # fmt: skip
+            else:
+                t0 = time.perf_counter()
+                cloud = read_input(scan, args, nonfinite="keep")  # a row for every input point
+                t_read = time.perf_counter() - t0
+                _check_storable(cloud, outputs["cloud"])
+                detection = detect_cloud(cloud, bundle, config.detect,
+                                         progress=not args.no_progress)  # fmt: skip
+                t0 = time.perf_counter()
+                write_detection(cloud, detection, outputs, overwrite=overwrite)
+                timings = {"read": t_read, **detection.timings,
+                           "write": time.perf_counter() - t0}  # fmt: skip
+                n_crack = int((detection.crack_ids > 0).sum())
+                result = (len(cloud), cloud.meta.get("nonfinite", 0), detection.cracks,
+                          n_crack, timings)  # fmt: skip
+            save_config(config, outputs["config"])  # last: the scan's outputs are complete
+            _report(scan, outputs, *result)
+    finally:
+        if client is not None:
+            client.close()
     print(f"model: {model_path}; configuration of each scan: NAME.cracks.config.yaml")
     return 0
+
+
+def _too_big(scan: str, memory_limit: int, bundle) -> bool:
+    """Whether a whole-scan run of ``scan`` would pass ``memory_limit`` (its point count from
+    the file's header; a file without one is run whole)."""
+    from pointcrack3d.io.chunks import point_count
+    from pointcrack3d.stream import estimated_whole_bytes
+
+    n = point_count(scan)
+    big = n is not None and estimated_whole_bytes(n) > memory_limit
+    if big and getattr(bundle.model, "pointwise", False):
+        print(f"{scan}: a baseline runs whole scans; this one may pass the memory limit")
+        return False
+    return big
+
+
+def _detect_blocks(scan, args, bundle, config, outputs, memory_limit, client, overwrite):
+    from pointcrack3d.stream import detect_file
+
+    result = detect_file(
+        scan,
+        bundle,
+        config.detect,
+        outputs,
+        memory_limit=memory_limit,
+        block_size=args.block_size,
+        client=client,
+        overwrite=overwrite,
+        progress=not args.no_progress,
+        mapping=input_mapping(args),
+        output_format=args.format,
+    )
+    where = "on Dask workers" if client is not None else "one after another"
+    print(f"{scan}: {result.n_blocks} blocks of {result.side_m:g} m, {where}")
+    n_crack = sum(c.n_points for c in result.cracks)
+    return result.n_points, result.n_nonfinite, result.cracks, n_crack, result.timings
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
@@ -239,6 +299,31 @@ def _add_detect(sub) -> None:
     add_config_option(p, "detect.n_points", "--tile-points", metavar="N")
     add_config_option(p, "detect.descriptor_spacing", metavar="M")
     add_config_option(p, "detect.device", choices=("cpu", "cuda", "auto"))
+    p.add_argument(
+        "--memory-limit",
+        default="4GB",
+        metavar="SIZE",
+        help="peak memory to stay under, e.g. 4GB, 512MB (default 4GB): a scan "
+        "whose whole-scan run would need more is detected block by block",
+    )
+    p.add_argument(
+        "--block-size",
+        type=float,
+        metavar="M",
+        help="detect block by block, blocks of M metres a side (rounded to tile "
+        "strides; default: from --memory-limit when a scan needs it)",
+    )
+    p.add_argument(
+        "--workers",
+        type=int,
+        metavar="N",
+        help="run the blocks on a local Dask cluster of N processes",
+    )
+    p.add_argument(
+        "--dask",
+        metavar="ADDRESS",
+        help="run the blocks on the Dask scheduler at ADDRESS (tcp://host:8786)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config_arguments(p)

@@ -26,6 +26,26 @@ from pointcrack3d.io._common import assemble, check_input_path, read_labels_file
 CHUNK_POINTS = 1_000_000
 
 
+def point_count(path: str | os.PathLike[str]) -> int | None:
+    """The number of points a PLY or LAS / LAZ file's header declares, without reading its
+    points; None for another format or a header that cannot be read (reading says why)."""
+    suffix = Path(path).suffix.lower()
+    try:
+        if suffix == ".ply":
+            from pointcrack3d.io.ply import ply_vertices
+
+            with open(path, "rb") as f:
+                return int(ply_vertices(Path(path), f)[2])
+        if suffix in (".las", ".laz"):
+            import laspy
+
+            with laspy.open(path, read_evlrs=False) as reader:
+                return int(reader.header.point_count)
+    except (OSError, ValueError, BadInputError, Exception):  # noqa: BLE001 - reading reports it
+        return None
+    return None
+
+
 class ChunkReader:
     """The points of one scan file in chunks of ``chunk_points``, in file order.
 
