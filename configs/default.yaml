@@ -61,7 +61,7 @@ detect:
   stride: null
   n_points: null
   descriptor_spacing: null
-  batch_size: 8
+  batch_size: null
   device: auto
 synth:
   preset: tiny

@@ -313,7 +313,8 @@ class DetectConfig:
         descriptor_spacing: Spacing in metres the "local" shape descriptors are computed at,
             for a scan much denser than the model's training scans; 0 = among every point
             (default: the model's). A model calibrated with it carries it.
-        batch_size: Tiles per network call.
+        batch_size: Tiles per network call (default: 8 on the CPU, 64 on a CUDA device,
+            whose throughput grows with the batch).
         device: cpu, cuda or auto.
     """
 
@@ -328,7 +329,7 @@ class DetectConfig:
     stride: float | None = None
     n_points: int | None = None
     descriptor_spacing: float | None = None
-    batch_size: int = 8
+    batch_size: int | None = None
     device: str = "auto"
 
     def __post_init__(self) -> None:

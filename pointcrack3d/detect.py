@@ -34,6 +34,15 @@ def resolve_device(name: str) -> torch.device:
     return torch.device(name)
 
 
+#: Tiles per network call by device type, when the configuration gives none.
+BATCH_SIZES = {"cpu": 8, "cuda": 64}
+
+
+def batch_size_for(batch_size: int | None, device: torch.device) -> int:
+    """``batch_size``, or the default of :data:`BATCH_SIZES` for ``device``."""
+    return int(batch_size) if batch_size else BATCH_SIZES.get(device.type, 8)
+
+
 def _batches(iterable: Iterator, size: int) -> Iterator[list]:
     batch: list = []
     for item in iterable:
@@ -51,7 +60,7 @@ def predict_cloud(
     *,
     stride: float | None = None,
     n_points: int | None = None,
-    batch_size: int = 8,
+    batch_size: int | None = None,
     device: str | torch.device = "cpu",
     progress: bool = False,
     timings: dict[str, float] | None = None,
@@ -65,6 +74,7 @@ def predict_cloud(
 
     Args:
         n_points: Points per tile (default: the model's training tiles').
+        batch_size: Tiles per network call (default: :func:`batch_size_for` the device).
         timings: If given, seconds spent tiling (with the input features), in the network
             and merging are added to it under "tile", "network" and "merge".
         block: When ``cloud`` is a block of a larger scan (:mod:`pointcrack3d.blocks`): the
@@ -124,7 +134,7 @@ def predict_cloud(
     network = bundle.model.to(device).eval()
     spent = {"tile": 0.0, "network": 0.0, "merge": 0.0}
     with torch.inference_mode():
-        for batch in _batches(tiles, max(1, batch_size)):
+        for batch in _batches(tiles, batch_size_for(batch_size, device)):
             coords = np.stack([tile_coordinates(cloud.xyz, t, tile_cfg.size) for t in batch])
             feats = None
             if source is not None:

@@ -413,10 +413,11 @@ class SurfaceCells:
         self.lo = cells.min(axis=0) - 1  # the dilated cells lie in [lo, hi] on every axis
         self.hi = cells.max(axis=0) + 1
         self.span = self.hi - self.lo + 1
+        # Within [lo, hi] a neighbour's key is the cell's plus a fixed offset.
+        home = np.unique(self._key(cells))
         d = np.arange(-1, 2)
-        grid = np.stack(np.meshgrid(d, d, d, indexing="ij"), axis=-1).reshape(-1, 3)
-        dilated = (cells[:, None, :] + grid[None]).reshape(-1, 3)
-        self.keys = np.unique(self._key(dilated))
+        offsets = (d[:, None, None] * self.span[1] + d[None, :, None]) * self.span[2] + d
+        self.keys = np.unique((home[:, None] + offsets.ravel()[None, :]).ravel())
 
     def _key(self, cells: np.ndarray) -> np.ndarray:
         c = cells - self.lo
