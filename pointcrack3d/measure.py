@@ -147,9 +147,13 @@ def _trend_plunge(direction: np.ndarray) -> tuple[float, float]:
 class _Cells:
     """Points binned in cubic cells of side ``side``, to gather those near a crack at once."""
 
-    def __init__(self, pts: np.ndarray, side: float, pad: int) -> None:
+    def __init__(
+        self, pts: np.ndarray, side: float, pad: int, low: np.ndarray | None = None
+    ) -> None:
         self.side, self.pad = side, pad
-        self.origin = pts.min(axis=0) - (pad + 1) * side
+        # ``low``: the lowest corner of the whole set when ``pts`` is a part of it, so that a
+        # part's cells are the whole set's
+        self.origin = (pts.min(axis=0) if low is None else low) - (pad + 1) * side
         ijk = np.floor((pts - self.origin) / side).astype(np.int64)
         self.span = ijk.max(axis=0) + pad + 2
         keys = self._key(ijk)
@@ -185,23 +189,40 @@ class _Surroundings:
     def __init__(
         self, xyz: np.ndarray, crack_ids: np.ndarray, surface_xyz: np.ndarray, lip_reach: float
     ) -> None:
-        self.tree = self.cells = None
+        cracked = np.flatnonzero(crack_ids != 0)
         self.lip_reach = lip_reach
-        if surface_xyz.shape[0] and lip_reach > 0:
+        self.set_lips(surface_xyz, xyz[cracked], crack_ids[cracked])
+        self.set_planes(plane_points(surface_xyz, len(surface_xyz)))
+
+    def set_lips(
+        self,
+        surface_xyz: np.ndarray,
+        crack_xyz: np.ndarray,
+        crack_ids: np.ndarray,
+        low: np.ndarray | None = None,
+        any_surface: bool | None = None,
+    ) -> None:
+        """The cells for the lips: of ``surface_xyz`` and the crack points (in scan order);
+        ``low`` and ``any_surface`` of the whole scan when these are the part around a crack."""
+        self.cells = None
+        any_surface = surface_xyz.shape[0] > 0 if any_surface is None else any_surface
+        if any_surface and self.lip_reach > 0:
             # Other cracks' points block a station's look for a lip as the surface does, but
             # are no lip: lip_id holds 0 for the surface, the crack id for the others.
-            cracked = np.flatnonzero(crack_ids != 0)
-            self.lip_xyz = np.vstack([surface_xyz, xyz[cracked]])
-            pad = int(math.ceil(lip_reach * math.sqrt(2.0) / LIP_CELL))
-            self.cells = _Cells(self.lip_xyz, LIP_CELL, pad)
-            self.lip_id = np.concatenate([np.zeros(len(surface_xyz), np.int64), crack_ids[cracked]])
-        if surface_xyz.shape[0] > MAX_SURFACE:  # a plane needs hundreds of points, not millions
-            keep = np.random.default_rng(0).choice(len(surface_xyz), MAX_SURFACE, replace=False)
-            surface_xyz = surface_xyz[np.sort(keep)]
-        if surface_xyz.shape[0] >= 3:
-            self.origin = surface_xyz.mean(axis=0)
-            self.tree = cKDTree(surface_xyz - self.origin)
-            self.in_reach = np.zeros(len(surface_xyz), dtype=bool)
+            self.lip_xyz = np.vstack([surface_xyz, crack_xyz])
+            pad = int(math.ceil(self.lip_reach * math.sqrt(2.0) / LIP_CELL))
+            self.cells = _Cells(self.lip_xyz, LIP_CELL, pad, low)
+            self.lip_id = np.concatenate(
+                [np.zeros(len(surface_xyz), np.int64), crack_ids.astype(np.int64)]
+            )
+
+    def set_planes(self, plane_xyz: np.ndarray) -> None:
+        """The tree for the planes, of :func:`plane_points`."""
+        self.tree = None
+        if plane_xyz.shape[0] >= 3:
+            self.origin = plane_xyz.mean(axis=0)
+            self.tree = cKDTree(plane_xyz - self.origin)
+            self.in_reach = np.zeros(len(plane_xyz), dtype=bool)
 
     def normal(self, local: np.ndarray, centroid: np.ndarray, fallback: np.ndarray) -> np.ndarray:
         """Normal of the surface within :data:`SURFACE_RADIUS` of the crack's points ``local``
@@ -246,6 +267,20 @@ class _Lift:
         nearest = self.tree.query(trace, k=k)[1].reshape(len(trace), k)
         up = np.median(self.height[nearest], axis=1)
         return self.centroid + trace @ self.in_plane.T + np.outer(up, self.normal)
+
+
+def plane_choice(n_surface: int) -> np.ndarray | None:
+    """Positions (sorted) of the surface points the planes use when there are more than
+    :data:`MAX_SURFACE` (a seeded choice); None: all of them."""
+    if n_surface <= MAX_SURFACE:  # a plane needs hundreds of points, not millions
+        return None
+    return np.sort(np.random.default_rng(0).choice(n_surface, MAX_SURFACE, replace=False))
+
+
+def plane_points(surface_xyz: np.ndarray, n_surface: int) -> np.ndarray:
+    """The surface points the planes use, of :func:`plane_choice`."""
+    keep = plane_choice(n_surface)
+    return surface_xyz if keep is None else surface_xyz[keep]
 
 
 def _measure_one(

@@ -46,11 +46,11 @@ from pointcrack3d.model.file import ModelBundle
 DESCRIPTOR_HALO = 0.15
 #: Memory of the process before any block: Python, PyTorch, the model (measured:
 #: ``python benchmarks/stream.py``).
-BASE_BYTES = 600 * 2**20
+BASE_BYTES = 500 * 2**20
 #: Peak memory per point of a block's region while it runs (measured, as above).
-BLOCK_BYTES_PER_POINT = 400
+BLOCK_BYTES_PER_POINT = 300
 #: Peak memory per point of a whole-scan run (measured, as above).
-WHOLE_BYTES_PER_POINT = 220
+WHOLE_BYTES_PER_POINT = 300
 #: Default ``--memory-limit``: a laptop's share.
 DEFAULT_MEMORY_LIMIT = 4 * 2**30
 
@@ -313,7 +313,7 @@ def detect_file(
     from pointcrack3d.io.chunks import CHUNK_POINTS, ChunkReader, ChunkWriter
     from pointcrack3d.io.las import LasSummary
     from pointcrack3d.io.traces import write_dxf, write_geojson
-    from pointcrack3d.measure import SurfaceCells, measure_cracks, write_crack_table
+    from pointcrack3d.measure import SurfaceCells, write_crack_table
 
     if getattr(bundle.model, "pointwise", False):
         raise ConfigError("detection by blocks runs network models; a baseline runs whole scans")
@@ -494,7 +494,7 @@ def detect_file(
         cells = SurfaceCells(cand_xyz[cracked])
         writer = ChunkWriter(outputs["cloud"], found.n, summary, overwrite=overwrite,
                              format=output_format)  # fmt: skip
-        surface = []
+        store = _SurfaceStore(scratch)
         done = 0
         try:
             for chunk in reader:
@@ -507,7 +507,7 @@ def detect_file(
                 finite = np.isfinite(chunk.xyz).all(axis=1)
                 pick = finite & (chunk_ids == 0)
                 pick[pick] = cells.near(chunk.xyz[pick])
-                surface.append(chunk.xyz[pick])
+                store.add(chunk.xyz[pick])
                 done += n
             writer.close()
         except BaseException:
@@ -515,8 +515,7 @@ def detect_file(
             raise
         clock["write"] += time.perf_counter() - t0
         t0 = time.perf_counter()
-        surface_xyz = np.concatenate(surface) if surface else np.zeros((0, 3))
-        cracks = measure_cracks(cand_xyz, crack_ids, cand_prob, surface_xyz=surface_xyz)
+        cracks = measure_by_region(cand_xyz, crack_ids, cand_prob, store)
         clock["measure"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         write_crack_table(cracks, outputs["csv"], outputs["json"], overwrite=overwrite)
@@ -529,6 +528,120 @@ def detect_file(
         shutil.rmtree(scratch, ignore_errors=True)
     return StreamResult(cracks, params, found.n, found.n - found.n_finite, len(blocks),
                         side * s, clock)  # fmt: skip
+
+
+class _SurfaceStore:
+    """The surface points near the cracks, in files of a folder by cells of :attr:`CELL`
+    metres, each with its place in scan order (its ordinal)."""
+
+    CELL = 1.0
+    KEEP = 16  # cells held in memory at once
+
+    def __init__(self, folder: Path) -> None:
+        self.folder, self.count = folder, 0
+        self.low = np.full(3, np.inf)
+        self.cells: set[tuple] = set()
+        self._cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+    def _path(self, key: tuple, what: str) -> Path:
+        return self.folder / f"surface_{key[0]}_{key[1]}_{key[2]}.{what}"
+
+    def add(self, xyz: np.ndarray) -> None:
+        """Append surface points, in scan order."""
+        if not len(xyz):
+            return
+        ordinal = self.count + np.arange(len(xyz), dtype=np.int64)
+        self.count += len(xyz)
+        self.low = np.minimum(self.low, xyz.min(axis=0))
+        keys = np.floor(xyz / self.CELL).astype(np.int64)
+        order = np.lexsort(keys.T[::-1])
+        cuts = np.flatnonzero((np.diff(keys[order], axis=0) != 0).any(axis=1)) + 1
+        for part in np.split(order, cuts):
+            key = tuple(int(v) for v in keys[part[0]])
+            self.cells.add(key)
+            with open(self._path(key, "ord"), "ab") as f:
+                ordinal[part].tofile(f)
+            with open(self._path(key, "xyz"), "ab") as f:
+                np.ascontiguousarray(xyz[part]).tofile(f)
+
+    def _load(self, key: tuple) -> tuple[np.ndarray, np.ndarray]:
+        if key not in self._cache:
+            if len(self._cache) >= self.KEEP:
+                self._cache.pop(next(iter(self._cache)))
+            self._cache[key] = (
+                np.fromfile(self._path(key, "ord"), dtype=np.int64),
+                np.fromfile(self._path(key, "xyz"), dtype=np.float64).reshape(-1, 3),
+            )
+        return self._cache[key]
+
+    def box(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+        """The points within ``[lo, hi]``, in scan order."""
+        k0 = np.floor(lo / self.CELL).astype(np.int64)
+        k1 = np.floor(hi / self.CELL).astype(np.int64)
+        ords, pts = [], []
+        for key in self.cells:
+            if all(k0[a] <= key[a] <= k1[a] for a in range(3)):
+                o, p = self._load(key)
+                inside = ((p >= lo) & (p <= hi)).all(axis=1)
+                ords.append(o[inside])
+                pts.append(p[inside])
+        if not ords:
+            return np.zeros((0, 3))
+        order = np.argsort(np.concatenate(ords), kind="stable")
+        return np.concatenate(pts)[order]
+
+    def take(self, ordinals: np.ndarray | None) -> np.ndarray:
+        """The points at ``ordinals`` (sorted; None: all), in scan order."""
+        ords, pts = [], []
+        for key in sorted(self.cells):
+            o = np.fromfile(self._path(key, "ord"), dtype=np.int64)
+            keep = np.ones(o.size, bool) if ordinals is None else np.isin(o, ordinals)
+            ords.append(o[keep])
+            pts.append(np.fromfile(self._path(key, "xyz"), dtype=np.float64).reshape(-1, 3)[keep])
+        if not ords:
+            return np.zeros((0, 3))
+        order = np.argsort(np.concatenate(ords), kind="stable")
+        return np.concatenate(pts)[order]
+
+
+def measure_by_region(
+    cand_xyz: np.ndarray, crack_ids: np.ndarray, cand_prob: np.ndarray, store: _SurfaceStore
+) -> list:
+    """:func:`~pointcrack3d.measure.measure_cracks` of the crack points (in scan order) with the
+    surface of ``store``, each crack with only the surface and crack points around it: the
+    same rows, in memory that holds one crack's surroundings, not the whole surface."""
+    from pointcrack3d.measure import LIP_CELL, LIP_REACH, _measure_one, _Surroundings, plane_choice
+
+    cracked = crack_ids > 0
+    cx, cid = cand_xyz[cracked], crack_ids[cracked]
+    cp = np.asarray(cand_prob[cracked], dtype=np.float64)
+    if not cx.shape[0]:
+        return []
+    env = _Surroundings.__new__(_Surroundings)
+    env.lip_reach = LIP_REACH
+    env.set_planes(store.take(plane_choice(store.count)))
+    low = np.minimum(store.low, cx.min(axis=0))
+    margin = (math.ceil(LIP_REACH * math.sqrt(2.0) / LIP_CELL) + 1) * LIP_CELL
+    keys = np.floor(cx / store.CELL).astype(np.int64)
+    by_cell: dict[tuple, list] = {}
+    for key, i in zip(map(tuple, keys), range(len(cx)), strict=True):
+        by_cell.setdefault(key, []).append(i)
+    by_cell = {k: np.array(v, np.int64) for k, v in by_cell.items()}
+    order = np.argsort(cid, kind="stable")
+    ids, starts = np.unique(cid[order], return_index=True)
+    ends = np.append(starts[1:], order.size)
+    rows = []
+    for c, s0, s1 in zip(ids, starts, ends, strict=True):
+        idx = order[s0:s1]
+        pts = cx[idx]
+        lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
+        k0, k1 = np.floor(lo / store.CELL), np.floor(hi / store.CELL)
+        near = [v for k, v in by_cell.items() if all(k0[a] <= k[a] <= k1[a] for a in range(3))]
+        near = np.sort(np.concatenate(near))
+        near = near[((cx[near] >= lo) & (cx[near] <= hi)).all(axis=1)]
+        env.set_lips(store.box(lo, hi), cx[near], cid[near], low=low, any_surface=store.count > 0)
+        rows.append(_measure_one(int(c), pts, cp[idx], env))
+    return rows
 
 
 def _robust_sample() -> int:
