@@ -74,3 +74,4 @@ synth:
   survey_offset: []
   orientation: []
   width_range: []
+  panels: 1

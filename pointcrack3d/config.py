@@ -182,6 +182,7 @@ _RULES: dict[tuple[str, str], tuple[Any, str]] = {
     ("detect", "batch_size"): (lambda v: v >= 1, ">= 1"),
     ("detect", "device"): (lambda v: v in ("cpu", "cuda", "auto"), "cpu, cuda or auto"),
     ("synth", "seed"): (lambda v: v >= 0, ">= 0"),  # the recipe checks the others
+    ("synth", "panels"): (lambda v: v >= 1, ">= 1"),
 }
 
 
@@ -361,6 +362,9 @@ class SynthConfig:
         survey_offset: (x, y, z) added to every coordinate (empty = none).
         orientation: (yaw_deg, tilt_deg) of the rock (empty = drawn from the seed).
         width_range: (min, max) crack opening in metres (empty = preset, 0.005..0.35).
+        panels: Scenes of this preset set side by side, seeds ``seed`` on, written a panel at
+            a time (:mod:`pointcrack3d.synth.panels`: a large scan without a whole-scan array
+            in memory).
     """
 
     preset: str = "tiny"
@@ -373,6 +377,7 @@ class SynthConfig:
     survey_offset: tuple[float, ...] = ()
     orientation: tuple[float, ...] = ()
     width_range: tuple[float, ...] = ()
+    panels: int = 1
 
     def __post_init__(self) -> None:
         _check_stage(self, "synth")

@@ -79,3 +79,32 @@ def test_synth_widths_bound_every_crack_and_are_recorded(tmp_path, capsys):
         assert main(["synth", str(tmp_path / "bad.npz"), "--widths", bad]) in (1, 2)
         assert "width" in capsys.readouterr().err
     assert not (tmp_path / "bad.npz").exists()
+
+
+def test_synth_panels_are_the_scenes_side_by_side(tmp_path):
+    out = tmp_path / "big.laz"
+    assert main(["synth", str(out), "--seed", "3", "--panels", "3"]) == 0
+    scenes = [make_scene("tiny", s) for s in (3, 4, 5)]
+    cloud = read_cloud(out)
+    assert len(cloud) == sum(len(s.cloud) for s in scenes)
+    lo = 0
+    shifts = []
+    for scene in scenes:
+        part = slice(lo, lo + len(scene.cloud))
+        delta = cloud.xyz[part] - scene.cloud.xyz
+        # each panel is its own scene moved along x only (to LAS's millimetres)
+        np.testing.assert_allclose(delta[:, 1:], 0, atol=1e-3)
+        assert np.ptp(delta[:, 0]) < 2e-3
+        shifts.append(float(delta[:, 0].mean()))
+        np.testing.assert_array_equal(cloud.labels[part], scene.cloud.labels)
+        lo += len(scene.cloud)
+    assert abs(shifts[0]) < 1e-3 and shifts[0] < shifts[1] < shifts[2]
+    # the panels do not overlap, and crack ids run on from panel to panel
+    n_cracks = [len(s.cracks) for s in scenes]
+    assert set(np.unique(cloud.instance)) == set(range(sum(n_cracks) + 1))
+    rows = list(csv.DictReader(open(tmp_path / "big.truth.cracks.csv", newline="")))
+    assert [int(r["id"]) for r in rows] == list(range(1, sum(n_cracks) + 1))
+    second = [c.n_points for c in scenes[1].cracks]
+    assert [int(r["n_points"]) for r in rows[n_cracks[0] : n_cracks[0] + n_cracks[1]]] == second
+    config = yaml.safe_load((tmp_path / "big.synth.yaml").read_text())
+    assert config["panels"] == 3

@@ -9,7 +9,8 @@ from hypothesis import strategies as st
 
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.io import read_cloud, write_cloud
-from pointcrack3d.io.chunks import ChunkReader, ChunkWriter, _concatenate, point_count
+from pointcrack3d.cloud import concatenate
+from pointcrack3d.io.chunks import ChunkReader, ChunkWriter, point_count
 from pointcrack3d.io.las import LasSummary
 
 
@@ -57,7 +58,7 @@ def test_chunks_read_as_the_whole_file(tmp_path_factory, seed, n, chunk, suffix,
     np.testing.assert_array_equal(seen, whole.xyz)
     parts = list(reader)
     assert all(len(p) <= chunk for p in parts)
-    _same(_concatenate(parts), whole)
+    _same(concatenate(parts), whole)
 
 
 @settings(max_examples=20, deadline=None)

@@ -137,6 +137,14 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     tables = [Path(f"{stem}.truth.cracks.csv"), Path(f"{stem}.truth.cracks.json")]
     resolved = Path(f"{stem}.synth.yaml")
     check_outputs([out, *tables, resolved], args.overwrite)  # before simulating
+    if config.panels > 1:
+        from pointcrack3d.synth.panels import write_panels
+
+        n, n_crack, k = write_panels(config, config.panels, out, tables, overwrite=True)
+        save_config(config, resolved)
+        print(f"wrote {n} points ({n_crack} crack points, {k} cracks, {config.panels} panels) "
+              f"to {out}; crack table {tables[0]}")  # fmt: skip
+        return 0
     scene = scene_from_config(config)
     write_cloud(scene.cloud, out, overwrite=True)
     write_crack_truth(scene, tables[0], tables[1], overwrite=True)
@@ -163,6 +171,7 @@ def add_parsers(sub) -> None:
     add_config_option(synth, "synth.n_cracks", "--cracks", metavar="N")
     add_config_option(synth, "synth.spacing", metavar="M")
     add_config_option(synth, "synth.width_range", "--widths", metavar="MIN,MAX")
+    add_config_option(synth, "synth.panels", metavar="N")
     default = ",".join(f"{v:g}" for v in DEFAULT_SURVEY_OFFSET)
     synth.add_argument(
         "--survey-offset",

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from pointcrack3d.cloud import PointCloud
+from pointcrack3d.cloud import PointCloud, concatenate
 from pointcrack3d.errors import BadInputError
 from pointcrack3d.io._common import assemble, check_input_path, read_labels_file
 
@@ -266,7 +266,7 @@ class ChunkWriter:
         if self._las is not None:
             self._las.close()
         if self.format not in ("ply", "las", "laz"):
-            whole = _concatenate(self._parts)
+            whole = concatenate(self._parts)
             write_cloud(whole, self._tmp, overwrite=True, format=self.format)
         elif self.written == 0:
             raise BadInputError(self.path, "no points to write")
@@ -281,16 +281,3 @@ class ChunkWriter:
                     handle.close()
         self._file = self._las = None
         self._stack.__exit__(RuntimeError, RuntimeError("aborted"), None)
-
-
-def _concatenate(parts: list[PointCloud]) -> PointCloud:
-    first = parts[0]
-
-    def cat(name: str) -> np.ndarray | None:
-        values = [getattr(p, name) for p in parts]
-        return None if values[0] is None else np.concatenate(values)
-
-    fields = {k: np.concatenate([p.fields[k] for p in parts]) for k in first.fields}
-    return PointCloud(xyz=cat("xyz"), rgb=cat("rgb"), intensity=cat("intensity"),
-                      labels=cat("labels"), instance=cat("instance"), fields=fields,
-                      meta=dict(first.meta))  # fmt: skip

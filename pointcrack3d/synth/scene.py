@@ -437,7 +437,9 @@ def make_scene(preset: str = "tiny", seed: int = 0, **overrides: Any) -> Scene:
 def scene_from_config(config: Any) -> Scene:
     """:func:`make_scene` driven by a :class:`pointcrack3d.config.SynthConfig`."""
     overrides = {
-        f.name: getattr(config, f.name) for f in fields(config) if f.name not in ("preset", "seed")
+        f.name: getattr(config, f.name)
+        for f in fields(config)
+        if f.name not in ("preset", "seed", "panels")
     }
     return make_scene(config.preset, config.seed, **overrides)
 
@@ -464,9 +466,23 @@ def write_crack_truth(
     Returns:
         The paths written.
     """
+    return write_truth_rows(
+        scene.crack_table(), scene.cracks, scene.meta, csv_path, json_path, overwrite=overwrite
+    )
+
+
+def write_truth_rows(
+    rows: list[dict],
+    cracks: list[CrackTruth],
+    meta: dict,
+    csv_path: str | Path,
+    json_path: str | Path | None = None,
+    *,
+    overwrite: bool = False,
+) -> list[Path]:
+    """:func:`write_crack_truth` of table ``rows`` and their ``cracks`` (one each)."""
     from pointcrack3d.io.atomic import atomic_path
 
-    rows = scene.crack_table()
     columns = (
         list(rows[0]) if rows else ["id", "n_points", "length_m", "width_max_m", "width_mean_m"]
     )
@@ -479,7 +495,7 @@ def write_crack_truth(
     written.append(Path(csv_path))
     if json_path is not None:
         doc = {
-            "meta": _plain(scene.meta),
+            "meta": _plain(meta),
             "cracks": [
                 {
                     **row,
@@ -488,7 +504,7 @@ def write_crack_truth(
                     "branches": [b.tolist() for b in c.branches],
                     "branch_widths": [w.tolist() for w in c.branch_widths],
                 }
-                for row, c in zip(rows, scene.cracks, strict=True)
+                for row, c in zip(rows, cracks, strict=True)
             ],
         }
         with atomic_path(json_path, overwrite=overwrite) as tmp:
