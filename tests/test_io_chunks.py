@@ -7,9 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from pointcrack3d.cloud import PointCloud
+from pointcrack3d.cloud import PointCloud, concatenate
 from pointcrack3d.io import read_cloud, write_cloud
-from pointcrack3d.cloud import concatenate
 from pointcrack3d.io.chunks import ChunkReader, ChunkWriter, point_count
 from pointcrack3d.io.las import LasSummary
 
