@@ -364,6 +364,7 @@ def detect_file(
             raise ConfigError(f"--block-size must be > 0 metres, got {block_size!r}")
         side = max(1, int(round(block_size / s)))
     grid = BlockGrid(anchor, s, side, reach, halo)
+    copies = math.ceil((1 + 2 * grid.ext / side)) ** 3  # most blocks a point's region is in
     clock["read"] += time.perf_counter() - t0
 
     need_rgb = "rgb" in features
@@ -392,8 +393,12 @@ def detect_file(
                 if values is not None and name in features:
                     at = np.flatnonzero((finite_done + np.arange(len(part))) % step == 0)
                     samples[name].append(np.asarray(values[at]).reshape(len(at), -1))
-            point, block = grid.regions(grid.cubes(part.xyz))
-            buckets.add(block, index[point], part.subset(point))
+            # a point goes to up to `copies` blocks: bucket a slice at a time, so the (point,
+            # block) pairs take no more memory than the chunk itself
+            for lo in range(0, len(part), max(1, chunk_points // copies)):
+                piece = slice(lo, lo + max(1, chunk_points // copies))
+                point, block = grid.regions(grid.cubes(part.xyz[piece]))
+                buckets.add(block, index[piece][point], part.subset(piece).subset(point))
             done += len(chunk)
             finite_done += len(part)
         stats = {k: robust_stats(np.concatenate(v), sample=0) for k, v in samples.items() if v}
