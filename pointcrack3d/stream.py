@@ -615,7 +615,14 @@ def measure_by_region(
     """:func:`~pointcrack3d.measure.measure_cracks` of the crack points (in scan order) with the
     surface of ``store``, each crack with only the surface and crack points around it: the
     same rows, in memory that holds one crack's surroundings, not the whole surface."""
-    from pointcrack3d.measure import LIP_CELL, LIP_REACH, _measure_one, _Surroundings, plane_choice
+    from pointcrack3d.measure import (
+        LIP_CELL,
+        LIP_REACH,
+        SurfaceCells,
+        _measure_one,
+        _Surroundings,
+        plane_choice,
+    )
 
     cracked = crack_ids > 0
     cx, cid = cand_xyz[cracked], crack_ids[cracked]
@@ -643,8 +650,12 @@ def measure_by_region(
         k0, k1 = np.floor(lo / store.CELL), np.floor(hi / store.CELL)
         near = [v for k, v in by_cell.items() if all(k0[a] <= k[a] <= k1[a] for a in range(3))]
         near = np.sort(np.concatenate(near))
-        near = near[((cx[near] >= lo) & (cx[near] <= hi)).all(axis=1)]
-        env.set_lips(store.box(lo, hi), cx[near], cid[near], low=low, any_surface=store.count > 0)
+        # the points within `margin` of the crack's (a band along it, not its whole box)
+        band = SurfaceCells(pts, margin)
+        near = near[band.near(cx[near])]
+        surface = store.box(lo, hi)
+        surface = surface[band.near(surface)]
+        env.set_lips(surface, cx[near], cid[near], low=low, any_surface=store.count > 0)
         rows.append(_measure_one(int(c), pts, cp[idx], env))
     return rows
 

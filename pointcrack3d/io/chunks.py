@@ -2,7 +2,7 @@
 
 Detection by blocks (:mod:`pointcrack3d.stream`) reads a scan more than once in chunks and
 writes its labelled copy chunk by chunk, so its memory does not grow with the scan. LAS / LAZ
-(laspy's chunked reader and writer) and binary PLY (memory-mapped) are read in chunks; the
+(laspy's chunked reader and writer) and binary PLY are read in chunks; the
 other formats are read whole and handed out in chunks. PLY and LAS / LAZ are written in
 chunks; the other formats are gathered and written whole at the end. Each chunk is the
 :class:`~pointcrack3d.cloud.PointCloud` :func:`~pointcrack3d.io.read_cloud` would give for
@@ -108,11 +108,18 @@ class ChunkReader:
         self._ply = (offset, dtype, vertices[0])
         self.kind = "ply"
 
-    def _ply_body(self) -> np.ndarray:
+    def _ply_chunks(self) -> Iterator[np.ndarray]:
+        """The vertex records, a chunk at a time (read, not memory-mapped: mapped pages
+        would count as the process's memory)."""
         offset, dtype, _ = self._ply
-        if self.n == 0:
-            return np.zeros(0, dtype)
-        return np.memmap(self.path, dtype=dtype, mode="r", offset=offset, shape=(self.n,))
+        with open(self.path, "rb") as f:
+            for lo in range(0, self.n, self.chunk_points):
+                f.seek(offset + lo * dtype.itemsize)
+                count = min(self.chunk_points, self.n - lo)
+                body = np.fromfile(f, dtype=dtype, count=count)
+                if body.shape[0] != count:  # pragma: no cover - the size was checked
+                    raise BadInputError(self.path, "truncated PLY body")
+                yield body
 
     def _raw(self) -> Iterator[tuple]:
         """(xyz, raw rgb or None, columns) per chunk, in file order."""
@@ -120,9 +127,8 @@ class ChunkReader:
             from pointcrack3d.io._common import BLUE_NAMES, GREEN_NAMES, RED_NAMES, _find
             from pointcrack3d.io.ply import body_columns
 
-            body = self._ply_body()
-            for lo in range(0, self.n, self.chunk_points):
-                columns = body_columns(np.array(body[lo : lo + self.chunk_points]))
+            for body in self._ply_chunks():
+                columns = body_columns(body)
                 keys = [_find(columns, names) for names in (RED_NAMES, GREEN_NAMES, BLUE_NAMES)]
                 rgb = None if None in keys else np.column_stack([columns[k] for k in keys])
                 yield None, rgb, columns
