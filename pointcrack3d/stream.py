@@ -364,7 +364,7 @@ def detect_file(
             raise ConfigError(f"--block-size must be > 0 metres, got {block_size!r}")
         side = max(1, int(round(block_size / s)))
     grid = BlockGrid(anchor, s, side, reach, halo)
-    copies = math.ceil((1 + 2 * grid.ext / side)) ** 3  # most blocks a point's region is in
+    copies = math.ceil(1 + 2 * grid.ext / side) ** 3  # most blocks a point's region is in
     clock["read"] += time.perf_counter() - t0
 
     need_rgb = "rgb" in features
