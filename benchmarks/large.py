@@ -1,6 +1,6 @@
 """A scan larger than memory: detection block by block of a simulated LAZ, peak memory bounded.
 
-    python benchmarks/large.py                    # 10 panels of the `benchmark` preset, ~100 M points
+    python benchmarks/large.py                 # 10 `benchmark` panels, ~100 M points
     python benchmarks/large.py --panels 2 --limit 2GB
 
 The scan is simulated a panel at a time (``pointcrack3d synth --panels N``, cached under
