@@ -48,7 +48,7 @@ DESCRIPTOR_HALO = 0.15
 #: ``python benchmarks/stream.py``).
 BASE_BYTES = 500 * 2**20
 #: Peak memory per point of a block's region while it runs (measured, as above).
-BLOCK_BYTES_PER_POINT = 300
+BLOCK_BYTES_PER_POINT = 400
 #: Peak memory per point of a whole-scan run (measured, as above).
 WHOLE_BYTES_PER_POINT = 300
 #: Default ``--memory-limit``: a laptop's share.
@@ -346,7 +346,7 @@ def detect_file(
     shift = np.round(anchor / s).astype(np.int64)
     counts = {tuple(np.array(k) - shift): v for k, v in found.cubes.items()}
     _, worst_one = _worst(counts, grid)
-    need = BASE_BYTES + BLOCK_BYTES_PER_POINT * worst_one
+    need = BASE_BYTES + 2 * BLOCK_BYTES_PER_POINT * worst_one
     if block_size is None:
         if memory_limit < need:
             raise ConfigError(
@@ -354,7 +354,10 @@ def detect_file(
                 f"here (about {_size(need)}: {_size(BASE_BYTES)} for the model and "
                 f"{worst_one:,} points); give at least {_size(need * 1.2)}"
             )
-        side = plan_side(counts, grid, (memory_limit - BASE_BYTES) // BLOCK_BYTES_PER_POINT)
+        # a block takes at most half of the memory above the base: the other half is for the
+        # crack candidates, their clustering and the measurement of the largest crack
+        budget = (memory_limit - BASE_BYTES) // 2 // BLOCK_BYTES_PER_POINT
+        side = plan_side(counts, grid, max(budget, worst_one))
         if client is not None:  # enough blocks to keep every worker busy
             n_workers = max(1, len(client.scheduler_info().get("workers", {})))
             while side > 1 and _n_blocks(counts, side) < 2 * n_workers:
@@ -481,6 +484,7 @@ def detect_file(
             for message in check.messages():
                 warnings.warn(f"{path}: {message}", RuntimeWarning, stacklevel=2)
 
+        _release_memory()
         t0 = time.perf_counter()
         cand_index = np.concatenate(cand_index) if cand_index else np.zeros(0, np.int64)
         order = np.argsort(cand_index, kind="stable")
@@ -519,6 +523,7 @@ def detect_file(
             writer.abort()
             raise
         clock["write"] += time.perf_counter() - t0
+        _release_memory()
         t0 = time.perf_counter()
         cracks = measure_by_region(cand_xyz, crack_ids, cand_prob, store)
         clock["measure"] += time.perf_counter() - t0
@@ -540,7 +545,7 @@ class _SurfaceStore:
     metres, each with its place in scan order (its ordinal)."""
 
     CELL = 1.0
-    KEEP = 16  # cells held in memory at once
+    KEEP = 4  # cells held in memory at once
 
     def __init__(self, folder: Path) -> None:
         self.folder, self.count = folder, 0
@@ -658,6 +663,19 @@ def measure_by_region(
         env.set_lips(surface, cx[near], cid[near], low=low, any_surface=store.count > 0)
         rows.append(_measure_one(int(c), pts, cp[idx], env))
     return rows
+
+
+def _release_memory() -> None:
+    """Hand the heap's free pages back to the system (glibc keeps what a block's arrays freed,
+    and it would count against the limit in the stages after); a no-op elsewhere."""
+    import ctypes
+    import gc
+
+    gc.collect()
+    try:
+        ctypes.CDLL("libc.so.6").malloc_trim(0)
+    except (OSError, AttributeError):  # not glibc
+        pass
 
 
 def _robust_sample() -> int:
