@@ -122,8 +122,15 @@ def test_dask_local_cluster_equals_one_process(tmp_path):
     try:
         assert len(client.scheduler_info()["workers"]) == 2
         many, got_many = _blocks(path, bundle, tmp_path / "many", 0.5, client=client)
+        # --dask ADDRESS: a client of a running scheduler, here the local cluster's
+        remote = dask_client(client.scheduler.address, None)
+        try:
+            _, got_remote = _blocks(path, bundle, tmp_path / "remote", 0.5, client=remote)
+        finally:
+            remote.close()
     finally:
         client.close()
+    np.testing.assert_array_equal(got_remote.fields["crack_id"], got_one.fields["crack_id"])
     np.testing.assert_allclose(got_many.fields["crack_prob"], got_one.fields["crack_prob"],
                                rtol=0, atol=1e-6)  # fmt: skip
     np.testing.assert_array_equal(got_many.fields["crack_id"], got_one.fields["crack_id"])
