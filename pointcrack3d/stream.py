@@ -346,7 +346,7 @@ def detect_file(
     shift = np.round(anchor / s).astype(np.int64)
     counts = {tuple(np.array(k) - shift): v for k, v in found.cubes.items()}
     _, worst_one = _worst(counts, grid)
-    need = BASE_BYTES + 2 * BLOCK_BYTES_PER_POINT * worst_one
+    need = BASE_BYTES + BLOCK_BYTES_PER_POINT * worst_one
     if block_size is None:
         if memory_limit < need:
             raise ConfigError(
@@ -354,9 +354,7 @@ def detect_file(
                 f"here (about {_size(need)}: {_size(BASE_BYTES)} for the model and "
                 f"{worst_one:,} points); give at least {_size(need * 1.2)}"
             )
-        # a block takes at most half of the memory above the base: the other half is for the
-        # crack candidates, their clustering and the measurement of the largest crack
-        budget = (memory_limit - BASE_BYTES) // 2 // BLOCK_BYTES_PER_POINT
+        budget = (memory_limit - BASE_BYTES) // BLOCK_BYTES_PER_POINT
         side = plan_side(counts, grid, max(budget, worst_one))
         if client is not None:  # enough blocks to keep every worker busy
             n_workers = max(1, len(client.scheduler_info().get("workers", {})))
