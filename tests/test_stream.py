@@ -194,3 +194,11 @@ def test_block_regions_match_a_brute_force_reference(cubes, side, reach, halo):
                     if ((b * side - ext <= c) & (c < (b + 1) * side + ext)).all():
                         want.add((p, (bx, by, bz)))
     assert got == want
+
+
+def test_batch_size_defaults_by_device():
+    from pointcrack3d.detect import batch_size_for
+
+    assert batch_size_for(None, torch.device("cpu")) == 8
+    assert batch_size_for(None, torch.device("cuda")) == 64
+    assert batch_size_for(3, torch.device("cuda")) == 3
