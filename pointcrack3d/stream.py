@@ -638,10 +638,9 @@ def measure_by_region(
     low = np.minimum(store.low, cx.min(axis=0))
     margin = (math.ceil(LIP_REACH * math.sqrt(2.0) / LIP_CELL) + 1) * LIP_CELL
     keys = np.floor(cx / store.CELL).astype(np.int64)
-    by_cell: dict[tuple, list] = {}
-    for key, i in zip(map(tuple, keys), range(len(cx)), strict=True):
-        by_cell.setdefault(key, []).append(i)
-    by_cell = {k: np.array(v, np.int64) for k, v in by_cell.items()}
+    by_key = np.lexsort(keys.T[::-1])
+    cuts = np.flatnonzero((np.diff(keys[by_key], axis=0) != 0).any(axis=1)) + 1
+    by_cell = {tuple(int(v) for v in keys[part[0]]): part for part in np.split(by_key, cuts)}
     order = np.argsort(cid, kind="stable")
     ids, starts = np.unique(cid[order], return_index=True)
     ends = np.append(starts[1:], order.size)
