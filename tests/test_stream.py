@@ -202,3 +202,21 @@ def test_batch_size_defaults_by_device():
     assert batch_size_for(None, torch.device("cpu")) == 8
     assert batch_size_for(None, torch.device("cuda")) == 64
     assert batch_size_for(3, torch.device("cuda")) == 3
+
+
+def test_cli_runs_blocks_when_the_scan_would_pass_the_limit(tmp_path, scene_cloud, monkeypatch,
+                                                            capsys):  # fmt: skip
+    import pointcrack3d.stream as stream
+    from pointcrack3d.cli import main
+
+    path = write_cloud(scene_cloud, tmp_path / "scan.ply")
+    assert main(["detect", str(path), "-o", str(tmp_path / "whole"), "--no-progress"]) == 0
+    assert "blocks of" not in capsys.readouterr().out
+    # a scan "used to fit": make its whole-scan estimate pass the limit
+    monkeypatch.setattr(stream, "WHOLE_BYTES_PER_POINT", 10**6)
+    args = ["detect", str(path), "-o", str(tmp_path / "blocks"), "--no-progress",
+            "--memory-limit", "2GB"]  # fmt: skip
+    assert main(args) == 0
+    assert "blocks of" in capsys.readouterr().out
+    for name in ("scan.cracks.ply", "scan.cracks.csv", "scan.cracks.geojson"):
+        assert (tmp_path / "whole" / name).read_bytes() == (tmp_path / "blocks" / name).read_bytes()
