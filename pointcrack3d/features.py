@@ -80,9 +80,27 @@ DESCRIPTOR_NAMES = tuple(
 _CHUNK = 65536
 
 
-def _query(tree, pts: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    dist, idx = tree.query(pts, k=k)
-    return np.asarray(dist).reshape(len(pts), k), np.asarray(idx, np.int64).reshape(len(pts), k)
+#: Neighbours asked for beyond the k needed, so that points tied in distance with the k-th
+#: are all seen and the tie goes to the lower index.
+TIE_EXTRA = 16
+
+
+def _query(
+    tree, pts: np.ndarray, k: int, n_pool: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The ``k`` nearest pool points of ``pts``, nearest first. With ``n_pool``, points at
+    equal distances come in index order (scans rounded to the millimetre hold many such ties,
+    which a k-d tree otherwise breaks by its own build; a block of a scan then differs from the
+    whole scan)."""
+    m = k if n_pool is None else min(k + TIE_EXTRA, n_pool)
+    dist, idx = tree.query(pts, k=m)
+    dist = np.asarray(dist).reshape(len(pts), m)
+    idx = np.asarray(idx, np.int64).reshape(len(pts), m)
+    if m > k or n_pool is not None:
+        order = np.lexsort((idx, dist), axis=-1)[:, :k]
+        dist = np.take_along_axis(dist, order, axis=1)
+        idx = np.take_along_axis(idx, order, axis=1)
+    return dist, idx
 
 
 @numba.njit(cache=True, parallel=True)
@@ -236,7 +254,7 @@ class LocalShape:
         for lo in range(0, index.size, chunk):
             sel = index[lo : lo + chunk]
             pts = self._query_xyz[sel]
-            dist, idx = _query(self._tree, pts, k_max)
+            dist, idx = _query(self._tree, pts, k_max, n)
             block = np.empty((len(sel), 3 * len(SCALES)))
             _shape_kernel(self._local, pts, idx, ks, block)
             # The point's own spacing: the distance to its 8th neighbour besides itself, the

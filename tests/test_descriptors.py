@@ -201,3 +201,17 @@ def test_spacing_descriptors_do_not_depend_on_point_order() -> None:
     np.testing.assert_array_equal(shape.at(perm[:100]), got[perm[:100]])
     with pytest.raises(ValueError, match="spacing"):
         LocalShape(xyz, spacing=0.0)
+
+
+def test_descriptors_of_a_part_equal_the_whole_despite_tied_neighbours():
+    """On a millimetre grid many neighbours tie in distance; ties go to the lower index, so a
+    part of the cloud (as a block of a scan) gives the whole cloud's descriptors."""
+    g = np.arange(0, 0.3, 0.004)
+    x, y = np.meshgrid(g, g, indexing="ij")
+    xyz = np.column_stack([x.ravel(), y.ravel(), 0.001 * ((x + y).ravel() * 1000 % 3)])
+    lo = xyz.min(axis=0)
+    whole = LocalShape(xyz)
+    part = np.flatnonzero(xyz[:, 0] < 0.2)
+    inside = np.flatnonzero(xyz[part, 0] < 0.1)
+    got = LocalShape(xyz[part], None, origin=lo).at(inside)
+    np.testing.assert_array_equal(got, whole.at(part[inside]))
