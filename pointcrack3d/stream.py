@@ -18,9 +18,8 @@ whole-scan run clusters them, a third pass writes the labelled cloud chunk by ch
 gathers the surface near the cracks, and the cracks are measured. The result equals the
 whole-scan run's (:func:`pointcrack3d.detect.detect_cloud`): the same ``crack_prob`` (to
 float rounding of the mean over a point's tiles), the same crack ids and the same table,
-wherever every descriptor neighbourhood lies within the halo and no two neighbours of a point
-tie in distance (coordinates rounded to the millimetre tie often: the k-d tree of a block may
-then pick another of the tied points, and ``crack_prob`` near a block face moves a little).
+wherever every descriptor neighbourhood lies within the halo (ties in distance between
+neighbours go to the lower index, so a block and the whole scan choose alike).
 
 Memory holds one block (and, in the parent, the candidates and the surface near cracks), so
 the block side is chosen from ``memory_limit`` and the points per cube.
