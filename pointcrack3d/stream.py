@@ -278,8 +278,15 @@ def dask_client(address: str | None, workers: int | None):
             raise ConfigError(f"--dask {address}: cannot reach the scheduler ({exc})") from None
     if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
         raise ConfigError(f"--workers must be a whole number >= 1, got {workers!r}")
+    import os
+
+    environ = dict(os.environ)
     cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                            dashboard_address=None)  # fmt: skip
+    # Starting the workers sets OMP_NUM_THREADS=1 and the like in this process's environment
+    # too; put it back, so that what this process runs or starts afterwards is not changed.
+    os.environ.clear()
+    os.environ.update(environ)
     return Client(cluster)
 
 

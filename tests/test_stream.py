@@ -115,10 +115,14 @@ def test_dask_local_cluster_equals_one_process(tmp_path):
     pytest.importorskip("dask.distributed")
     from pointcrack3d.stream import dask_client
 
+    import os
+
     bundle, cloud = _dark_bundle(), _plane_with_line(offset=100.0)
     path = write_cloud(cloud, tmp_path / "scan.ply")
     one, got_one = _blocks(path, bundle, tmp_path / "one", 0.5)
+    environ = dict(os.environ)
     client = dask_client(None, 2)
+    assert dict(os.environ) == environ  # the workers' settings stay theirs
     try:
         assert len(client.scheduler_info()["workers"]) == 2
         many, got_many = _blocks(path, bundle, tmp_path / "many", 0.5, client=client)

@@ -303,8 +303,9 @@ def _add_detect(sub) -> None:
         "--memory-limit",
         default="4GB",
         metavar="SIZE",
-        help="peak memory to stay under, e.g. 4GB, 512MB (default 4GB): a scan "
-        "whose whole-scan run would need more is detected block by block",
+        help="memory for detection, e.g. 4GB, 512MB (default 4GB): a scan whose whole-scan "
+        "run would need more is detected block by block, blocks sized to it (clustering and "
+        "measuring after the blocks are not bounded by it)",
     )
     p.add_argument(
         "--block-size",
