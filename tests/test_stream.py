@@ -113,9 +113,9 @@ def test_blocks_keep_points_with_nan_coordinates(tmp_path):
 
 def test_dask_local_cluster_equals_one_process(tmp_path):
     pytest.importorskip("dask.distributed")
-    from pointcrack3d.stream import dask_client
-
     import os
+
+    from pointcrack3d.stream import dask_client
 
     bundle, cloud = _dark_bundle(), _plane_with_line(offset=100.0)
     path = write_cloud(cloud, tmp_path / "scan.ply")
