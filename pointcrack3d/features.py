@@ -347,6 +347,15 @@ def robust_scale(values: np.ndarray, sample: int = ROBUST_SAMPLE) -> np.ndarray:
     return robust_apply(values, robust_stats(values, sample))
 
 
+def missing_feature(path, name: str) -> BadInputError:
+    """The error for a scan without the colour or intensity a model needs."""
+    return BadInputError(
+        path,
+        f"the model needs feature '{name}' but the cloud has no {name}; use a scan with {name} "
+        "or a model trained without it",
+    )
+
+
 class CloudFeatures:
     """The raw per-point features beside xyz of one cloud, for any of its points on demand.
 
@@ -388,11 +397,7 @@ class CloudFeatures:
                 continue
             value = getattr(cloud, name)
             if value is None:
-                raise BadInputError(
-                    cloud.meta.get("path"),
-                    f"the model needs feature '{name}' but the cloud has no {name}; use a scan "
-                    f"with {name} or a model trained without it",
-                )
+                raise missing_feature(cloud.meta.get("path"), name)
             value = np.asarray(value).reshape(len(cloud), -1)
             if scan_scaling == "robust":
                 stats = robust_stats(value) if scan_stats is None else scan_stats[name]

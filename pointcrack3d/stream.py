@@ -317,7 +317,14 @@ def detect_file(
     """
     from pointcrack3d.cluster import cluster_cracks
     from pointcrack3d.detect import BlockContext, detection_params, with_descriptor_spacing
-    from pointcrack3d.features import FeatureNormalizer, RangeCheck, robust_stats
+    from pointcrack3d.features import (
+        ROBUST_SAMPLE,
+        FeatureNormalizer,
+        RangeCheck,
+        missing_feature,
+        robust_stats,
+    )
+    from pointcrack3d.io._common import refuse_nonfinite_las
     from pointcrack3d.io.chunks import CHUNK_POINTS, ChunkReader, ChunkWriter
     from pointcrack3d.io.las import LasSummary
     from pointcrack3d.io.traces import write_dxf, write_geojson
@@ -344,10 +351,8 @@ def detect_file(
     if found.n_finite == 0:
         raise BadInputError(path, "the cloud has no points with finite xyz")
     out_fmt = output_format or Path(outputs["cloud"]).suffix.lstrip(".")
-    if found.n > found.n_finite and out_fmt.lower() in ("las", "laz"):
-        raise BadInputError(outputs["cloud"], f"{found.n - found.n_finite} points have NaN or "
-                            "infinite coordinates, which LAS cannot store; write PLY, PCD, XYZ "
-                            "or NPZ")  # fmt: skip
+    if out_fmt.lower() in ("las", "laz"):
+        refuse_nonfinite_las(outputs["cloud"], found.n - found.n_finite)
     anchor = np.floor(found.lo / s) * s
     axis = int(np.argmax(found.hi - found.lo))
     grid = BlockGrid(anchor, s, 1, reach, halo)
@@ -384,7 +389,7 @@ def detect_file(
     try:
         t0 = time.perf_counter()
         buckets = _Buckets(scratch, need_rgb, need_intensity)
-        step = max(1, found.n_finite // _robust_sample())
+        step = max(1, found.n_finite // ROBUST_SAMPLE)
         samples: dict[str, list] = {"rgb": [], "intensity": []}
         summary = LasSummary()
         done = finite_done = 0
@@ -396,9 +401,7 @@ def detect_file(
             for name in ("rgb", "intensity"):
                 values = getattr(part, name)
                 if name in features and values is None:
-                    raise BadInputError(path, f"the model needs feature '{name}' but the cloud "
-                                        f"has no {name}; use a scan with {name} or a model "
-                                        "trained without it")  # fmt: skip
+                    raise missing_feature(path, name)
                 if values is not None and name in features:
                     at = np.flatnonzero((finite_done + np.arange(len(part))) % step == 0)
                     samples[name].append(np.asarray(values[at]).reshape(len(at), -1))
@@ -681,12 +684,6 @@ def _release_memory() -> None:
         ctypes.CDLL("libc.so.6").malloc_trim(0)
     except (OSError, AttributeError):  # not glibc
         pass
-
-
-def _robust_sample() -> int:
-    from pointcrack3d.features import ROBUST_SAMPLE
-
-    return ROBUST_SAMPLE
 
 
 def _worst(counts: dict, grid: BlockGrid) -> tuple[int, int]:

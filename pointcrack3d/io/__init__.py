@@ -39,7 +39,7 @@ import numpy as np
 
 from pointcrack3d.cloud import PointCloud, validate_cloud
 from pointcrack3d.errors import BadInputError
-from pointcrack3d.io._common import check_input_path, drop_nonfinite
+from pointcrack3d.io._common import check_input_path, drop_nonfinite, refuse_nonfinite_las
 from pointcrack3d.io.atomic import atomic_path
 
 #: Suffix -> format name.
@@ -148,13 +148,8 @@ def write_cloud(
     if fmt not in WRITE_FORMATS:
         raise BadInputError(path, f"cannot write {fmt} files; writable: {list(WRITE_FORMATS)}")
     validate_cloud(cloud, str(path), allow_nonfinite=True)
-    bad = int((~np.isfinite(cloud.xyz).all(axis=1)).sum()) if fmt in ("las", "laz") else 0
-    if bad:
-        raise BadInputError(
-            path,
-            f"{bad} points have NaN or infinite coordinates, which LAS cannot store; "
-            "write PLY, PCD, XYZ or NPZ",
-        )
+    if fmt in ("las", "laz"):
+        refuse_nonfinite_las(path, int((~np.isfinite(cloud.xyz).all(axis=1)).sum()))
     if fmt == "ply":
         from pointcrack3d.io.ply import write_ply as writer
     elif fmt in ("las", "laz"):

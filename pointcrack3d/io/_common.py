@@ -236,6 +236,17 @@ def finish(
     return cloud
 
 
+def refuse_nonfinite_las(path, n_bad: int) -> None:
+    """Refuse to write ``n_bad`` (> 0) points with NaN or infinite coordinates to LAS / LAZ,
+    whose coordinates are scaled integers."""
+    if n_bad:
+        raise BadInputError(
+            path,
+            f"{n_bad} points have NaN or infinite coordinates, which LAS cannot store; "
+            "write PLY, PCD, XYZ or NPZ",
+        )
+
+
 def drop_nonfinite(cloud: PointCloud, stacklevel: int = 3) -> PointCloud:
     """The cloud without its points with NaN or infinite coordinates, counted in
     ``meta["dropped_nonfinite"]`` and reported with a RuntimeWarning (:func:`finish` has

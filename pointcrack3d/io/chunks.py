@@ -20,7 +20,12 @@ import numpy as np
 
 from pointcrack3d.cloud import PointCloud, concatenate
 from pointcrack3d.errors import BadInputError
-from pointcrack3d.io._common import assemble, check_input_path, read_labels_file
+from pointcrack3d.io._common import (
+    assemble,
+    check_input_path,
+    read_labels_file,
+    refuse_nonfinite_las,
+)
 
 #: Points per chunk unless told.
 CHUNK_POINTS = 1_000_000
@@ -248,10 +253,7 @@ class ChunkWriter:
 
         from pointcrack3d.io.las import LasPlan
 
-        bad = int((~np.isfinite(chunk.xyz).all(axis=1)).sum())
-        if bad:
-            raise BadInputError(self.path, f"{bad} points have NaN or infinite coordinates, "
-                                "which LAS cannot store; write PLY, PCD, XYZ or NPZ")  # fmt: skip
+        refuse_nonfinite_las(self.path, int((~np.isfinite(chunk.xyz).all(axis=1)).sum()))
         if self._las is None:
             self._plan = LasPlan(chunk, self.path, self.summary)
             compressed = self.format == "laz"
