@@ -178,6 +178,20 @@ class StreamResult:
     timings: dict = field(default_factory=dict)
 
 
+def _by_key(keys: np.ndarray):
+    """(key, rows) for each distinct row of (N, 3) int ``keys``, rows in increasing order."""
+    order = np.lexsort(keys.T[::-1])
+    cuts = np.flatnonzero((np.diff(keys[order], axis=0) != 0).any(axis=1)) + 1
+    for rows in np.split(order, cuts):
+        if rows.size:
+            yield tuple(int(v) for v in keys[rows[0]]), rows
+
+
+def _append(path: Path, values: np.ndarray) -> None:
+    with open(path, "ab") as f:
+        np.ascontiguousarray(values).tofile(f)
+
+
 class _Buckets:
     """Per block, the points of its region in files of a temporary folder, in scan order."""
 
@@ -191,13 +205,7 @@ class _Buckets:
         return self.folder / f"{block[0]}_{block[1]}_{block[2]}.{column}"
 
     def add(self, block_keys: np.ndarray, index: np.ndarray, cloud: PointCloud) -> None:
-        order = np.lexsort(block_keys.T[::-1])
-        keys = block_keys[order]
-        cuts = np.flatnonzero((np.diff(keys, axis=0) != 0).any(axis=1)) + 1
-        for part in np.split(order, cuts):
-            if not part.size:
-                continue
-            block = tuple(int(v) for v in block_keys[part[0]])
+        for block, part in _by_key(block_keys):
             self.blocks[block] = self.blocks.get(block, 0) + part.size
             columns = {"index": index[part], "xyz": cloud.xyz[part]}
             if self.rgb:
@@ -205,8 +213,7 @@ class _Buckets:
             if self.intensity:
                 columns["intensity"] = cloud.intensity[part]
             for name, values in columns.items():
-                with open(self._path(block, name), "ab") as f:
-                    np.ascontiguousarray(values).tofile(f)
+                _append(self._path(block, name), values)
 
     def load(self, block: tuple) -> tuple[np.ndarray, PointCloud]:
         """Scan indices and the cloud of the points of ``block``'s region; files removed."""
@@ -407,10 +414,10 @@ def detect_file(
                     samples[name].append(np.asarray(values[at]).reshape(len(at), -1))
             # a point goes to up to `copies` blocks: bucket a slice at a time, so the (point,
             # block) pairs take no more memory than the chunk itself
-            for lo in range(0, len(part), max(1, chunk_points // copies)):
-                piece = slice(lo, lo + max(1, chunk_points // copies))
-                point, block = grid.regions(grid.cubes(part.xyz[piece]))
-                buckets.add(block, index[piece][point], part.subset(piece).subset(point))
+            piece = max(1, chunk_points // copies)
+            for lo in range(0, len(part), piece):
+                point, block = grid.regions(grid.cubes(part.xyz[lo : lo + piece]))
+                buckets.add(block, index[lo + point], part.subset(lo + point))
             done += len(chunk)
             finite_done += len(part)
         stats = {k: robust_stats(np.concatenate(v), sample=0) for k, v in samples.items() if v}
@@ -493,7 +500,6 @@ def detect_file(
             for message in check.messages():
                 warnings.warn(f"{path}: {message}", RuntimeWarning, stacklevel=2)
 
-        _release_memory()
         t0 = time.perf_counter()
         cand_index = np.concatenate(cand_index) if cand_index else np.zeros(0, np.int64)
         order = np.argsort(cand_index, kind="stable")
@@ -532,7 +538,6 @@ def detect_file(
             writer.abort()
             raise
         clock["write"] += time.perf_counter() - t0
-        _release_memory()
         t0 = time.perf_counter()
         cracks = measure_by_region(cand_xyz, crack_ids, cand_prob, store)
         clock["measure"] += time.perf_counter() - t0
@@ -572,16 +577,10 @@ class _SurfaceStore:
         ordinal = self.count + np.arange(len(xyz), dtype=np.int64)
         self.count += len(xyz)
         self.low = np.minimum(self.low, xyz.min(axis=0))
-        keys = np.floor(xyz / self.CELL).astype(np.int64)
-        order = np.lexsort(keys.T[::-1])
-        cuts = np.flatnonzero((np.diff(keys[order], axis=0) != 0).any(axis=1)) + 1
-        for part in np.split(order, cuts):
-            key = tuple(int(v) for v in keys[part[0]])
+        for key, part in _by_key(np.floor(xyz / self.CELL).astype(np.int64)):
             self.cells.add(key)
-            with open(self._path(key, "ord"), "ab") as f:
-                ordinal[part].tofile(f)
-            with open(self._path(key, "xyz"), "ab") as f:
-                np.ascontiguousarray(xyz[part]).tofile(f)
+            _append(self._path(key, "ord"), ordinal[part])
+            _append(self._path(key, "xyz"), xyz[part])
 
     def _load(self, key: tuple) -> tuple[np.ndarray, np.ndarray]:
         if key not in self._cache:
@@ -648,10 +647,7 @@ def measure_by_region(
     env.set_planes(store.take(plane_choice(store.count)))
     low = np.minimum(store.low, cx.min(axis=0))
     margin = (math.ceil(LIP_REACH * math.sqrt(2.0) / LIP_CELL) + 1) * LIP_CELL
-    keys = np.floor(cx / store.CELL).astype(np.int64)
-    by_key = np.lexsort(keys.T[::-1])
-    cuts = np.flatnonzero((np.diff(keys[by_key], axis=0) != 0).any(axis=1)) + 1
-    by_cell = {tuple(int(v) for v in keys[part[0]]): part for part in np.split(by_key, cuts)}
+    by_cell = dict(_by_key(np.floor(cx / store.CELL).astype(np.int64)))
     order = np.argsort(cid, kind="stable")
     ids, starts = np.unique(cid[order], return_index=True)
     ends = np.append(starts[1:], order.size)
@@ -671,19 +667,6 @@ def measure_by_region(
         env.set_lips(surface, cx[near], cid[near], low=low, any_surface=store.count > 0)
         rows.append(_measure_one(int(c), pts, cp[idx], env))
     return rows
-
-
-def _release_memory() -> None:
-    """Hand the heap's free pages back to the system (glibc keeps what a block's arrays freed,
-    and it would count against the limit in the stages after); a no-op elsewhere."""
-    import ctypes
-    import gc
-
-    gc.collect()
-    try:
-        ctypes.CDLL("libc.so.6").malloc_trim(0)
-    except (OSError, AttributeError):  # not glibc
-        pass
 
 
 def _worst(counts: dict, grid: BlockGrid) -> tuple[int, int]:
