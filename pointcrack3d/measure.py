@@ -186,13 +186,21 @@ class _Surroundings:
     """The surface points around the cracks: a tree of (up to :data:`MAX_SURFACE` of) them for
     the planes, and cells of the surface and crack points for the lips (module docstring)."""
 
-    def __init__(
-        self, xyz: np.ndarray, crack_ids: np.ndarray, surface_xyz: np.ndarray, lip_reach: float
-    ) -> None:
-        cracked = np.flatnonzero(crack_ids != 0)
+    def __init__(self, lip_reach: float) -> None:
+        """Empty: :meth:`set_lips` and :meth:`set_planes` fill it (or :meth:`of`)."""
         self.lip_reach = lip_reach
-        self.set_lips(surface_xyz, xyz[cracked], crack_ids[cracked])
-        self.set_planes(plane_points(surface_xyz, len(surface_xyz)))
+        self.cells = self.tree = None
+
+    @classmethod
+    def of(
+        cls, xyz: np.ndarray, crack_ids: np.ndarray, surface_xyz: np.ndarray, lip_reach: float
+    ) -> _Surroundings:
+        """The surroundings of every crack of a whole scan."""
+        env = cls(lip_reach)
+        cracked = np.flatnonzero(crack_ids != 0)
+        env.set_lips(surface_xyz, xyz[cracked], crack_ids[cracked])
+        env.set_planes(plane_points(surface_xyz, len(surface_xyz)))
+        return env
 
     def set_lips(
         self,
@@ -365,7 +373,7 @@ def measure_cracks(
             raise BadInputError(
                 None, f"surface_xyz must have shape (S, 3), got {surface_xyz.shape}"
             )
-        env = _Surroundings(xyz, crack_ids, surface_xyz, lip_reach)
+        env = _Surroundings.of(xyz, crack_ids, surface_xyz, lip_reach)
     order = np.argsort(crack_ids, kind="stable")
     sorted_ids = crack_ids[order]
     ids, starts = np.unique(sorted_ids, return_index=True)

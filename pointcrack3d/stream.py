@@ -642,8 +642,7 @@ def measure_by_region(
     cp = np.asarray(cand_prob[cracked], dtype=np.float64)
     if not cx.shape[0]:
         return []
-    env = _Surroundings.__new__(_Surroundings)
-    env.lip_reach = LIP_REACH
+    env = _Surroundings(LIP_REACH)
     env.set_planes(store.take(plane_choice(store.count)))
     low = np.minimum(store.low, cx.min(axis=0))
     margin = (math.ceil(LIP_REACH * math.sqrt(2.0) / LIP_CELL) + 1) * LIP_CELL
