@@ -13,11 +13,10 @@ floor), so the table shows how many times the I/O floor detection costs.
 from __future__ import annotations
 
 import argparse
-import json
-import subprocess
-import sys
 import time
 from pathlib import Path
+
+from _child import run_child
 
 HERE = Path(__file__).parent
 
@@ -44,15 +43,7 @@ print(json.dumps(timings))
 
 
 def run(mode: str, scan: Path, out: Path, model: str = "") -> dict:
-    proc = subprocess.run(
-        [sys.executable, "-c", CHILD, mode, str(scan), str(out), model],
-        capture_output=True,
-        text=True,
-        check=False,
-    )
-    if proc.returncode != 0:
-        sys.exit(f"{mode} run failed:\n{proc.stderr}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return run_child(CHILD, mode, str(scan), str(out), model)
 
 
 def main() -> None:

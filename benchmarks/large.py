@@ -13,10 +13,11 @@ with no detection (the I/O floor).
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 from pathlib import Path
+
+from _child import run_child
 
 HERE = Path(__file__).parent
 
@@ -57,10 +58,7 @@ print(json.dumps({"wall_s": time.perf_counter() - t0, "n": n, **timings,
 
 
 def child(*args: str) -> dict:
-    proc = subprocess.run([sys.executable, "-c", CHILD, *args], capture_output=True, text=True)
-    if proc.returncode != 0:
-        sys.exit(f"{args[0]} run failed:\n{proc.stderr[-3000:]}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return run_child(CHILD, *args)
 
 
 def main() -> None:

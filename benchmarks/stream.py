@@ -1,7 +1,7 @@
 """Detection block by block against the whole-scan run: time, peak memory, equal outputs.
 
-    python benchmarks/stream.py                      # 4 simulated `train` scans side by side
-    python benchmarks/stream.py --tiles 8 --limit 1.5GB --workers 2
+    python benchmarks/stream.py                      # 4 `train` panels (synth --panels 4)
+    python benchmarks/stream.py --panels 8 --limit 1.5GB --workers 2
 
 Each run is a fresh process (``pointcrack3d detect``), so its peak resident memory (the
 child's ru_maxrss) is that run's alone; Dask workers are processes of their own and are not
@@ -13,14 +13,13 @@ memory of a process that only loads the model (the base the constants of
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
+from _child import run_child
 
 HERE = Path(__file__).parent
 
@@ -41,40 +40,26 @@ print(json.dumps({"wall_s": time.perf_counter() - t0,
 
 
 def run(*args: str) -> dict:
-    proc = subprocess.run([sys.executable, "-c", CHILD, *args], capture_output=True, text=True)
-    if proc.returncode != 0:
-        sys.exit(f"run {args} failed:\n{proc.stderr[-3000:]}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+    return run_child(CHILD, *args)
 
 
-def make_scan(tiles: int, seed: int) -> Path:
-    from pointcrack3d.cloud import PointCloud
-    from pointcrack3d.io import write_cloud
-    from pointcrack3d.synth import make_scene
-
+def make_scan(panels: int, seed: int) -> Path:
+    """``panels`` simulated `train` scans side by side (``synth --panels``), cached."""
     data = HERE / ".data"
     data.mkdir(exist_ok=True)
-    path = data / f"stream_train_{tiles}x_{seed}.ply"
-    if path.exists():
-        return path
-    parts, shift = [], 0.0
-    for k in range(tiles):
-        cloud = make_scene("train", seed=seed + k).cloud
-        xyz = cloud.xyz - [cloud.xyz[:, 0].min() - shift, 0.0, 0.0]
-        shift = xyz[:, 0].max() + 0.5
-        parts.append(PointCloud(xyz=xyz, rgb=cloud.rgb, intensity=cloud.intensity))
-    whole = PointCloud(
-        xyz=np.concatenate([p.xyz for p in parts]),
-        rgb=np.concatenate([p.rgb for p in parts]),
-        intensity=np.concatenate([p.intensity for p in parts]),
-    )
-    write_cloud(whole, path, overwrite=True)
+    path = data / f"stream_train_{panels}panels_{seed}.ply"
+    if not path.exists():
+        subprocess.run(
+            [sys.executable, "-m", "pointcrack3d", "synth", str(path), "--preset", "train",
+             "--seed", str(seed), "--panels", str(panels), "--overwrite"],
+            check=True, capture_output=True,
+        )  # fmt: skip
     return path
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--tiles", type=int, default=4, help="train scans side by side (4)")
+    ap.add_argument("--panels", type=int, default=4, help="train panels side by side (4)")
     ap.add_argument("--seed", type=int, default=31)
     ap.add_argument("--limit", default="1GB", help="--memory-limit of the block run (1GB)")
     ap.add_argument("--workers", type=int, default=0, help="also run on N Dask workers")
@@ -82,7 +67,7 @@ def main() -> None:
     from pointcrack3d.io import read_cloud
     from pointcrack3d.io.chunks import point_count
 
-    scan = make_scan(args.tiles, args.seed)
+    scan = make_scan(args.panels, args.seed)
     n = point_count(scan)
     out = Path(tempfile.mkdtemp(prefix="pc3d-stream-"))
     base = run("base")
@@ -100,7 +85,7 @@ def main() -> None:
         print(f"{name:<36}{r['wall_s']:>9.1f}{r['wall_s'] / whole['wall_s']:>7.2f}"
               f"{r['peak_rss_mb']:>9.0f}{r['peak_rss_mb'] / whole['peak_rss_mb']:>7.2f}"
               f"{per_point:>7.0f}")  # fmt: skip
-    ref = read_cloud(out / "whole" / "scan.cracks.ply".replace("scan", scan.stem))
+    ref = read_cloud(out / "whole" / f"{scan.stem}.cracks.ply")
     for name, folder in (("blocks", "blocks"), ("dask", "dask")):
         path = out / folder / f"{scan.stem}.cracks.ply"
         if path.exists():
@@ -108,7 +93,6 @@ def main() -> None:
             dp = float(np.abs(got.fields["crack_prob"] - ref.fields["crack_prob"]).max())
             same = bool((got.fields["crack_id"] == ref.fields["crack_id"]).all())
             print(f"{name}: max |Δ crack_prob| {dp:.1e}, crack ids identical: {same}")
-    _ = time
 
 
 if __name__ == "__main__":

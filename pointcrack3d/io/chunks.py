@@ -46,7 +46,7 @@ def point_count(path: str | os.PathLike[str]) -> int | None:
 
             with laspy.open(path, read_evlrs=False) as reader:
                 return int(reader.header.point_count)
-    except (OSError, ValueError, BadInputError, Exception):  # noqa: BLE001 - reading reports it
+    except Exception:  # noqa: BLE001 - any unreadable header: reading it says why
         return None
     return None
 
