@@ -26,9 +26,10 @@ import itertools
 import math
 from typing import NamedTuple
 
+import numba
 import numpy as np
 from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 __all__ = ["Skeleton", "crack_groups", "skeleton_2d"]
@@ -139,39 +140,119 @@ def _edge_distance(mask: _Mask) -> np.ndarray:
 
 def _pixel_graph(mask: _Mask) -> csr_matrix:
     """8-neighbour graph of the open pixels, edges weighted by length, plus a bridge from every
-    other component to the largest one (from the pixel nearest to it, the first of equals)."""
+    other component to the largest one (from the pixel nearest to it, the first of equals);
+    symmetric (each edge stored both ways)."""
     m, h, width = mask.keys.size, mask.h, mask.width
-    rows, cols, lens = [], [], []
-    for off, length in ((1, h), (width, h), (width + 1, h * math.sqrt(2)), (width - 1, h * 2**0.5)):
-        nb = mask.lookup(mask.keys + off)
-        ok = nb >= 0
-        rows.append(np.flatnonzero(ok))
-        cols.append(nb[ok])
-        lens.append(np.full(int(ok.sum()), length))
-    r, c, ln = np.concatenate(rows), np.concatenate(cols), np.concatenate(lens)
-    graph = csr_matrix((ln, (r, c)), shape=(m, m))
+    # Columns: the neighbours at key offsets -(w+1), -w, -(w-1), -1, 1, w-1, w, w+1 (w >= 3),
+    # so with sorted keys each row's neighbours come in ascending order.
+    nb = np.full((m, 8), -1, dtype=np.int64)
+    for k, off in enumerate((1, width - 1, width, width + 1)):
+        ahead = mask.lookup(mask.keys + off)
+        nb[:, 4 + k] = ahead
+        ok = ahead >= 0
+        nb[ahead[ok], 3 - k] = np.flatnonzero(ok)
+    diag = h * math.sqrt(2)
+    lengths = np.broadcast_to(np.array([diag, h, diag, h, h, diag, h, diag]), nb.shape)
+    ok = nb >= 0
+    indptr = np.concatenate([[0], np.cumsum(ok.sum(axis=1))])
+    graph = csr_matrix((lengths[ok], nb[ok], indptr), shape=(m, m))
     n_comp, comp = connected_components(graph, directed=False)
     if n_comp == 1:
         return graph
     main = np.argmax(np.bincount(comp))
     in_main = np.flatnonzero(comp == main)
-    others = np.flatnonzero(comp != main)
+    # A component's pixel nearest to another lies on its edge (a pixel with a closed
+    # 4-neighbour): from any other pixel one step towards the target comes nearer.
+    others = np.flatnonzero((comp != main) & (nb[:, [1, 3, 4, 6]] < 0).any(axis=1))
     d_o, j_o = cKDTree(mask.xy[in_main]).query(mask.xy[others])
     by = np.lexsort((d_o, comp[others]))
     sel = by[np.r_[True, np.diff(comp[others][by]) != 0]]
-    r = np.concatenate([r, others[sel]])
-    c = np.concatenate([c, in_main[j_o[sel]]])
-    ln = np.concatenate([ln, d_o[sel]])
-    return csr_matrix((ln, (r, c)), shape=(m, m))
+    r, c, ln = others[sel], in_main[j_o[sel]], d_o[sel]
+    return graph + csr_matrix((np.r_[ln, ln], (np.r_[r, c], np.r_[c, r])), shape=(m, m))
+
+
+@numba.njit(cache=True)
+def _lower(
+    indptr: np.ndarray,
+    indices: np.ndarray,
+    weights: np.ndarray,
+    sources: np.ndarray,
+    dist: np.ndarray,
+    pred: np.ndarray,
+) -> None:
+    """Dijkstra from ``sources`` over a symmetric CSR graph, in place: every node that lies
+    nearer to one of them than its ``dist`` gets that distance and its predecessor (-1 at a
+    source). With ``dist`` the distances to earlier sources, this adds sources to a
+    multi-source Dijkstra, visiting only the nodes that come nearer; ties keep the old.
+
+    The queue is a binary heap of nodes keyed by ``dist`` with decrease-key (``slot``: a
+    node's place in it, -1 never queued, -2 settled)."""
+    heap = np.empty(dist.shape[0], dtype=np.int64)
+    slot = np.full(dist.shape[0], -1, dtype=np.int64)
+    size = 0
+    for s in sources:
+        if dist[s] > 0.0:  # all keys 0: any order is a heap
+            dist[s], pred[s] = 0.0, -1
+            heap[size], slot[s] = s, size
+            size += 1
+    while size > 0:
+        u = heap[0]
+        slot[u] = -2
+        size -= 1
+        if size > 0:  # the last node sifts down from the top
+            x, i = heap[size], 0
+            while 2 * i + 1 < size:
+                c = 2 * i + 1
+                if c + 1 < size and dist[heap[c + 1]] < dist[heap[c]]:
+                    c += 1
+                if dist[heap[c]] >= dist[x]:
+                    break
+                heap[i] = heap[c]
+                slot[heap[i]] = i
+                i = c
+            heap[i], slot[x] = x, i
+        for k in range(indptr[u], indptr[u + 1]):
+            v, nd = indices[k], dist[u] + weights[k]
+            if nd >= dist[v] or slot[v] == -2:
+                continue
+            dist[v], pred[v] = nd, u
+            i = slot[v]
+            if i == -1:
+                i = size
+                size += 1
+            while i > 0 and dist[heap[(i - 1) // 2]] > nd:  # sift up
+                heap[i] = heap[(i - 1) // 2]
+                slot[heap[i]] = i
+                i = (i - 1) // 2
+            heap[i], slot[v] = v, i
+
+
+class _Sweep:
+    """Distances from a growing set of source nodes (and each node's predecessor towards
+    them) over a symmetric graph (:func:`_lower`)."""
+
+    def __init__(self, graph: csr_matrix):
+        self._csr = (graph.indptr, graph.indices, graph.data.astype(np.float64))
+        self.dist = np.full(graph.shape[0], np.inf)
+        self.pred = np.full(graph.shape[0], -1, dtype=np.int64)
+
+    def add(self, sources) -> _Sweep:
+        _lower(*self._csr, np.asarray(sources, dtype=np.int64).reshape(-1), self.dist, self.pred)
+        return self
+
+    def restart(self, sources) -> _Sweep:
+        self.dist[:] = np.inf
+        self.pred[:] = -1
+        return self.add(sources)
 
 
 def _mid_path(graph: csr_matrix, cost: csr_matrix) -> np.ndarray:
     """Pixels of the cheapest path by ``cost`` between the ends of the geodesic diameter of
     ``graph`` (two Dijkstra sweeps)."""
-    d0 = dijkstra(graph, directed=False, indices=0)
-    a = int(np.argmax(d0))
-    b = int(np.argmax(dijkstra(graph, directed=False, indices=a)))
-    _, pred = dijkstra(cost, directed=False, indices=a, return_predecessors=True)
+    sweep = _Sweep(graph)
+    a = int(np.argmax(sweep.add(0).dist))
+    b = int(np.argmax(sweep.restart(a).dist))
+    pred = _Sweep(cost).add(a).pred
     path = [b]
     while path[-1] != a:
         path.append(int(pred[path[-1]]))
@@ -205,22 +286,18 @@ def _branches(
     graph: csr_matrix, cost: csr_matrix, dist: np.ndarray, main: np.ndarray, delta: float
 ):
     """Branch paths (each from the pixel where it joins) and where each joins (module
-    docstring)."""
+    docstring). The distances to the skeleton are kept and lowered as branches join it."""
     paths, attach = [main], []
     on = np.full(graph.shape[0], -1, dtype=np.int64)  # path of each skeleton pixel
     pos = np.zeros(graph.shape[0], dtype=np.int64)
     on[main], pos[main] = 0, np.arange(main.size)
+    along, cheap = _Sweep(graph).add(main), _Sweep(cost).add(main)
     for _ in range(MAX_BRANCHES):
-        skel = np.flatnonzero(on >= 0)
-        far = dijkstra(graph, directed=False, indices=skel, min_only=True)
-        far[~np.isfinite(far)] = -1.0
+        far = np.where(np.isfinite(along.dist), along.dist, -1.0)
         tip = int(np.argmax(far))
-        _, pred, _ = dijkstra(
-            cost, directed=False, indices=skel, min_only=True, return_predecessors=True
-        )
         path = [tip]
-        while on[path[-1]] < 0 and pred[path[-1]] >= 0:
-            path.append(int(pred[path[-1]]))
+        while on[path[-1]] < 0 and cheap.pred[path[-1]] >= 0:
+            path.append(int(cheap.pred[path[-1]]))
         join = path[-1]
         if on[join] < 0 or far[tip] - dist[join] < max(BRANCH_MIN, 2 * dist[join] + delta):
             break
@@ -228,6 +305,8 @@ def _branches(
         attach.append((int(on[join]), int(pos[join])))
         on[branch[1:]], pos[branch[1:]] = len(paths), np.arange(1, branch.size)
         paths.append(branch)
+        along.add(branch[1:])
+        cheap.add(branch[1:])
     return paths, attach
 
 

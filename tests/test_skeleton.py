@@ -1,0 +1,86 @@
+"""Tests of the skeleton's graph and shortest paths against slow, obvious references."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.spatial.distance import cdist
+
+from pointcrack3d.skeleton import _centres, _Mask, _pixel_graph, _Sweep
+
+
+def _random_mask(seed: int, width: int = 23, share: float = 0.55) -> _Mask:
+    """Open pixels of a random field (several components), keys row * width + column."""
+    rng = np.random.default_rng(seed)
+    rows, cols = np.nonzero(rng.random((17, width - 3)) < share)
+    keys = np.sort((rows + 1) * width + cols + 1)
+    h = 0.01
+    return _Mask(keys, _centres(keys, width, h), width, h, np.zeros(2))
+
+
+def _reference_graph(mask: _Mask) -> np.ndarray:
+    """Dense weights: 8-neighbours by their length, then per other component one bridge to
+    the largest from its pixel nearest to it (the first of equals), both ways."""
+    ij = np.column_stack([mask.keys // mask.width, mask.keys % mask.width])
+    step = np.abs(ij[:, None] - ij[None])
+    near = step.max(axis=2) == 1
+    w = np.where(near, mask.h * np.sqrt(step.sum(axis=2).clip(1, 2)), 0.0)
+    n_comp, comp = connected_components(w, directed=False)
+    assert n_comp > 1  # the case has bridges to make
+    main = np.argmax(np.bincount(comp))
+    in_main = np.flatnonzero(comp == main)
+    for c in range(n_comp):
+        if c == main:
+            continue
+        mine = np.flatnonzero(comp == c)
+        d = cdist(mask.xy[mine], mask.xy[in_main])
+        best = d.min(axis=1)
+        i = int(np.flatnonzero(best == best.min())[0])
+        j = in_main[int(np.argmin(d[i]))]
+        w[mine[i], j] = w[j, mine[i]] = best[i]
+    return w
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3, 4, 7])
+def test_pixel_graph_equals_a_dense_reference(seed):
+    mask = _random_mask(seed)
+    graph = _pixel_graph(mask)
+    ref = _reference_graph(mask)
+    got = graph.toarray()
+    # The bridge's main-side pixel may be any of equally near ones: compare the lengths of
+    # bridges and the 8-neighbour edges exactly.
+    one_step = ref <= mask.h * math.sqrt(2) * (1 + 1e-12)
+    np.testing.assert_array_equal(np.where(one_step, got, 0), np.where(one_step, ref, 0))
+    assert np.array_equal(np.sort(got[~one_step & (got > 0)]), np.sort(ref[~one_step & (ref > 0)]))
+    assert connected_components(graph, directed=False)[0] == 1
+    assert (graph != graph.T).nnz == 0
+    assert np.all(np.diff(graph.indptr) >= 0) and graph.has_sorted_indices
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_sweep_adding_sources_equals_a_multi_source_dijkstra(seed):
+    rng = np.random.default_rng(100 + seed)
+    mask = _random_mask(seed, share=0.8)
+    graph = _pixel_graph(mask)
+    graph.data = graph.data * rng.uniform(0.5, 2.0, graph.data.size)
+    graph = (graph + graph.T) * 0.5  # still symmetric, uneven weights
+    m = graph.shape[0]
+    batches = [rng.choice(m, size=k, replace=False) for k in (1, 3, 2)]
+    sweep = _Sweep(graph)
+    for k in range(len(batches)):
+        sweep.add(batches[k])
+        sources = np.unique(np.concatenate(batches[: k + 1]))
+        ref = dijkstra(graph, directed=True, indices=sources, min_only=True)
+        np.testing.assert_allclose(sweep.dist, ref, rtol=1e-12, atol=1e-15)
+        # Each predecessor is a neighbour on a shortest path; the sources have none.
+        v = np.flatnonzero(sweep.pred >= 0)
+        u = sweep.pred[v]
+        step = np.asarray(graph[u, v]).ravel()
+        assert np.all(step > 0)
+        np.testing.assert_allclose(sweep.dist[u] + step, sweep.dist[v], rtol=1e-12)
+        assert set(np.flatnonzero(sweep.pred < 0)) == set(sources)
+    sweep.restart([0])
+    np.testing.assert_allclose(sweep.dist, dijkstra(graph, indices=0), rtol=1e-12)
