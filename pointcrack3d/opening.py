@@ -6,21 +6,20 @@ projected onto its plane, (n, 2), and its skeleton (:mod:`pointcrack3d.skeleton`
 
 from __future__ import annotations
 
-import itertools
 import math
 from typing import NamedTuple
 
+import numba
 import numpy as np
 from scipy.ndimage import minimum_filter1d
-from scipy.spatial import cKDTree
 
 from pointcrack3d.skeleton import _arc, _smooth, skeleton_2d
 
 __all__ = ["Traces", "trace_2d"]
 
 
-#: Trace stations whose neighbourhoods are gathered at once (bounds memory on huge cracks).
-STATION_BLOCK = 256
+#: Most cells along a side of a :class:`_Grid` (bounds its memory on huge cracks).
+GRID_SPAN = 2048
 
 
 #: An unseen stretch counts at a station only where the UNSEEN_RUN stations on either side
@@ -28,17 +27,155 @@ STATION_BLOCK = 256
 UNSEEN_RUN = 4
 
 
+class _Grid:
+    """Points (n, 2) binned in square cells of side at least ``side`` (at most
+    :data:`GRID_SPAN` along a side), sorted by cell, for the station kernels."""
+
+    def __init__(self, pts: np.ndarray, side: float) -> None:
+        self.lo = pts.min(axis=0)
+        side = max(side, float(np.max(pts.max(axis=0) - self.lo)) / GRID_SPAN, 1e-9)
+        ij = np.floor((pts - self.lo) / side).astype(np.int64)
+        self.shape = ij.max(axis=0) + 1
+        key = ij[:, 0] * self.shape[1] + ij[:, 1]
+        self.order = np.argsort(key, kind="stable")
+        self.pts = np.ascontiguousarray(pts[self.order])
+        size = int(np.prod(self.shape))
+        self.start = np.concatenate([[0], np.cumsum(np.bincount(key, minlength=size))])
+        self.side = side
+        self._stamp, self.visits = None, 0
+
+    def cells(self) -> tuple:
+        return self.pts, self.start, self.lo, self.side, self.shape[0], self.shape[1]
+
+    @property
+    def stamp(self) -> np.ndarray:
+        if self._stamp is None:
+            self._stamp = np.full(self.start.size - 1, -1, dtype=np.int64)
+        return self._stamp
+
+
+@numba.njit(cache=True)
+def _nearest_other(pts, start, lo, side, nx, ny, probes):
+    """Distance from each of the grid points ``probes`` (positions in its order) to the
+    nearest other grid point, searched ring by ring of cells."""
+    out = np.full(probes.shape[0], np.inf)
+    for n in range(probes.shape[0]):
+        p = probes[n]
+        x, y = pts[p, 0], pts[p, 1]
+        gi = int(np.floor((x - lo[0]) / side))
+        gj = int(np.floor((y - lo[1]) / side))
+        best = np.inf
+        ring = 0
+        while ring <= max(nx, ny):
+            # every point beyond this ring is farther than ring * side
+            if best < np.inf and ring - 1 > 0 and (ring - 1) * side >= math.sqrt(best):
+                break
+            for i in range(gi - ring, gi + ring + 1):
+                if i < 0 or i >= nx:
+                    continue
+                edge_row = i == gi - ring or i == gi + ring
+                for j in range(gj - ring, gj + ring + 1):
+                    if j < 0 or j >= ny or not (edge_row or j == gj - ring or j == gj + ring):
+                        continue
+                    c = i * ny + j
+                    for k in range(start[c], start[c + 1]):
+                        if k != p:
+                            dx, dy = pts[k, 0] - x, pts[k, 1] - y
+                            best = min(best, dx * dx + dy * dy)
+            ring += 1
+        out[n] = math.sqrt(best)
+    return out
+
+
+@numba.njit(cache=True)
+def _slab_extent(pts, start, lo, side, nx, ny, stamp, base, centre, tangent, reach, half):
+    """Per station: how many points of the grid lie within ``reach`` of its centre and
+    within ``half`` of it along its tangent, and the largest and smallest of their offsets
+    across it (the tangent turned a quarter turn anticlockwise). The strip is walked across
+    in steps of a cell; ``stamp`` marks the cells a station has looked in (as ``base`` + its
+    index) so that no point counts twice."""
+    m = centre.shape[0]
+    count = np.zeros(m, dtype=np.int64)
+    top = np.full(m, -np.inf)
+    bottom = np.full(m, np.inf)
+    for s in range(m):
+        cx, cy, tx, ty, r = centre[s, 0], centre[s, 1], tangent[s, 0], tangent[s, 1], reach[s]
+        r2 = r * r
+        b = -r
+        while True:
+            b1 = min(b + side, r)
+            x0 = x1 = cx - ty * b
+            y0 = y1 = cy + tx * b
+            for a in (-half, half):
+                for bb in (b, b1):
+                    x = cx + tx * a - ty * bb
+                    y = cy + ty * a + tx * bb
+                    x0, x1, y0, y1 = min(x0, x), max(x1, x), min(y0, y), max(y1, y)
+            i0 = max(0, int(np.floor((x0 - lo[0]) / side)))
+            i1 = min(nx - 1, int(np.floor((x1 - lo[0]) / side)))
+            j0 = max(0, int(np.floor((y0 - lo[1]) / side)))
+            j1 = min(ny - 1, int(np.floor((y1 - lo[1]) / side)))
+            for i in range(i0, i1 + 1):
+                for j in range(j0, j1 + 1):
+                    c = i * ny + j
+                    if stamp[c] == base + s:
+                        continue
+                    stamp[c] = base + s
+                    for k in range(start[c], start[c + 1]):
+                        rx, ry = pts[k, 0] - cx, pts[k, 1] - cy
+                        if rx * rx + ry * ry > r2 or abs(rx * tx + ry * ty) > half:
+                            continue
+                        off = ry * tx - rx * ty
+                        count[s] += 1
+                        top[s] = max(top[s], off)
+                        bottom[s] = min(bottom[s], off)
+            if b1 >= r:
+                break
+            b = b1
+    return count, top, bottom
+
+
+@numba.njit(cache=True)
+def _first_stop(pts, start, lo, side, nx, ny, index, is_lip, centre, normal, edge, t, bound):
+    """Per station, the look of :func:`_unseen`: the first step ``t[k]`` past ``edge`` along
+    ``normal`` that has a grid point nearer than ``bound``, and whether the nearest such point
+    (the lowest ``index`` of equals) is a lip; k = -1 where no step does."""
+    m = centre.shape[0]
+    step = np.full(m, -1, dtype=np.int64)
+    lip = np.zeros(m, dtype=np.bool_)
+    b2 = bound * bound
+    for s in range(m):
+        for k in range(t.shape[0]):
+            x = centre[s, 0] + normal[s, 0] * (edge[s] + t[k])
+            y = centre[s, 1] + normal[s, 1] * (edge[s] + t[k])
+            gi = int(np.floor((x - lo[0]) / side))
+            gj = int(np.floor((y - lo[1]) / side))
+            best, who = np.inf, -1
+            for i in range(max(0, gi - 1), min(nx, gi + 2)):
+                for j in range(max(0, gj - 1), min(ny, gj + 2)):
+                    c = i * ny + j
+                    for p in range(start[c], start[c + 1]):
+                        dx, dy = x - pts[p, 0], y - pts[p, 1]
+                        d2 = dx * dx + dy * dy
+                        if d2 < b2 and (d2 < best or (d2 == best and index[p] < index[who])):
+                            best, who = d2, p
+            if who >= 0:
+                step[s], lip[s] = k, is_lip[who]
+                break
+    return step, lip
+
+
 class _Lips(NamedTuple):
     """What a station looks through for the crack's lips (:mod:`pointcrack3d.measure`, step 4)."""
 
-    tree: cKDTree  # the crack's projected points, then those of the points around it
-    is_lip: np.ndarray  # per point of the tree: True for the surface's, False for a crack's
+    grid: _Grid  # the crack's projected points, then those of the points around it
+    is_lip: np.ndarray  # per point of the grid (its order): True for the surface's
     spacing: float  # s: the larger of delta and the surface's own point spacing
     reach: float  # farthest past a station's edge that it looks
 
 
 def _slab_widths(
-    tree: cKDTree,
+    grid: _Grid,
     trace: np.ndarray,
     d_path: np.ndarray,
     inner: np.ndarray,
@@ -47,7 +184,7 @@ def _slab_widths(
     cell: float,
     lips: _Lips | None = None,
 ) -> np.ndarray:
-    """Opening width at trace stations: extent of the projected points (those of ``tree``)
+    """Opening width at trace stations: extent of the projected points (those of ``grid``)
     across the trace, plus ``cell`` (delta for a station of one point; a station with none is
     left out), plus the unseen opening past its edges when ``lips`` are given
     (:mod:`pointcrack3d.measure`, step 4).
@@ -61,56 +198,22 @@ def _slab_widths(
     norm = np.linalg.norm(tangent, axis=1)
     tangent = tangent / np.where(norm > 0, norm, 1.0)[:, None]
     reach = 2.0 * d_path[stations] + 2.0 * delta
-    q = tree.data
-    blocks = [slice(i, i + STATION_BLOCK) for i in range(0, stations.size, STATION_BLOCK)]
-    widths = [
-        _station_widths(q, tree, trace[stations[b]], reach[b], tangent[b], delta, cell, lips)
-        for b in blocks
-    ]
-    if not widths:
-        return np.full(1, delta)
-    seen, unseen = np.concatenate(widths, axis=1)
+    centre = np.ascontiguousarray(trace[stations])
+    count, top, bottom = _slab_extent(
+        *grid.cells(), grid.stamp, grid.visits, centre, tangent, reach, 0.5 * delta
+    )
+    grid.visits += stations.size
+    seen = np.flatnonzero(count)
     if not seen.size:
         return np.full(1, delta)
-    # An unseen stretch counts where the stations on either side see one too.
-    return seen + minimum_filter1d(unseen, 2 * UNSEEN_RUN + 1, mode="nearest")
-
-
-def _station_widths(
-    q: np.ndarray,
-    tree: cKDTree,
-    centre: np.ndarray,
-    reach: np.ndarray,
-    tangent: np.ndarray,
-    delta: float,
-    cell: float,
-    lips: _Lips | None = None,
-) -> np.ndarray:
-    """Widths seen and unseen, (2, n), of the n stations of a block (see :func:`_slab_widths`)
-    that hold a point."""
-    balls = tree.query_ball_point(centre, reach, return_sorted=False)
-    sizes = np.fromiter((len(b) for b in balls), dtype=np.int64, count=len(balls))
-    station = np.repeat(np.arange(len(balls)), sizes)
-    members = np.fromiter(itertools.chain.from_iterable(balls), np.int64, int(sizes.sum()))
-    rel = q[members] - centre[station]
-    along = rel[:, 0] * tangent[station, 0] + rel[:, 1] * tangent[station, 1]
-    inside = np.abs(along) <= 0.5 * delta
-    station = station[inside]
-    # Across the trace: the tangent turned a quarter turn anticlockwise.
-    off = rel[inside, 1] * tangent[station, 0] - rel[inside, 0] * tangent[station, 1]
-    count = np.bincount(station, minlength=len(balls))
-    seen = np.flatnonzero(count)
-    count = count[seen]
-    if count.size == 0:
-        return np.zeros((2, 0))
-    first = np.concatenate([[0], np.cumsum(count)[:-1]])  # off is in station order
-    top, bottom = np.maximum.reduceat(off, first), np.minimum.reduceat(off, first)
-    width = np.where(count >= 2, top - bottom + cell, delta)
+    top, bottom = top[seen], bottom[seen]
+    width = np.where(count[seen] >= 2, top - bottom + cell, delta)
     if lips is None:
-        return np.stack([width, np.zeros_like(width)])
+        return width
     normal, at = np.column_stack([-tangent[seen, 1], tangent[seen, 0]]), centre[seen]
     unseen = _unseen(lips, at, normal, top) + _unseen(lips, at, -normal, -bottom)
-    return np.stack([width, unseen])
+    # An unseen stretch counts where the stations on either side see one too.
+    return width + minimum_filter1d(unseen, 2 * UNSEEN_RUN + 1, mode="nearest")
 
 
 def _unseen(lips: _Lips, centre: np.ndarray, normal: np.ndarray, edge: np.ndarray) -> np.ndarray:
@@ -124,14 +227,12 @@ def _unseen(lips: _Lips, centre: np.ndarray, normal: np.ndarray, edge: np.ndarra
     t = 0.5 * s * np.arange(3, int(math.ceil(lips.reach / (0.5 * s))) + 1)
     if not t.size:
         return np.zeros(len(centre))
-    at = centre[:, None, :] + normal[:, None, :] * (edge[:, None, None] + t[None, :, None])
-    d, i = lips.tree.query(at.reshape(-1, 2), distance_upper_bound=0.75 * s)
-    hit = np.isfinite(d).reshape(len(centre), t.size)
-    j = np.argmax(hit, axis=1)  # the first step that stopped, 0 when none did
-    row = np.arange(len(centre))
-    first = np.minimum(i.reshape(len(centre), t.size)[row, j], lips.tree.n - 1)
-    lip = hit[row, j] & lips.is_lip[first]
-    return np.where(lip & (t[j] > 2 * s), t[j] - s, 0.0)
+    g = lips.grid
+    k, lip = _first_stop(
+        *g.cells(), g.order, lips.is_lip, centre, np.ascontiguousarray(normal), edge, t, 0.75 * s
+    )
+    tk = t[np.maximum(k, 0)]
+    return np.where((k >= 0) & lip & (tk > 2 * s), tk - s, 0.0)
 
 
 def _lips(
@@ -146,12 +247,18 @@ def _lips(
     box = np.all((xy >= q.min(axis=0) - reach - delta)
                  & (xy <= q.max(axis=0) + reach + delta), axis=1)  # fmt: skip
     is_lip = np.concatenate([np.zeros(len(q), dtype=bool), surface[box]])
-    both = cKDTree(np.vstack([q, xy[box]]) - shift)
+    both = np.vstack([q, xy[box]]) - shift
+    grid = _Grid(both, 0.75 * delta)
     # The surface's own spacing (from up to 2000 of its points): a look must not slip between
     # surface points sparser than delta.
+    where = np.empty(both.shape[0], dtype=np.int64)
+    where[grid.order] = np.arange(both.shape[0])
     probe = np.flatnonzero(is_lip)[:: max(1, int(is_lip.sum()) // 2000)]
-    gap = float(np.median(both.query(both.data[probe], k=2)[0][:, 1])) if probe.size else 0.0
-    return _Lips(both, is_lip, max(delta, gap), reach)
+    gap = float(np.median(_nearest_other(*grid.cells(), where[probe]))) if probe.size else 0.0
+    spacing = max(delta, gap)
+    if spacing > delta:
+        grid = _Grid(both, 0.75 * spacing)
+    return _Lips(grid, is_lip[grid.order], spacing, reach)
 
 
 class Traces(NamedTuple):
@@ -195,6 +302,7 @@ def trace_2d(
     if around is not None and len(around[0]) >= 2:
         lips = _lips(sk.tree.data + mask.shift, around, mask.shift, delta)
     step = max(1, int(delta / mask.h))
+    grid = _Grid(sk.tree.data, delta)
     traces, widths = [], []
     for k, path in enumerate(sk.paths):
         d_path = dist[path]
@@ -208,7 +316,7 @@ def trace_2d(
         if k == 0 and not inner.any():
             inner[:] = True
         if inner.any():
-            widths.append(_slab_widths(sk.tree, trace, d_path, inner, delta, step, sk.cell, lips))
+            widths.append(_slab_widths(grid, trace, d_path, inner, delta, step, sk.cell, lips))
         traces.append(trace + mask.shift)
     length = max(0.0, _length(traces[0]) - delta)
     total = length + sum(max(0.0, _length(t) - 0.5 * delta) for t in traces[1:])

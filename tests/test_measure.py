@@ -251,19 +251,20 @@ def test_surface_near_matches_a_cell_by_cell_reference():
 
 
 def test_slab_widths_match_a_station_by_station_reference():
-    from scipy.spatial import cKDTree
-
-    from pointcrack3d.opening import STATION_BLOCK, _slab_widths
+    from pointcrack3d.opening import _Grid, _slab_widths
 
     rng = np.random.default_rng(3)
     for trial in range(10):
         q = rng.uniform(0, 1, (rng.integers(50, 3000), 2)) * [2.0, 0.1]
-        n = int(rng.integers(3, 2 * STATION_BLOCK + 50))
+        n = int(rng.integers(3, 600))
         trace = np.column_stack([np.linspace(0, 2, n), 0.05 + 0.02 * np.sin(np.linspace(0, 6, n))])
         d_path = rng.uniform(0.0, 0.05, n)
         inner = rng.random(n) < 0.9
         delta, cell = 0.01, 0.004
-        got = _slab_widths(cKDTree(q), trace, d_path, inner, delta, 1, cell)
+        # One grid serves every trace of a crack: use it twice.
+        grid = _Grid(q, delta * rng.choice([0.5, 1.0, 3.0]))
+        _slab_widths(grid, trace[::-1], d_path, inner, delta, 1, cell)
+        got = _slab_widths(grid, trace, d_path, inner, delta, 1, cell)
         want = []
         for k in np.flatnonzero(inner):
             t = trace[min(k + 1, n - 1)] - trace[max(k - 1, 0)]
@@ -351,3 +352,41 @@ def test_cells_gather_every_point_within_the_radius():
         assert set(np.flatnonzero(cheb <= radius)) <= set(got.tolist()), trial
         # No point farther than the radius plus two cells along some axis is gathered.
         assert np.all(cheb[got] <= radius + 2 * LIP_CELL + 1e-9), trial
+
+
+def test_looks_for_lips_match_a_tree_reference():
+    from scipy.spatial import cKDTree
+
+    from pointcrack3d.opening import _first_stop, _Grid, _nearest_other
+
+    rng = np.random.default_rng(8)
+    for trial in range(8):
+        pts = rng.uniform(0, 1, (int(rng.integers(20, 2000)), 2)) * [1.0, 0.3]
+        pts[:5] = pts[5:10]  # points on top of others
+        is_lip = rng.random(len(pts)) < 0.5
+        s = float(rng.uniform(0.005, 0.03))
+        grid = _Grid(pts, 0.75 * s)
+        tree = cKDTree(pts)
+        where = np.empty(len(pts), dtype=np.int64)
+        where[grid.order] = np.arange(len(pts))
+        probe = rng.choice(len(pts), 50)
+        np.testing.assert_allclose(
+            _nearest_other(*grid.cells(), where[probe]),
+            tree.query(pts[probe], k=2)[0][:, 1],
+            rtol=1e-12,
+            err_msg=str(trial),
+        )
+        centre = rng.uniform(0, 1, (40, 2)) * [1.0, 0.3]
+        normal = rng.normal(size=(40, 2))
+        normal /= np.linalg.norm(normal, axis=1)[:, None]
+        edge, t = rng.uniform(0, 0.02, 40), 0.5 * s * np.arange(3, 20)
+        k, lip = _first_stop(
+            *grid.cells(), grid.order, is_lip[grid.order], centre, normal, edge, t, 0.75 * s
+        )
+        at = centre[:, None] + normal[:, None] * (edge[:, None, None] + t[None, :, None])
+        d, i = tree.query(at.reshape(-1, 2), distance_upper_bound=0.75 * s)
+        hit = np.isfinite(d).reshape(40, t.size)
+        want = np.where(hit.any(axis=1), np.argmax(hit, axis=1), -1)
+        np.testing.assert_array_equal(k, want, str(trial))
+        first = i.reshape(40, t.size)[np.arange(40), np.maximum(want, 0)]
+        np.testing.assert_array_equal(lip[k >= 0], is_lip[first[k >= 0]], str(trial))
