@@ -13,8 +13,6 @@ integers and one sorted copy of the coordinates, never a list of pairs.
 
 from __future__ import annotations
 
-import heapq
-
 import numba
 import numpy as np
 
@@ -109,12 +107,14 @@ def _grow_cells(
     offsets: np.ndarray,
     r2: float,
     label: np.ndarray,
+    reach: np.ndarray,
 ) -> None:
     """Multi-source Dijkstra over the "distance <= sqrt(r2)" graph, in place on ``label``.
 
-    Points sorted by cell, (M, 3); ``label >= 0`` marks seeds, -1 the points to be reached.
-    Each reached point takes the label of its nearest seed by path length (ties: smaller label).
-    Seeds keep their labels and paths may pass through them.
+    Points sorted by cell, (M, 3), and within a cell the points to be reached first:
+    ``cell_start[c] + reach[c]`` ends them; ``label >= 0`` marks seeds, -1 the points to be
+    reached. Each reached point takes the label of its nearest seed by path length (ties:
+    smaller label). Seeds keep their labels and paths may pass through them.
     """
     m = xyz.shape[0]
     n_cells = cell_keys.shape[0]
@@ -130,40 +130,89 @@ def _grow_cells(
             target = cell_keys[c] + offsets[k]
             nb = np.searchsorted(cell_keys, target)
             neighbours[c, k] = nb if nb < n_cells and cell_keys[nb] == target else -1
-    is_seed = label >= 0
+    # The queue: a binary heap of points keyed by (dist, label) with decrease-key; slot holds a
+    # point's place in it, -1 never queued, -2 settled. Seeds (all at 0) are settled first.
     dist = np.full(m, np.inf)
-    heap = [(0.0, np.int64(0), np.int64(0))]
-    heap.pop()
+    heap = np.empty(m, dtype=np.int64)
+    slot = np.full(m, -1, dtype=np.int64)
+    size = 0
     for i in range(m):
-        if is_seed[i]:
+        if label[i] >= 0:
             dist[i] = 0.0
-            heap.append((0.0, np.int64(label[i]), np.int64(i)))
-    heapq.heapify(heap)
-    while len(heap) > 0:
-        d, lab, i = heapq.heappop(heap)
-        if d != dist[i] or lab != label[i]:
-            continue  # superseded by a shorter path (or an equal one from a smaller label)
-        xi = xyz[i, 0]
-        yi = xyz[i, 1]
-        zi = xyz[i, 2]
+            slot[i] = -2
+    u = 0
+    while True:
+        if u < m:  # the seeds, in order
+            i = u
+            u += 1
+            if label[i] < 0:
+                continue
+        elif size > 0:
+            i = heap[0]
+            slot[i] = -2
+            size -= 1
+            if size > 0:
+                _sift_down(heap, slot, dist, label, heap[size], size)
+        else:
+            break
+        d, lab = dist[i], label[i]
+        xi, yi, zi = xyz[i, 0], xyz[i, 1], xyz[i, 2]
         for k in range(n_off):
             nb = neighbours[cell_of[i], k]
             if nb < 0:
                 continue
-            for j in range(cell_start[nb], cell_start[nb + 1]):
-                if is_seed[j]:
-                    continue
+            for j in range(cell_start[nb], cell_start[nb] + reach[nb]):
                 dx = xyz[j, 0] - xi
                 dy = xyz[j, 1] - yi
                 dz = xyz[j, 2] - zi
                 d2 = dx * dx + dy * dy + dz * dz
-                if d2 > r2:
+                if d2 > r2 or slot[j] == -2:
                     continue
                 nd = d + np.sqrt(d2)
                 if nd < dist[j] or (nd == dist[j] and lab < label[j]):
                     dist[j] = nd
                     label[j] = lab
-                    heapq.heappush(heap, (nd, lab, j))
+                    at = slot[j]
+                    if at == -1:
+                        at = size
+                        size += 1
+                    _sift_up(heap, slot, dist, label, j, at)
+
+
+@numba.njit(cache=True, inline="always")
+def _before(dist: np.ndarray, label: np.ndarray, a: int, b: int) -> bool:
+    return dist[a] < dist[b] or (dist[a] == dist[b] and label[a] < label[b])
+
+
+@numba.njit(cache=True)
+def _sift_up(heap, slot, dist, label, j: int, at: int) -> None:
+    """Put point ``j`` at heap place ``at`` (its own, or the new last) and sift it up."""
+    while at > 0:
+        up = (at - 1) // 2
+        if not _before(dist, label, j, heap[up]):
+            break
+        heap[at] = heap[up]
+        slot[heap[at]] = at
+        at = up
+    heap[at] = j
+    slot[j] = at
+
+
+@numba.njit(cache=True)
+def _sift_down(heap, slot, dist, label, x: int, size: int) -> None:
+    """Put point ``x`` at the top of a heap of ``size`` and sift it down."""
+    at = 0
+    while 2 * at + 1 < size:
+        c = 2 * at + 1
+        if c + 1 < size and _before(dist, label, heap[c + 1], heap[c]):
+            c += 1
+        if not _before(dist, label, heap[c], x):
+            break
+        heap[at] = heap[c]
+        slot[heap[at]] = at
+        at = c
+    heap[at] = x
+    slot[x] = at
 
 
 def _check_xyz(xyz: np.ndarray) -> np.ndarray:
@@ -296,6 +345,12 @@ def grow_clusters(xyz: np.ndarray, labels: np.ndarray, radius: float) -> np.ndar
     if xyz.shape[0] == 0 or not (labels >= 0).any() or (labels >= 0).all():
         return labels
     order, sorted_xyz, cell_keys, cell_start, dims = _grid(xyz, radius)
+    # Within each cell the points to be reached come first: only they are looked at as
+    # neighbours (seeds are never reached).
+    cell = np.repeat(np.arange(cell_keys.size), np.diff(cell_start))
+    seeded = labels[order] >= 0
+    within = np.lexsort((seeded, cell))
+    order, sorted_xyz = order[within], sorted_xyz[within]
     sorted_labels = labels[order]
     _grow_cells(
         sorted_xyz,
@@ -304,6 +359,7 @@ def grow_clusters(xyz: np.ndarray, labels: np.ndarray, radius: float) -> np.ndar
         _offsets(dims, forward_only=False),
         radius**2,
         sorted_labels,
+        np.bincount(cell[~seeded], minlength=cell_keys.size),
     )
     out = np.empty_like(labels)
     out[order] = sorted_labels
