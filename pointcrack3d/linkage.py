@@ -17,7 +17,6 @@ import numba
 import numpy as np
 
 from pointcrack3d.errors import BadInputError
-from pointcrack3d.heaps import sift_down, sift_up
 
 __all__ = ["euclidean_clusters", "grow_clusters"]
 
@@ -153,7 +152,7 @@ def _grow_cells(
             slot[i] = -2
             size -= 1
             if size > 0:
-                sift_down(heap, slot, dist, label, heap[size], size)
+                _sift_down(heap, slot, dist, label, heap[size], size)
         else:
             break
         d, lab = dist[i], label[i]
@@ -177,7 +176,43 @@ def _grow_cells(
                     if at == -1:
                         at = size
                         size += 1
-                    sift_up(heap, slot, dist, label, j, at)
+                    _sift_up(heap, slot, dist, label, j, at)
+
+
+@numba.njit(cache=True, inline="always")
+def _before(dist: np.ndarray, label: np.ndarray, a: int, b: int) -> bool:
+    return dist[a] < dist[b] or (dist[a] == dist[b] and label[a] < label[b])
+
+
+@numba.njit(cache=True)
+def _sift_up(heap, slot, dist, label, j: int, at: int) -> None:
+    """Put point ``j`` at heap place ``at`` (its own, or the new last) and sift it up."""
+    while at > 0:
+        up = (at - 1) // 2
+        if not _before(dist, label, j, heap[up]):
+            break
+        heap[at] = heap[up]
+        slot[heap[at]] = at
+        at = up
+    heap[at] = j
+    slot[j] = at
+
+
+@numba.njit(cache=True)
+def _sift_down(heap, slot, dist, label, x: int, size: int) -> None:
+    """Put point ``x`` at the top of a heap of ``size`` and sift it down."""
+    at = 0
+    while 2 * at + 1 < size:
+        c = 2 * at + 1
+        if c + 1 < size and _before(dist, label, heap[c + 1], heap[c]):
+            c += 1
+        if not _before(dist, label, heap[c], x):
+            break
+        heap[at] = heap[c]
+        slot[heap[at]] = at
+        at = c
+    heap[at] = x
+    slot[x] = at
 
 
 def _check_xyz(xyz: np.ndarray) -> np.ndarray:

@@ -32,8 +32,6 @@ from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from pointcrack3d.heaps import sift_down, sift_up
-
 __all__ = ["Skeleton", "crack_groups", "skeleton_2d"]
 
 #: Shortest branch in metres beyond the opening it joins.
@@ -185,10 +183,12 @@ def _lower(
     """Dijkstra from ``sources`` over a symmetric CSR graph, in place: every node that lies
     nearer to one of them than its ``dist`` gets that distance and its predecessor (-1 at a
     source). With ``dist`` the distances to earlier sources, this adds sources to a
-    multi-source Dijkstra, visiting only the nodes that come nearer; ties keep the old."""
+    multi-source Dijkstra, visiting only the nodes that come nearer; ties keep the old.
+
+    The queue is a binary heap of nodes keyed by ``dist`` with decrease-key (``slot``: a
+    node's place in it, -1 never queued, -2 settled)."""
     heap = np.empty(dist.shape[0], dtype=np.int64)
     slot = np.full(dist.shape[0], -1, dtype=np.int64)
-    tie = np.zeros(dist.shape[0], dtype=np.int64)
     size = 0
     for s in sources:
         if dist[s] > 0.0:  # all keys 0: any order is a heap
@@ -199,18 +199,32 @@ def _lower(
         u = heap[0]
         slot[u] = -2
         size -= 1
-        if size > 0:
-            sift_down(heap, slot, dist, tie, heap[size], size)
+        if size > 0:  # the last node sifts down from the top
+            x, i = heap[size], 0
+            while 2 * i + 1 < size:
+                c = 2 * i + 1
+                if c + 1 < size and dist[heap[c + 1]] < dist[heap[c]]:
+                    c += 1
+                if dist[heap[c]] >= dist[x]:
+                    break
+                heap[i] = heap[c]
+                slot[heap[i]] = i
+                i = c
+            heap[i], slot[x] = x, i
         for k in range(indptr[u], indptr[u + 1]):
             v, nd = indices[k], dist[u] + weights[k]
             if nd >= dist[v] or slot[v] == -2:
                 continue
             dist[v], pred[v] = nd, u
-            at = slot[v]
-            if at == -1:
-                at = size
+            i = slot[v]
+            if i == -1:
+                i = size
                 size += 1
-            sift_up(heap, slot, dist, tie, v, at)
+            while i > 0 and dist[heap[(i - 1) // 2]] > nd:  # sift up
+                heap[i] = heap[(i - 1) // 2]
+                slot[heap[i]] = i
+                i = (i - 1) // 2
+            heap[i], slot[v] = v, i
 
 
 class _Sweep:
