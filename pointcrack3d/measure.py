@@ -51,7 +51,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
@@ -230,7 +232,6 @@ class _Surroundings:
         if plane_xyz.shape[0] >= 3:
             self.origin = plane_xyz.mean(axis=0)
             self.tree = cKDTree(plane_xyz - self.origin)
-            self.in_reach = np.zeros(len(plane_xyz), dtype=bool)
 
     def normal(self, local: np.ndarray, centroid: np.ndarray, fallback: np.ndarray) -> np.ndarray:
         """Normal of the surface within :data:`SURFACE_RADIUS` of the crack's points ``local``
@@ -238,10 +239,10 @@ class _Surroundings:
         if self.tree is None:
             return fallback
         probe = local[:: max(1, len(local) // PLANE_PROBES)] + (centroid - self.origin)
-        self.in_reach[:] = False
+        in_reach = np.zeros(self.tree.n, dtype=bool)
         for hits in self.tree.query_ball_point(probe, SURFACE_RADIUS):
-            self.in_reach[hits] = True
-        near = np.flatnonzero(self.in_reach)
+            in_reach[hits] = True
+        near = np.flatnonzero(in_reach)
         if near.size < 3:
             return fallback
         return pca_axes(self.tree.data[near.astype(np.int64)])[:, 2]
@@ -334,6 +335,7 @@ def measure_cracks(
     probs: np.ndarray | None = None,
     surface_xyz: np.ndarray | None = None,
     lip_reach: float = LIP_REACH,
+    threads: int | None = None,
 ) -> list[CrackMeasure]:
     """Measure every crack: point count, centroid, length, widths, orientation, mean prob.
 
@@ -349,6 +351,8 @@ def measure_cracks(
             default ``lip_reach``).
         lip_reach: Farthest in metres past the crack points' edge that a width station looks
             for a lip (module docstring, step 4); 0 = widths of the crack points alone.
+        threads: Cracks measured at once (their heavy steps release the GIL); None = one per
+            core. The rows do not depend on it.
 
     Returns:
         One :class:`CrackMeasure` per crack id, in increasing id order.
@@ -378,14 +382,28 @@ def measure_cracks(
     sorted_ids = crack_ids[order]
     ids, starts = np.unique(sorted_ids, return_index=True)
     ends = np.append(starts[1:], sorted_ids.size)
-    rows: list[CrackMeasure] = []
-    for cid, s0, s1 in zip(ids, starts, ends, strict=True):
-        if cid != 0:
-            idx = order[s0:s1]
-            rows.append(
-                _measure_one(int(cid), xyz[idx], None if probs is None else probs[idx], env)
-            )
-    return rows
+    todo = [(int(cid), order[s0:s1]) for cid, s0, s1 in zip(ids, starts, ends, strict=True) if cid]
+
+    def one(job: tuple[int, np.ndarray]) -> CrackMeasure:
+        cid, idx = job
+        return _measure_one(cid, xyz[idx], None if probs is None else probs[idx], env)
+
+    threads = _cores() if threads is None else threads
+    if threads <= 1 or len(todo) <= 1:
+        return [one(job) for job in todo]
+    # Largest cracks first, so that no thread is left with one at the end.
+    by_size = sorted(range(len(todo)), key=lambda k: -todo[k][1].size)
+    with ThreadPoolExecutor(threads) as pool:
+        done = dict(zip(by_size, pool.map(one, [todo[k] for k in by_size]), strict=True))
+    return [done[k] for k in range(len(todo))]
+
+
+def _cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on every platform
+        return os.cpu_count() or 1
 
 
 def table_record(row: CrackMeasure) -> dict:

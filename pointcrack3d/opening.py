@@ -54,7 +54,7 @@ class _Grid:
         return self._stamp
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _nearest_other(pts, start, lo, side, nx, ny, probes):
     """Distance from each of the grid points ``probes`` (positions in its order) to the
     nearest other grid point, searched ring by ring of cells."""
@@ -87,7 +87,7 @@ def _nearest_other(pts, start, lo, side, nx, ny, probes):
     return out
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _slab_extent(pts, start, lo, side, nx, ny, stamp, base, centre, tangent, reach, half):
     """Per station: how many points of the grid lie within ``reach`` of its centre and
     within ``half`` of it along its tangent, and the largest and smallest of their offsets
@@ -135,7 +135,7 @@ def _slab_extent(pts, start, lo, side, nx, ny, stamp, base, centre, tangent, rea
     return count, top, bottom
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _first_stop(pts, start, lo, side, nx, ny, index, is_lip, centre, normal, edge, t, bound):
     """Per station, the look of :func:`_unseen`: the first step ``t[k]`` past ``edge`` along
     ``normal`` that has a grid point nearer than ``bound``, and whether the nearest such point

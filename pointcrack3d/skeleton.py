@@ -171,7 +171,7 @@ def _pixel_graph(mask: _Mask) -> csr_matrix:
     return graph + csr_matrix((np.r_[ln, ln], (np.r_[r, c], np.r_[c, r])), shape=(m, m))
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _lower(
     indptr: np.ndarray,
     indices: np.ndarray,

@@ -165,6 +165,25 @@ def test_several_cracks_probs_and_order():
     assert rows[1].length_m == pytest.approx(0.5, rel=0.1)
 
 
+def test_rows_do_not_depend_on_the_threads():
+    rng = np.random.default_rng(4)
+    parts = [on_plane(strip_2d(rng.uniform(0.2, 1.0), rng.uniform(0.01, 0.05), None, seed=k),
+                      *VERTICAL) + [0, 2.0 * k, 0] for k in range(6)]  # fmt: skip
+    surface = rng.uniform(-0.5, 12.0, (3000, 3)) * [0.0, 1.0, 1.0]
+    xyz = np.vstack([*parts, surface])
+    ids = np.concatenate([np.full(len(p), k + 1) for k, p in enumerate(parts)] + [np.zeros(3000)])
+    probs = rng.uniform(0.5, 1.0, len(xyz))
+    one = measure_cracks(xyz, ids, probs, surface_xyz=surface, threads=1)
+    assert [r.id for r in one] == [1, 2, 3, 4, 5, 6]
+    for threads in (2, 3, 8):
+        rows = measure_cracks(xyz, ids, probs, surface_xyz=surface, threads=threads)
+        assert rows == one  # the table's columns (traces are not compared by ==)
+        for a, b in zip(rows, one, strict=True):
+            assert len(a.traces) == len(b.traces)
+            for ta, tb in zip(a.traces, b.traces, strict=True):
+                np.testing.assert_array_equal(ta, tb)
+
+
 def test_tiny_and_empty_cracks():
     assert measure_cracks(np.zeros((3, 3)), np.zeros(3)) == []
     (one,) = measure_cracks(np.ones((1, 3)), np.ones(1))
