@@ -91,16 +91,35 @@ def _query(
     """The ``k`` nearest pool points of ``pts``, nearest first. With ``n_pool``, points at
     equal distances come in index order (scans rounded to the millimetre hold many such ties,
     which a k-d tree otherwise breaks by its own build; a block of a scan then differs from the
-    whole scan)."""
-    m = k if n_pool is None else min(k + TIE_EXTRA, n_pool)
-    dist, idx = tree.query(pts, k=m)
-    dist = np.asarray(dist).reshape(len(pts), m)
-    idx = np.asarray(idx, np.int64).reshape(len(pts), m)
-    if m > k or n_pool is not None:
-        order = np.lexsort((idx, dist), axis=-1)[:, :k]
-        dist = np.take_along_axis(dist, order, axis=1)
-        idx = np.take_along_axis(idx, order, axis=1)
-    return dist, idx
+    whole scan): k + 1 are asked for, and where the k-th and the next tie, k +
+    :data:`TIE_EXTRA`, so that the tie's points are all seen."""
+    if n_pool is None:
+        dist, idx = tree.query(pts, k=k)
+        return _shaped(dist, idx, len(pts), k)
+    m = min(k + 1, n_pool)
+    dist, idx = _shaped(*tree.query(pts, k=m), len(pts), m)
+    if m > k:
+        edge = np.flatnonzero(dist[:, k - 1] == dist[:, k])
+        dist, idx = dist[:, :k], idx[:, :k]
+        if edge.size:
+            wide = min(k + TIE_EXTRA, n_pool)
+            d_e, i_e = _shaped(*tree.query(pts[edge], k=wide), edge.size, wide)
+            d_e, i_e = _by_index(d_e, i_e)
+            dist[edge], idx[edge] = d_e[:, :k], i_e[:, :k]
+    tied = np.flatnonzero((dist[:, 1:] == dist[:, :-1]).any(axis=1))
+    if tied.size:
+        dist[tied], idx[tied] = _by_index(dist[tied], idx[tied])
+    return np.ascontiguousarray(dist), np.ascontiguousarray(idx)
+
+
+def _shaped(dist, idx, n: int, k: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.asarray(dist).reshape(n, k), np.asarray(idx, np.int64).reshape(n, k)
+
+
+def _by_index(dist: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each row ordered by distance, then by index."""
+    order = np.lexsort((idx, dist), axis=-1)
+    return np.take_along_axis(dist, order, axis=1), np.take_along_axis(idx, order, axis=1)
 
 
 @numba.njit(cache=True, parallel=True)
