@@ -3,14 +3,21 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
 
-def run_child(code: str, *args: str) -> dict:
+def run_child(code: str, *args: str, package_root: str | None = None) -> dict:
     """Run ``code`` with ``args`` in a new interpreter; the JSON object it prints last.
-    A failed run ends the benchmark with its error output."""
-    proc = subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True)
+    ``package_root``: a checkout whose ``pointcrack3d`` the child imports instead of this
+    one. A failed run ends the benchmark with its error output."""
+    env = dict(os.environ)
+    if package_root is not None:
+        env["PYTHONPATH"] = os.pathsep.join([package_root, env.get("PYTHONPATH", "")])
+    proc = subprocess.run(
+        [sys.executable, "-c", code, *args], capture_output=True, text=True, env=env
+    )
     if proc.returncode != 0:
         sys.exit(f"run {args} failed:\n{proc.stderr[-3000:]}")
     return json.loads(proc.stdout.strip().splitlines()[-1])

@@ -3,16 +3,22 @@
     python benchmarks/detect.py                  # the 10 M-point "benchmark" preset
     python benchmarks/detect.py --preset train   # ~0.5 M points, quicker
     python benchmarks/detect.py --model FILE     # another model
+    python benchmarks/detect.py --reference REV  # also an earlier revision's pipeline
 
 The scan is simulated once and cached under benchmarks/.data/. Each run happens in a fresh
 process so its peak resident memory (ru_maxrss of that child) is the detection's alone.
 Reference, in the same run: reading and writing the same cloud with no detection (the I/O
-floor), so the table shows how many times the I/O floor detection costs.
+floor), so the table shows how many times the I/O floor detection costs. With ``--reference
+REV`` the detection of a git revision of this repository (checked out in a temporary
+worktree, with its own shipped model) runs as well, right after, and the table shows the
+speed-up over it.
 """
 
 from __future__ import annotations
 
 import argparse
+import subprocess
+import tempfile
 import time
 from pathlib import Path
 
@@ -37,13 +43,28 @@ else:
     write_detection(cloud, det, detection_outputs(out, "scan", ".ply"), overwrite=True)
     timings = {"read": t_read, **det.timings, "write": time.perf_counter() - t0}
     timings["cracks"] = len(det.cracks)
+    timings["points"] = len(cloud)
 timings["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 print(json.dumps(timings))
 """
 
 
-def run(mode: str, scan: Path, out: Path, model: str = "") -> dict:
-    return run_child(CHILD, mode, str(scan), str(out), model)
+def run(mode: str, scan: Path, out: Path, model: str = "", root: str | None = None) -> dict:
+    return run_child(CHILD, mode, str(scan), str(out), model, package_root=root)
+
+
+def run_revision(rev: str, scan: Path, out: Path) -> dict:
+    """The detection of git revision ``rev``, from a temporary worktree."""
+    out.mkdir(exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        tree = str(Path(tmp) / "tree")
+        git = ["git", "-C", str(HERE.parent)]
+        subprocess.run([*git, "worktree", "add", "--detach", tree, rev], check=True,
+                       capture_output=True)  # fmt: skip
+        try:
+            return run("detect", scan, out, "", root=tree)
+        finally:
+            subprocess.run([*git, "worktree", "remove", "--force", tree], check=True)
 
 
 def main() -> None:
@@ -51,6 +72,7 @@ def main() -> None:
     ap.add_argument("--preset", default="benchmark", help="synthetic preset (benchmark, train)")
     ap.add_argument("--seed", type=int, default=11)
     ap.add_argument("--model", default="", help="model file (default: the shipped model)")
+    ap.add_argument("--reference", metavar="REV", help="also detect with this git revision")
     args = ap.parse_args()
     from pointcrack3d.io import write_cloud
     from pointcrack3d.synth import make_scene
@@ -67,15 +89,27 @@ def main() -> None:
     out.mkdir(exist_ok=True)
     ref = run("io", scan, out)
     det = run("detect", scan, out, args.model)
-    total_det = sum(v for k, v in det.items() if k not in ("peak_rss_mb", "cracks"))
-    total_ref = ref["read"] + ref["write"]
+    old = run_revision(args.reference, scan, out / "reference") if args.reference else None
+    runs = [("detect s", det), ("reference s", ref)]
+    if old is not None:
+        runs.insert(1, (f"{args.reference[:10]} s", old))
+
+    def total(t: dict) -> float:
+        return sum(v for k, v in t.items() if k not in ("peak_rss_mb", "cracks", "points"))
+
     print(f"\nscan: {scan.name}; reference = read + write with no detection (same process kind)")
-    print(f"{'stage':<12}{'detect s':>12}{'reference s':>14}")
+    print(f"{'stage':<12}" + "".join(f"{name:>16}" for name, _ in runs))
     for key in ("read", "tile", "network", "merge", "cluster", "measure", "write"):
-        print(f"{key:<12}{det.get(key, float('nan')):>12.2f}{ref.get(key, float('nan')):>14.2f}")
-    print(f"{'total':<12}{total_det:>12.2f}{total_ref:>14.2f}   ratio {total_det / total_ref:.1f}x")
-    print(f"{'peak RSS MB':<12}{det['peak_rss_mb']:>12.0f}{ref['peak_rss_mb']:>14.0f}")
-    print(f"cracks found: {det['cracks']}")
+        print(f"{key:<12}" + "".join(f"{t.get(key, float('nan')):>16.2f}" for _, t in runs))
+    print(f"{'total':<12}" + "".join(f"{total(t):>16.2f}" for _, t in runs))
+    print(f"{'peak RSS MB':<12}" + "".join(f"{t['peak_rss_mb']:>16.0f}" for _, t in runs))
+    n = det.get("points", 0)
+    print(f"detection: {total(det) / total(ref):.1f}x the I/O floor", end="")
+    if old is not None:
+        print(f", {total(old) / total(det):.2f}x faster than {args.reference}", end="")
+    print(f"; cracks found: {det['cracks']}" + ("" if old is None else f" ({old['cracks']})"))
+    if n:
+        print(f"{n / total(det) / 1000:.0f} k points/s end to end")
 
 
 if __name__ == "__main__":
