@@ -24,10 +24,11 @@ from pathlib import Path
 
 from _child import run_child
 
-HERE = Path(__file__).parent
+HERE = Path(__file__).resolve().parent
 
 CHILD = r"""
 import json, resource, sys, time
+import pointcrack3d
 from pointcrack3d.config import DetectConfig
 from pointcrack3d.io import read_cloud, write_cloud
 from pointcrack3d.model.file import default_model_path, load_model
@@ -44,17 +45,40 @@ else:
     timings = {"read": t_read, **det.timings, "write": time.perf_counter() - t0}
     timings["cracks"] = len(det.cracks)
     timings["points"] = len(cloud)
+timings["package"] = pointcrack3d.__file__
 timings["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 print(json.dumps(timings))
 """
+
+
+#: What a run reports besides its stages' times.
+NOT_TIMES = ("peak_rss_mb", "cracks", "points", "package")
 
 
 def run(mode: str, scan: Path, out: Path, model: str = "", root: str | None = None) -> dict:
     return run_child(CHILD, mode, str(scan), str(out), model, package_root=root)
 
 
+def simulated(preset: str, seed: int) -> Path:
+    """The cached scan of a preset and seed, simulated the first time."""
+    from pointcrack3d.io import write_cloud
+    from pointcrack3d.synth import make_scene
+
+    data = HERE / ".data"
+    data.mkdir(exist_ok=True)
+    scan = data / f"detect_{preset}_{seed}.ply"
+    if not scan.exists():
+        t0 = time.perf_counter()
+        scene = make_scene(preset, seed=seed)
+        write_cloud(scene.cloud, scan, overwrite=True)
+        print(f"simulated {len(scene.cloud)} points in {time.perf_counter() - t0:.1f} s")
+    return scan
+
+
 def run_revision(rev: str, scan: Path, out: Path) -> dict:
-    """The detection of git revision ``rev``, from a temporary worktree."""
+    """The detection of git revision ``rev``, from a temporary worktree, after a warm-up run
+    on a tiny scan (so that its numba kernels are compiled and cached, as this checkout's
+    are)."""
     out.mkdir(exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
         tree = str(Path(tmp) / "tree")
@@ -62,7 +86,11 @@ def run_revision(rev: str, scan: Path, out: Path) -> dict:
         subprocess.run([*git, "worktree", "add", "--detach", tree, rev], check=True,
                        capture_output=True)  # fmt: skip
         try:
-            return run("detect", scan, out, "", root=tree)
+            run("detect", simulated("tiny", 11), out, "", root=tree)
+            found = run("detect", scan, out, "", root=tree)
+            if not found["package"].startswith(tree):
+                raise SystemExit(f"the reference run imported {found['package']}, not {rev}")
+            return found
         finally:
             subprocess.run([*git, "worktree", "remove", "--force", tree], check=True)
 
@@ -74,20 +102,11 @@ def main() -> None:
     ap.add_argument("--model", default="", help="model file (default: the shipped model)")
     ap.add_argument("--reference", metavar="REV", help="also detect with this git revision")
     args = ap.parse_args()
-    from pointcrack3d.io import write_cloud
-    from pointcrack3d.synth import make_scene
-
-    data = HERE / ".data"
-    data.mkdir(exist_ok=True)
-    scan = data / f"detect_{args.preset}_{args.seed}.ply"
-    if not scan.exists():
-        t0 = time.perf_counter()
-        scene = make_scene(args.preset, seed=args.seed)
-        write_cloud(scene.cloud, scan, overwrite=True)
-        print(f"simulated {len(scene.cloud)} points in {time.perf_counter() - t0:.1f} s")
-    out = data / "out"
+    scan = simulated(args.preset, args.seed)
+    out = HERE / ".data" / "out"
     out.mkdir(exist_ok=True)
     ref = run("io", scan, out)
+    run("detect", simulated("tiny", 11), out, args.model)  # warm-up: numba's kernels cached
     det = run("detect", scan, out, args.model)
     old = run_revision(args.reference, scan, out / "reference") if args.reference else None
     runs = [("detect s", det), ("reference s", ref)]
@@ -95,7 +114,7 @@ def main() -> None:
         runs.insert(1, (f"{args.reference[:10]} s", old))
 
     def total(t: dict) -> float:
-        return sum(v for k, v in t.items() if k not in ("peak_rss_mb", "cracks", "points"))
+        return sum(v for k, v in t.items() if k not in NOT_TIMES)
 
     print(f"\nscan: {scan.name}; reference = read + write with no detection (same process kind)")
     print(f"{'stage':<12}" + "".join(f"{name:>16}" for name, _ in runs))
