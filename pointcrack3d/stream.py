@@ -27,11 +27,14 @@ the block side is chosen from ``memory_limit`` and the points per cube.
 
 from __future__ import annotations
 
+import copy
 import math
 import re
 import shutil
 import tempfile
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -566,6 +569,7 @@ class _SurfaceStore:
         self.low = np.full(3, np.inf)
         self.cells: set[tuple] = set()
         self._cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        self._lock = threading.Lock()  # cracks are measured in threads
 
     def _path(self, key: tuple, what: str) -> Path:
         return self.folder / f"surface_{key[0]}_{key[1]}_{key[2]}.{what}"
@@ -583,14 +587,15 @@ class _SurfaceStore:
             _append(self._path(key, "xyz"), xyz[part])
 
     def _load(self, key: tuple) -> tuple[np.ndarray, np.ndarray]:
-        if key not in self._cache:
-            if len(self._cache) >= self.KEEP:
-                self._cache.pop(next(iter(self._cache)))
-            self._cache[key] = (
-                np.fromfile(self._path(key, "ord"), dtype=np.int64),
-                np.fromfile(self._path(key, "xyz"), dtype=np.float64).reshape(-1, 3),
-            )
-        return self._cache[key]
+        with self._lock:
+            if key not in self._cache:
+                if len(self._cache) >= self.KEEP:
+                    self._cache.pop(next(iter(self._cache)))
+                self._cache[key] = (
+                    np.fromfile(self._path(key, "ord"), dtype=np.int64),
+                    np.fromfile(self._path(key, "xyz"), dtype=np.float64).reshape(-1, 3),
+                )
+            return self._cache[key]
 
     def box(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
         """The points within ``[lo, hi]``, in scan order."""
@@ -623,15 +628,21 @@ class _SurfaceStore:
 
 
 def measure_by_region(
-    cand_xyz: np.ndarray, crack_ids: np.ndarray, cand_prob: np.ndarray, store: _SurfaceStore
+    cand_xyz: np.ndarray,
+    crack_ids: np.ndarray,
+    cand_prob: np.ndarray,
+    store: _SurfaceStore,
+    threads: int | None = None,
 ) -> list:
     """:func:`~pointcrack3d.measure.measure_cracks` of the crack points (in scan order) with the
     surface of ``store``, each crack with only the surface and crack points around it: the
-    same rows, in memory that holds one crack's surroundings, not the whole surface."""
+    same rows, in memory that holds one crack's surroundings per thread (``threads``: None =
+    one per core), not the whole surface."""
     from pointcrack3d.measure import (
         LIP_CELL,
         LIP_REACH,
         SurfaceCells,
+        _cores,
         _measure_one,
         _Surroundings,
         plane_choice,
@@ -650,9 +661,9 @@ def measure_by_region(
     order = np.argsort(cid, kind="stable")
     ids, starts = np.unique(cid[order], return_index=True)
     ends = np.append(starts[1:], order.size)
-    rows = []
-    for c, s0, s1 in zip(ids, starts, ends, strict=True):
-        idx = order[s0:s1]
+
+    def one(job: tuple[int, np.ndarray]):
+        c, idx = job
         pts = cx[idx]
         lo, hi = pts.min(axis=0) - margin, pts.max(axis=0) + margin
         k0, k1 = np.floor(lo / store.CELL), np.floor(hi / store.CELL)
@@ -663,9 +674,16 @@ def measure_by_region(
         near = near[band.near(cx[near])]
         surface = store.box(lo, hi)
         surface = surface[band.near(surface)]
-        env.set_lips(surface, cx[near], cid[near], low=low, any_surface=store.count > 0)
-        rows.append(_measure_one(int(c), pts, cp[idx], env))
-    return rows
+        mine = copy.copy(env)  # the planes shared, the lips this crack's own
+        mine.set_lips(surface, cx[near], cid[near], low=low, any_surface=store.count > 0)
+        return _measure_one(int(c), pts, cp[idx], mine)
+
+    jobs = [(int(c), order[s0:s1]) for c, s0, s1 in zip(ids, starts, ends, strict=True)]
+    threads = _cores() if threads is None else threads
+    if threads <= 1 or len(jobs) <= 1:
+        return [one(job) for job in jobs]
+    with ThreadPoolExecutor(threads) as pool:  # at most `threads` cracks' surroundings at once
+        return list(pool.map(one, jobs))
 
 
 def _worst(counts: dict, grid: BlockGrid) -> tuple[int, int]:

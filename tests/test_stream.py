@@ -99,6 +99,18 @@ def test_blocks_give_the_whole_scans_result(tmp_path, shipped, scene_cloud, suff
         assert a.width_mean_m == pytest.approx(b.width_mean_m, abs=1e-9)
 
 
+def test_cracks_measured_in_threads_or_one_by_one_are_the_same(tmp_path, shipped, monkeypatch):
+    from pointcrack3d import measure
+    from pointcrack3d.synth import make_scene
+
+    path = write_cloud(make_scene("tiny", seed=5).cloud, tmp_path / "scan.ply")
+    threaded, _ = _blocks(path, shipped, tmp_path / "a", 0.5)
+    assert len(threaded.cracks) >= 2
+    monkeypatch.setattr(measure, "_cores", lambda: 1)
+    serial, _ = _blocks(path, shipped, tmp_path / "b", 0.5)
+    assert serial.cracks == threaded.cracks
+
+
 def test_blocks_keep_points_with_nan_coordinates(tmp_path):
     bundle, cloud = _dark_bundle(), _plane_with_line()
     cloud.xyz[::97] = np.nan
