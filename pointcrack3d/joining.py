@@ -39,25 +39,34 @@ def _sums(pts: np.ndarray, group: np.ndarray, n: int) -> tuple[np.ndarray, np.nd
     count = np.bincount(group, minlength=n).astype(np.float64)
     mean = np.stack([np.bincount(group, pts[:, a], minlength=n) for a in range(3)], axis=1)
     mean /= np.maximum(count, 1)[:, None]
-    rel = pts - mean[group]
+    rel = [pts[:, a] - mean[group, a] for a in range(3)]  # by axis: a third of the memory
     cov = np.empty((n, 3, 3))
     for a in range(3):
         for b in range(a, 3):
-            cov[:, a, b] = cov[:, b, a] = np.bincount(group, rel[:, a] * rel[:, b], minlength=n)
+            cov[:, a, b] = cov[:, b, a] = np.bincount(group, rel[a] * rel[b], minlength=n)
     return count, mean, cov
+
+
+def _sq_dist(pts: np.ndarray, centres: np.ndarray, group: np.ndarray) -> np.ndarray:
+    """Squared distance of each point to its group's centre, an axis at a time."""
+    out = np.zeros(len(pts))
+    for a in range(3):
+        d = pts[:, a] - centres[group, a]
+        out += np.square(d, out=d)
+    return out
 
 
 def piece_ends(pts: np.ndarray, labels: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """The two ends (n, 2, 3) of pieces 0..n-1 and their outward directions (n, 2, 3)
     (module docstring); pieces with fewer than 2 points get NaN."""
     _, centre, whole = _sums(pts, labels, n)
-    a = pts[_per_label_argmax(((pts - centre[labels]) ** 2).sum(axis=1), labels, n)]
-    b = pts[_per_label_argmax(((pts - a[labels]) ** 2).sum(axis=1), labels, n)]
+    a = pts[_per_label_argmax(_sq_dist(pts, centre, labels), labels, n)]
+    b = pts[_per_label_argmax(_sq_dist(pts, a, labels), labels, n)]
     reach = np.minimum(END_REACH, 0.5 * np.linalg.norm(b - a, axis=1))
     ends = np.stack([a, b], axis=1)
     dirs = np.empty((n, 2, 3))
     for k in range(2):
-        near = ((pts - ends[labels, k]) ** 2).sum(axis=1) <= reach[labels] ** 2
+        near = _sq_dist(pts, ends[:, k], labels) <= reach[labels] ** 2
         count, mean, cov = _sums(pts[near], labels[near], n)
         few = count < 3
         cov[few], mean[few] = whole[few], centre[few]

@@ -108,18 +108,20 @@ def _grow_cells(
     r2: float,
     label: np.ndarray,
     reach: np.ndarray,
+    slot: np.ndarray,
 ) -> None:
     """Multi-source Dijkstra over the "distance <= sqrt(r2)" graph, in place on ``label``.
 
     Points sorted by cell, (M, 3), and within a cell the points to be reached first:
     ``cell_start[c] + reach[c]`` ends them; ``label >= 0`` marks seeds, -1 the points to be
-    reached. Each reached point takes the label of its nearest seed by path length (ties:
-    smaller label). Seeds keep their labels and paths may pass through them.
+    reached; ``slot``: -1 per point, in integers wide enough for M (the queue's bookkeeping).
+    Each reached point takes the label of its nearest seed by path length (ties: smaller
+    label). Seeds keep their labels and paths may pass through them.
     """
     m = xyz.shape[0]
     n_cells = cell_keys.shape[0]
     n_off = offsets.shape[0]
-    cell_of = np.empty(m, dtype=np.int64)
+    cell_of = np.empty(m, dtype=np.int32)
     for c in range(n_cells):
         for i in range(cell_start[c], cell_start[c + 1]):
             cell_of[i] = c
@@ -133,8 +135,7 @@ def _grow_cells(
     # The queue: a binary heap of points keyed by (dist, label) with decrease-key; slot holds a
     # point's place in it, -1 never queued, -2 settled. Seeds (all at 0) are settled first.
     dist = np.full(m, np.inf)
-    heap = np.empty(m, dtype=np.int64)
-    slot = np.full(m, -1, dtype=np.int64)
+    heap = np.empty(m, dtype=slot.dtype)
     size = 0
     for i in range(m):
         if label[i] >= 0:
@@ -226,8 +227,9 @@ def _check_xyz(xyz: np.ndarray) -> np.ndarray:
     return xyz
 
 
-def _grid(xyz: np.ndarray, radius: float):
-    """Points sorted into cubic cells a hair larger than ``radius``.
+def _grid(xyz: np.ndarray, radius: float, within: np.ndarray | None = None):
+    """Points sorted into cubic cells a hair larger than ``radius`` (and inside a cell by
+    ``within`` when given, stably).
 
     Returns ``(order, sorted_xyz, cell_keys, cell_start, dims)``: ``sorted_xyz = xyz[order]``,
     the sorted distinct cell keys, the start of each cell's run in ``sorted_xyz`` (plus the end),
@@ -246,7 +248,7 @@ def _grid(xyz: np.ndarray, radius: float):
         )
     keys = (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
     del ijk
-    order = np.argsort(keys, kind="stable")
+    order = np.argsort(keys, kind="stable") if within is None else np.lexsort((within, keys))
     keys = keys[order]
     sorted_xyz = xyz[order]
     first = np.flatnonzero(np.r_[True, keys[1:] != keys[:-1]])
@@ -344,14 +346,13 @@ def grow_clusters(xyz: np.ndarray, labels: np.ndarray, radius: float) -> np.ndar
         raise BadInputError(None, "labels must be >= 0 for seeds and -1 for points to assign")
     if xyz.shape[0] == 0 or not (labels >= 0).any() or (labels >= 0).all():
         return labels
-    order, sorted_xyz, cell_keys, cell_start, dims = _grid(xyz, radius)
     # Within each cell the points to be reached come first: only they are looked at as
     # neighbours (seeds are never reached).
-    cell = np.repeat(np.arange(cell_keys.size), np.diff(cell_start))
-    seeded = labels[order] >= 0
-    within = np.lexsort((seeded, cell))
-    order, sorted_xyz = order[within], sorted_xyz[within]
+    order, sorted_xyz, cell_keys, cell_start, dims = _grid(xyz, radius, labels >= 0)
     sorted_labels = labels[order]
+    cell = np.repeat(np.arange(cell_keys.size, dtype=np.int32), np.diff(cell_start))
+    reach = np.bincount(cell[sorted_labels < 0], minlength=cell_keys.size)
+    del cell
     _grow_cells(
         sorted_xyz,
         cell_keys,
@@ -359,7 +360,8 @@ def grow_clusters(xyz: np.ndarray, labels: np.ndarray, radius: float) -> np.ndar
         _offsets(dims, forward_only=False),
         radius**2,
         sorted_labels,
-        np.bincount(cell[~seeded], minlength=cell_keys.size),
+        reach,
+        np.full(len(order), -1, dtype=np.int32 if len(order) < 2**31 else np.int64),
     )
     out = np.empty_like(labels)
     out[order] = sorted_labels

@@ -19,7 +19,7 @@ __all__ = ["Traces", "trace_2d"]
 
 
 #: Most cells along a side of a :class:`_Grid` (bounds its memory on huge cracks).
-GRID_SPAN = 2048
+GRID_SPAN = 1024
 
 
 #: An unseen stretch counts at a station only where the UNSEEN_RUN stations on either side
@@ -34,13 +34,17 @@ class _Grid:
     def __init__(self, pts: np.ndarray, side: float) -> None:
         self.lo = pts.min(axis=0)
         side = max(side, float(np.max(pts.max(axis=0) - self.lo)) / GRID_SPAN, 1e-9)
-        ij = np.floor((pts - self.lo) / side).astype(np.int64)
-        self.shape = ij.max(axis=0) + 1
-        key = ij[:, 0] * self.shape[1] + ij[:, 1]
+        i = np.floor((pts[:, 0] - self.lo[0]) / side).astype(np.int64)
+        key = np.floor((pts[:, 1] - self.lo[1]) / side).astype(np.int64)
+        self.shape = np.array([i.max() + 1, key.max() + 1])
+        key += i * self.shape[1]
+        del i
         self.order = np.argsort(key, kind="stable")
         self.pts = np.ascontiguousarray(pts[self.order])
         size = int(np.prod(self.shape))
-        self.start = np.concatenate([[0], np.cumsum(np.bincount(key, minlength=size))])
+        index = np.int32 if len(pts) < 2**31 else np.int64
+        self.start = np.zeros(size + 1, dtype=index)
+        np.cumsum(np.bincount(key, minlength=size), out=self.start[1:])
         self.side = side
         self._stamp, self.visits = None, 0
 
@@ -50,7 +54,7 @@ class _Grid:
     @property
     def stamp(self) -> np.ndarray:
         if self._stamp is None:
-            self._stamp = np.full(self.start.size - 1, -1, dtype=np.int64)
+            self._stamp = np.full(self.start.size - 1, -1, dtype=np.int32)  # station ids
         return self._stamp
 
 
@@ -247,7 +251,8 @@ def _lips(
     box = np.all((xy >= q.min(axis=0) - reach - delta)
                  & (xy <= q.max(axis=0) + reach + delta), axis=1)  # fmt: skip
     is_lip = np.concatenate([np.zeros(len(q), dtype=bool), surface[box]])
-    both = np.vstack([q, xy[box]]) - shift
+    both = np.vstack([q, xy[box]])
+    both -= shift
     grid = _Grid(both, 0.75 * delta)
     # The surface's own spacing (from up to 2000 of its points): a look must not slip between
     # surface points sparser than delta.

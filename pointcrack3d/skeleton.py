@@ -232,7 +232,7 @@ class _Sweep:
     them) over a symmetric graph (:func:`_lower`)."""
 
     def __init__(self, graph: csr_matrix):
-        self._csr = (graph.indptr, graph.indices, graph.data.astype(np.float64))
+        self._csr = (graph.indptr, graph.indices, np.asarray(graph.data, dtype=np.float64))
         self.dist = np.full(graph.shape[0], np.inf)
         self.pred = np.full(graph.shape[0], -1, dtype=np.int64)
 

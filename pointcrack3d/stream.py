@@ -27,6 +27,7 @@ the block side is chosen from ``memory_limit`` and the points per cube.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import re
@@ -682,8 +683,39 @@ def measure_by_region(
     threads = _cores() if threads is None else threads
     if threads <= 1 or len(jobs) <= 1:
         return [one(job) for job in jobs]
-    with ThreadPoolExecutor(threads) as pool:  # at most `threads` cracks' surroundings at once
-        return list(pool.map(one, jobs))
+    # No more crack points in measurement at once than the largest crack has, so that the
+    # peak stays that of measuring the largest alone; the largest go last.
+    budget = _Budget(max(idx.size for _, idx in jobs))
+
+    def within_budget(job: tuple[int, np.ndarray]):
+        with budget.hold(job[1].size):
+            return one(job)
+
+    by_size = sorted(range(len(jobs)), key=lambda k: jobs[k][1].size)
+    with ThreadPoolExecutor(threads) as pool:
+        done = dict(zip(by_size, pool.map(within_budget, [jobs[k] for k in by_size]), strict=True))
+    return [done[k] for k in range(len(jobs))]
+
+
+class _Budget:
+    """A count of units (crack points) that holders take from and give back, waiting while
+    too few are left."""
+
+    def __init__(self, units: int) -> None:
+        self.left = units
+        self._cond = threading.Condition()
+
+    @contextlib.contextmanager
+    def hold(self, units: int):
+        with self._cond:
+            self._cond.wait_for(lambda: self.left >= units)
+            self.left -= units
+        try:
+            yield
+        finally:
+            with self._cond:
+                self.left += units
+                self._cond.notify_all()
 
 
 def _worst(counts: dict, grid: BlockGrid) -> tuple[int, int]:
