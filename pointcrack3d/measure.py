@@ -378,24 +378,34 @@ def measure_cracks(
                 None, f"surface_xyz must have shape (S, 3), got {surface_xyz.shape}"
             )
         env = _Surroundings.of(xyz, crack_ids, surface_xyz, lip_reach)
-    order = np.argsort(crack_ids, kind="stable")
-    sorted_ids = crack_ids[order]
-    ids, starts = np.unique(sorted_ids, return_index=True)
-    ends = np.append(starts[1:], sorted_ids.size)
-    todo = [(int(cid), order[s0:s1]) for cid, s0, s1 in zip(ids, starts, ends, strict=True) if cid]
 
     def one(job: tuple[int, np.ndarray]) -> CrackMeasure:
         cid, idx = job
         return _measure_one(cid, xyz[idx], None if probs is None else probs[idx], env)
 
-    threads = _cores() if threads is None else threads
-    if threads <= 1 or len(todo) <= 1:
-        return [one(job) for job in todo]
     # Largest cracks first, so that no thread is left with one at the end.
-    by_size = sorted(range(len(todo)), key=lambda k: -todo[k][1].size)
+    return map_cracks(one, crack_runs(crack_ids), threads, largest_first=True)
+
+
+def crack_runs(crack_ids: np.ndarray) -> list[tuple[int, np.ndarray]]:
+    """(id, indices of its points) of each crack id but 0, in increasing id order."""
+    order = np.argsort(crack_ids, kind="stable")
+    ids, starts = np.unique(crack_ids[order], return_index=True)
+    ends = np.append(starts[1:], order.size)
+    return [(int(c), order[s0:s1]) for c, s0, s1 in zip(ids, starts, ends, strict=True) if c]
+
+
+def map_cracks(fn, jobs: list, threads: int | None, largest_first: bool) -> list:
+    """``fn`` of each of the :func:`crack_runs` ``jobs``, in their order, run in ``threads``
+    threads (None: one per core) taking the cracks by size, largest or smallest first."""
+    threads = _cores() if threads is None else threads
+    if threads <= 1 or len(jobs) <= 1:
+        return [fn(job) for job in jobs]
+    sign = -1 if largest_first else 1
+    by_size = sorted(range(len(jobs)), key=lambda k: sign * jobs[k][1].size)
     with ThreadPoolExecutor(threads) as pool:
-        done = dict(zip(by_size, pool.map(one, [todo[k] for k in by_size]), strict=True))
-    return [done[k] for k in range(len(todo))]
+        done = dict(zip(by_size, pool.map(fn, [jobs[k] for k in by_size]), strict=True))
+    return [done[k] for k in range(len(jobs))]
 
 
 def _cores() -> int:

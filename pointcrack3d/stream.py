@@ -35,7 +35,6 @@ import shutil
 import tempfile
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -643,9 +642,10 @@ def measure_by_region(
         LIP_CELL,
         LIP_REACH,
         SurfaceCells,
-        _cores,
         _measure_one,
         _Surroundings,
+        crack_runs,
+        map_cracks,
         plane_choice,
     )
 
@@ -659,9 +659,6 @@ def measure_by_region(
     low = np.minimum(store.low, cx.min(axis=0))
     margin = (math.ceil(LIP_REACH * math.sqrt(2.0) / LIP_CELL) + 1) * LIP_CELL
     by_cell = dict(_by_key(np.floor(cx / store.CELL).astype(np.int64)))
-    order = np.argsort(cid, kind="stable")
-    ids, starts = np.unique(cid[order], return_index=True)
-    ends = np.append(starts[1:], order.size)
 
     def one(job: tuple[int, np.ndarray]):
         c, idx = job
@@ -679,10 +676,7 @@ def measure_by_region(
         mine.set_lips(surface, cx[near], cid[near], low=low, any_surface=store.count > 0)
         return _measure_one(int(c), pts, cp[idx], mine)
 
-    jobs = [(int(c), order[s0:s1]) for c, s0, s1 in zip(ids, starts, ends, strict=True)]
-    threads = _cores() if threads is None else threads
-    if threads <= 1 or len(jobs) <= 1:
-        return [one(job) for job in jobs]
+    jobs = crack_runs(cid)
     # No more crack points in measurement at once than the largest crack has, so that the
     # peak stays that of measuring the largest alone; the largest go last.
     budget = _Budget(max(idx.size for _, idx in jobs))
@@ -691,10 +685,7 @@ def measure_by_region(
         with budget.hold(job[1].size):
             return one(job)
 
-    by_size = sorted(range(len(jobs)), key=lambda k: jobs[k][1].size)
-    with ThreadPoolExecutor(threads) as pool:
-        done = dict(zip(by_size, pool.map(within_budget, [jobs[k] for k in by_size]), strict=True))
-    return [done[k] for k in range(len(jobs))]
+    return map_cracks(within_budget, jobs, threads, largest_first=False)
 
 
 class _Budget:
