@@ -362,6 +362,11 @@ class SynthConfig:
         survey_offset: (x, y, z) added to every coordinate (empty = none).
         orientation: (yaw_deg, tilt_deg) of the rock (empty = drawn from the seed).
         width_range: (min, max) crack opening in metres (empty = preset, 0.005..0.35).
+        material: "rock", "concrete" or "masonry" (None = rock).
+        intensity_units: "unit" (0..1), "counts", "las", "db" or "random" (None = unit).
+        n_veins: Mineral veins (colour only) per 6 m² of surface (None = 0).
+        range_noise: Standard deviation of the range noise in metres (None = 2 mm on rock,
+            1 mm on concrete and masonry).
         panels: Scenes of this preset set side by side, seeds ``seed`` on, written a panel at
             a time (:mod:`pointcrack3d.synth.panels`: a large scan without a whole-scan array
             in memory).
@@ -377,6 +382,10 @@ class SynthConfig:
     survey_offset: tuple[float, ...] = ()
     orientation: tuple[float, ...] = ()
     width_range: tuple[float, ...] = ()
+    material: str | None = None
+    intensity_units: str | None = None
+    n_veins: int | None = None
+    range_noise: float | None = None
     panels: int = 1
 
     def __post_init__(self) -> None:

@@ -108,3 +108,23 @@ def test_synth_panels_are_the_scenes_side_by_side(tmp_path):
     assert [int(r["n_points"]) for r in rows[n_cracks[0] : n_cracks[0] + n_cracks[1]]] == second
     config = yaml.safe_load((tmp_path / "big.synth.yaml").read_text())
     assert config["panels"] == 3
+
+
+def test_synth_material_units_veins_and_noise_options(tmp_path, capsys):
+    out = tmp_path / "wall.ply"
+    args = ["--seed", "4", "--material", "masonry", "--intensity-units", "counts"]
+    assert main(["synth", str(out), *args, "--veins", "3", "--range-noise", "0.001"]) == 0
+    scene = make_scene("tiny", 4, material="masonry", intensity_units="counts", n_veins=3,
+                       range_noise=0.001)  # fmt: skip
+    cloud = read_cloud(out)
+    np.testing.assert_allclose(cloud.xyz, scene.cloud.xyz)
+    np.testing.assert_array_equal(cloud.intensity, scene.cloud.intensity)
+    assert cloud.intensity.max() > 1000
+    resolved = yaml.safe_load((tmp_path / "wall.synth.yaml").read_text())
+    assert resolved["material"] == "masonry" and resolved["n_veins"] == 3
+    capsys.readouterr()
+    assert main(["synth", str(tmp_path / "x.ply"), "--material", "wood"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "wood" in err[-1] and "Traceback" not in "".join(err)
+    assert main(["synth", str(tmp_path / "y.ply"), "--range-noise", "1"]) == 1
+    assert "range_noise" in capsys.readouterr().err

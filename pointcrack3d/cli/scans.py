@@ -158,6 +158,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 def add_parsers(sub) -> None:
     """The ``synth``, ``info`` and ``convert`` subcommands."""
     from pointcrack3d.synth import DEFAULT_SURVEY_OFFSET, KINDS, PRESETS
+    from pointcrack3d.synth.recipes import INTENSITY_UNITS, MATERIALS
 
     synth = sub.add_parser("synth", help="simulate a labelled laser scan of cracked rock",
                            description="Write a simulated scan (labels and instance per point) "
@@ -171,6 +172,10 @@ def add_parsers(sub) -> None:
     add_config_option(synth, "synth.n_cracks", "--cracks", metavar="N")
     add_config_option(synth, "synth.spacing", metavar="M")
     add_config_option(synth, "synth.width_range", "--widths", metavar="MIN,MAX")
+    add_config_option(synth, "synth.material", choices=MATERIALS)
+    add_config_option(synth, "synth.intensity_units", choices=INTENSITY_UNITS)
+    add_config_option(synth, "synth.n_veins", "--veins", metavar="N")
+    add_config_option(synth, "synth.range_noise", metavar="M")
     add_config_option(synth, "synth.panels", metavar="N")
     default = ",".join(f"{v:g}" for v in DEFAULT_SURVEY_OFFSET)
     synth.add_argument(

@@ -31,6 +31,10 @@ class _Recipe:
     relief_rms: float
     survey_offset: tuple[float, ...]
     orientation: tuple[float, ...]
+    material: str
+    intensity_units: str
+    n_veins: int
+    range_noise: float
 
 
 _CLIFF = {
@@ -102,6 +106,16 @@ _TUNNEL = {
 }
 PRESETS = ("tiny", "train", "benchmark")
 KINDS = ("cliff", "tunnel")
+#: Surfaces: rock (relief, ledges, pits; cracks are deep grooves), concrete (flat, bug holes,
+#: paint; cracks are shallow rough damaged zones with a narrow deep core, as real damaged
+#: concrete is labelled) and masonry (concrete with recessed mortar joints, which are not
+#: cracks).
+MATERIALS = ("rock", "concrete", "masonry")
+#: Intensity as scanners write it: 0..1, FARO-like counts with an offset, LAS 0..65535, or a
+#: signed logarithmic (dB-like) value; "random" draws one of these from the seed.
+INTENSITY_UNITS = ("unit", "counts", "las", "db", "random")
+#: What concrete and masonry change of a preset's values.
+_BUILT = dict(relief_rms=0.003, n_ledges=0, width_range=(0.01, 0.2), range_noise=0.001)
 OVERRIDES = (
     "kind",
     "size",
@@ -116,6 +130,10 @@ OVERRIDES = (
     "n_pits",
     "survey_offset",
     "orientation",
+    "material",
+    "intensity_units",
+    "n_veins",
+    "range_noise",
 )
 
 
@@ -128,6 +146,14 @@ def _recipe(preset: str, overrides: dict[str, Any]) -> _Recipe:
     kind = overrides.get("kind") or "cliff"
     if kind not in KINDS:
         raise ConfigError(f"synth kind {kind!r}: expected one of {list(KINDS)}")
+    material = overrides.get("material") or "rock"
+    if material not in MATERIALS:
+        raise ConfigError(f"synth material {material!r}: expected one of {list(MATERIALS)}")
+    units = overrides.get("intensity_units") or "unit"
+    if units not in INTENSITY_UNITS:
+        raise ConfigError(
+            f"synth intensity_units {units!r}: expected one of {list(INTENSITY_UNITS)}"
+        )
     base = dict((_CLIFF if kind == "cliff" else _TUNNEL)[preset])
     base.update(
         kind=kind,
@@ -136,7 +162,13 @@ def _recipe(preset: str, overrides: dict[str, Any]) -> _Recipe:
         relief_rms=0.03,
         survey_offset=(),
         orientation=(),
+        material=material,
+        intensity_units=units,
+        n_veins=0,
+        range_noise=0.002,
     )
+    if material != "rock":
+        base.update(_BUILT)
     for key, value in overrides.items():
         if value is None or (
             isinstance(value, tuple | list) and not value and key != "survey_offset"
@@ -157,6 +189,10 @@ def _check(r: _Recipe) -> None:
     if len(r.size) != dims or min(r.size) <= 0:
         raise ConfigError(
             f"synth size {r.size}: a {r.kind} needs {dims} positive lengths in metres"
+        )
+    if r.n_veins < 0 or not 0 <= r.range_noise <= 0.05:
+        raise ConfigError(
+            f"synth n_veins={r.n_veins}, range_noise={r.range_noise}: need >= 0 and 0..0.05 m"
         )
     if r.n_cracks < 0 or r.n_scans < 1:
         raise ConfigError(f"synth n_cracks={r.n_cracks}, n_scans={r.n_scans}: need >= 0 and >= 1")

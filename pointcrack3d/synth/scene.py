@@ -36,15 +36,20 @@ from pointcrack3d.synth.surface import (
     F_GV,
     F_H0,
     F_OPEN,
+    VEIN_COLOURS,
     CrackPath,
     Panel,
     add_ledges,
     add_pits,
     albedo,
     carve_crack,
+    concrete_albedo,
     fractal_relief,
+    mortar_joints,
     occlusion,
+    paint_traces,
     random_trace,
+    value_noise,
     width_profile,
 )
 
@@ -166,13 +171,21 @@ def _build_panel(
 ) -> Panel:
     shape = (int(round(size[0] / r.cell)) + 1, int(round(size[1] / r.cell)) + 1)
     area_share = size[0] * size[1] / max(sum(a * b for a, b in _panel_sizes(r)), 1e-9)
-    h0 = fractal_relief(
-        rng, shape, r.cell, r.relief_rms, wl_max=min(0.8, max(size) / 1.5), hurst=0.65
-    )
-    add_ledges(
-        rng, h0, r.cell, int(round(r.n_ledges * area_share)) + (r.kind == "cliff"), (0.02, 0.12)
-    )
-    add_pits(rng, h0, r.cell, int(round(r.n_pits * area_share)), (0.006, 0.05))
+    joints = None
+    if r.material == "rock":
+        h0 = fractal_relief(
+            rng, shape, r.cell, r.relief_rms, wl_max=min(0.8, max(size) / 1.5), hurst=0.65
+        )
+        add_ledges(
+            rng, h0, r.cell, int(round(r.n_ledges * area_share)) + (r.kind == "cliff"), (0.02, 0.12)
+        )
+        add_pits(rng, h0, r.cell, int(round(r.n_pits * area_share)), (0.006, 0.05))
+    else:  # cast surface: gentle waviness, fine roughness, bug holes
+        h0 = fractal_relief(rng, shape, r.cell, r.relief_rms, wl_max=0.4, hurst=0.8)
+        add_pits(rng, h0, r.cell, int(round(2 * r.n_pits * area_share)), (0.002, 0.008))
+        if r.material == "masonry":
+            joints = mortar_joints(rng, shape, r.cell)
+            h0 -= joints
     h0 -= np.float32(h0.mean())
     fields_ = np.zeros((8,) + shape, dtype=np.float32)
     fields_[F_H0] = h0
@@ -185,6 +198,7 @@ def _build_panel(
         h=h0.copy(),
         fields=fields_,
         instance=np.zeros(shape, dtype=np.int32),
+        joints=joints,
     )
 
 
@@ -202,7 +216,10 @@ def _add_crack(r: _Recipe, rng: np.random.Generator, panel: Panel, crack_id: int
     step = max(r.cell, 0.004)
     uv = random_trace(rng, start, heading, length, size, step)
     widths = width_profile(rng, len(uv), w_max)
-    paths = [CrackPath(uv, widths, rng.uniform(3.0, 6.0), rng.uniform(1.5, 6.0))]
+    if r.material == "rock":  # a groove several times deeper than wide
+        paths = [CrackPath(uv, widths, rng.uniform(3.0, 6.0), rng.uniform(1.5, 6.0))]
+    else:  # a damaged zone a fraction as deep as wide, rough (see _finish_panel)
+        paths = [CrackPath(uv, widths, rng.uniform(0.04, 0.2), rng.uniform(1.5, 3.0))]
     if rng.random() < 0.35 and len(uv) > 8:
         j = int(rng.integers(len(uv) // 4, 3 * len(uv) // 4))
         local = uv[min(j + 1, len(uv) - 1)] - uv[max(j - 1, 0)]
@@ -214,13 +231,39 @@ def _add_crack(r: _Recipe, rng: np.random.Generator, panel: Panel, crack_id: int
     panel.cracks[crack_id] = paths
     for p in paths:
         carve_crack(panel, crack_id, p, depth_cap=1.0)
+    if r.material != "rock":  # the open crack along the middle of the damaged zone
+        core = rng.uniform(0.05, 0.2)
+        for p in paths:
+            narrow = np.maximum(p.widths * core, 0.5 * panel.cell)
+            carve_crack(panel, crack_id, CrackPath(p.uv, narrow, rng.uniform(2.0, 5.0), 4.0), 0.1)
 
 
 def _finish_panel(r: _Recipe, rng: np.random.Generator, panel: Panel) -> None:
+    damaged = None
+    if r.material != "rock":  # damaged zones: broken, rough, exposing darker aggregate
+        damaged = (panel.instance > 0) & (panel.fields[F_OPEN] > 0)
+        rough = np.abs(value_noise(rng, panel.h.shape, panel.cell, rng.uniform(0.008, 0.03)))
+        amp = np.float32(rng.uniform(0.001, 0.005))
+        panel.h[damaged] -= amp * rough[damaged]
     gu, gv = np.gradient(panel.h, panel.cell)
     panel.fields[F_GU], panel.fields[F_GV] = gu, gv
     panel.fields[F_AO] = occlusion(panel.h, panel.cell)
-    panel.fields[F_ALB : F_ALB + 3] = albedo(rng, panel.h.shape, panel.cell, dark_share=0.25)
+    if r.material == "rock":
+        alb = albedo(rng, panel.h.shape, panel.cell, dark_share=0.25)
+    else:
+        alb = concrete_albedo(rng, panel.h.shape, panel.cell, dark_share=rng.uniform(0.1, 0.3))
+        if panel.joints is not None:  # mortar: its own shade of grey
+            mortar = (panel.joints > 0)[None] * np.float32(rng.uniform(-0.15, 0.15))
+            alb = np.clip(alb * (1 + mortar), 0.02, 1.0)
+        aggregate = value_noise(rng, panel.h.shape, panel.cell, 0.01)
+        dark = rng.uniform(0.1, 0.6)
+        shade = 1 - dark * np.clip(0.8 + 0.3 * aggregate, 0.3, 1.3)
+        alb[:, damaged] *= shade[damaged]
+    if r.n_veins:
+        area = panel.size[0] * panel.size[1]
+        n = int(rng.poisson(r.n_veins * area / 6.0))
+        paint_traces(rng, alb, panel.cell, n, (0.001, 0.008), (0.2, 2.0), VEIN_COLOURS)
+    panel.fields[F_ALB : F_ALB + 3] = alb
 
 
 def _scanner_positions(
@@ -327,7 +370,7 @@ def _points(
     shade = (0.5 + 0.5 * cos) * f[:, F_AO]
     rgb = 255.0 * alb * (shade[:, None] * exposure[None, :]) + rng.normal(0, 3.0, (n, 3))
     intensity = 0.9 * lum * (0.15 + 0.85 * cos) * (ref_range / t) ** 2 + rng.normal(0, 0.015, n)
-    noisy = t + rng.normal(0, 0.002, n)  # range noise, 2 mm
+    noisy = t + rng.normal(0, r.range_noise, n)  # range noise
     o = p.axes.T @ (position - p.origin)
     xyz = p.to_world(o + noisy[:, None] * d)
     return PointCloud(
@@ -418,6 +461,7 @@ def make_scene(preset: str = "tiny", seed: int = 0, **overrides: Any) -> Scene:
     new_id = np.zeros(r.n_cracks + 1, dtype=np.int32)
     new_id[seen] = np.arange(1, int(seen.sum()) + 1)
     cloud.instance = new_id[cloud.instance]
+    units = _intensity_units(r, rng, cloud)
     offset = np.asarray(r.survey_offset or (0.0, 0.0, 0.0), dtype=np.float64)
     cloud.xyz += offset
     cracks = _truths(panels, counts, new_id, offset)
@@ -430,8 +474,26 @@ def make_scene(preset: str = "tiny", seed: int = 0, **overrides: Any) -> Scene:
         "orientation_deg": [float(yaw), float(tilt)],
         "scanner_positions": [(pos + offset).tolist() for pos in positions],
     }
+    if units != "unit":
+        meta["intensity_units"] = units
     cloud.meta.update(meta)
     return Scene(cloud=cloud, cracks=cracks, meta=meta)
+
+
+def _intensity_units(r: _Recipe, rng: np.random.Generator, cloud: PointCloud) -> str:
+    """Write ``cloud.intensity`` (0..1) in the recipe's units, as scanners do; returns them."""
+    units = r.intensity_units
+    if units == "random":
+        units = ("unit", "counts", "las", "db")[int(rng.integers(4))]
+    i = cloud.intensity.astype(np.float64)
+    if units == "counts":  # a scanner's own integer counts over an offset, e.g. 1600..3600
+        i = np.rint(rng.uniform(1000, 3000) * i + rng.uniform(0, 2000))
+    elif units == "las":
+        i = np.rint(65535 * i)
+    elif units == "db":  # a signed logarithmic reflectance
+        i = 10 * np.log10(np.maximum(i, 1e-3)) + rng.uniform(-5, 5)
+    cloud.intensity = i.astype(np.float32)
+    return units
 
 
 def scene_from_config(config: Any) -> Scene:

@@ -49,6 +49,7 @@ class Panel:
         fields: Per-node channels named in :data:`FIELD_NAMES`, (8, nu, nv) float32.
         instance: Crack id owning each node (0 = none), (nu, nv) int32.
         cracks: Per crack id, its polylines.
+        joints: Depth of masonry's mortar joints at each node (None: no joints).
     """
 
     origin: np.ndarray
@@ -59,6 +60,7 @@ class Panel:
     fields: np.ndarray
     instance: np.ndarray
     cracks: dict[int, list[CrackPath]] = field(default_factory=dict)
+    joints: np.ndarray | None = None
 
     def to_world(self, uvh: np.ndarray) -> np.ndarray:
         """Panel coordinates (N, 3) to world coordinates (N, 3) float64."""
@@ -328,9 +330,107 @@ def albedo(
         cover = np.clip((blot - 1.5) / 0.5, 0, 1) * rng.uniform(0.3, 0.7)
         for c in range(3):
             out[c] = out[c] * (1 - cover) + colour[c] * cover
-    # dark stains and wet patches: no relief, as dark as a crack's inside; streaking downwards
-    field = value_noise(rng, shape, cell, 0.12, 0.35) + 0.4 * value_noise(rng, shape, cell, 0.03)
-    cut = np.quantile(field[:: max(1, shape[0] // 200), :: max(1, shape[1] // 200)], 1 - dark_share)
-    wet = np.clip((field - cut) / 0.6, 0, 1) ** 0.7 * rng.uniform(0.8, 0.93)
-    out *= 1 - wet[None]
+    _stains(rng, out, shape, cell, dark_share, (0.8, 0.93))
     return np.clip(out, 0.02, 1.0)
+
+
+#: Base colours of cast concrete and shotcrete (linear 0..1): light grey, warm grey, dark grey.
+CONCRETE_COLOURS = np.array([[0.66, 0.65, 0.62], [0.62, 0.58, 0.52], [0.47, 0.47, 0.46]])
+#: Spray paint and markings: black, red, blue, white, yellow.
+PAINT_COLOURS = np.array(
+    [
+        [0.06, 0.06, 0.07],
+        [0.62, 0.10, 0.08],
+        [0.12, 0.22, 0.55],
+        [0.90, 0.90, 0.88],
+        [0.85, 0.70, 0.10],
+    ]
+)
+#: Mineral veins: dark (e.g. hornblende, oxide) and light (quartz, calcite).
+VEIN_COLOURS = np.array([[0.12, 0.11, 0.10], [0.22, 0.16, 0.12], [0.88, 0.87, 0.84]])
+
+
+def paint_traces(
+    rng: np.random.Generator,
+    alb: np.ndarray,
+    cell: float,
+    n: int,
+    width_range: tuple[float, float],
+    length_range: tuple[float, float],
+    colours: np.ndarray,
+) -> None:
+    """Blend ``n`` curved strokes of colour into ``alb`` (3, nu, nv): veins, paint, markings.
+
+    They change the colour only, not the relief, so a crack-dark line is not a crack."""
+    nu, nv = alb.shape[1:]
+    size = np.array([nu * cell, nv * cell])
+    for _ in range(n):
+        length = float(np.exp(rng.uniform(*np.log(length_range))))
+        uv = random_trace(rng, rng.uniform(0.05, 0.95, 2) * size, rng.uniform(0, 2 * np.pi),
+                          length, size, max(cell, 0.004))  # fmt: skip
+        half = float(np.exp(rng.uniform(*np.log(width_range)))) / 2
+        colour = colours[rng.integers(len(colours))]
+        strength = rng.uniform(0.6, 0.95)
+        reach = half + 2 * cell
+        lo = np.maximum(np.floor((uv.min(axis=0) - reach) / cell).astype(int), 0)
+        hi = np.minimum(np.ceil((uv.max(axis=0) + reach) / cell).astype(int) + 1, (nu, nv))
+        if np.any(lo >= hi):
+            continue
+        iu, jv = np.meshgrid(np.arange(lo[0], hi[0]), np.arange(lo[1], hi[1]), indexing="ij")
+        q = np.stack([iu.ravel() * cell, jv.ravel() * cell], axis=1)
+        dist, _ = cKDTree(densify(uv, np.zeros(len(uv)), cell / 2)[0]).query(
+            q, distance_upper_bound=reach
+        )
+        cover = np.clip((half - dist) / cell + 0.5, 0.0, 1.0) * strength
+        hit = cover > 0
+        iu, jv, cover = iu.ravel()[hit], jv.ravel()[hit], cover[hit].astype(np.float32)
+        for c in range(3):
+            alb[c, iu, jv] = alb[c, iu, jv] * (1 - cover) + colour[c] * cover
+
+
+def concrete_albedo(
+    rng: np.random.Generator, shape: tuple[int, int], cell: float, dark_share: float
+) -> np.ndarray:
+    """Concrete's colour before lighting: grey with form-work mottling, stains, wet patches and
+    a few paint strokes. Returns (3, nu, nv) float32 in (0, 1]."""
+    base = CONCRETE_COLOURS[rng.integers(len(CONCRETE_COLOURS))] * rng.uniform(0.92, 1.08, 3)
+    out = np.empty((3,) + shape, dtype=np.float32)
+    mottle = value_noise(rng, shape, cell, 0.2)
+    fine = value_noise(rng, shape, cell, max(0.006, 3 * cell))
+    for c in range(3):
+        out[c] = base[c] * (1 + 0.06 * mottle + 0.05 * fine)
+    _stains(rng, out, shape, cell, dark_share, (0.3, 0.75))
+    paint_traces(rng, out, cell, int(rng.integers(0, 5)), (0.01, 0.05), (0.2, 1.2), PAINT_COLOURS)
+    return np.clip(out, 0.02, 1.0)
+
+
+def _stains(
+    rng: np.random.Generator,
+    out: np.ndarray,
+    shape: tuple[int, int],
+    cell: float,
+    share: float,
+    strength: tuple[float, float],
+) -> None:
+    """Darken ``out`` in place by stains and wet patches over about ``share`` of the area: no
+    relief, streaking downwards, their darkest a ``strength`` (drawn in the range) darker."""
+    field = value_noise(rng, shape, cell, 0.12, 0.35) + 0.4 * value_noise(rng, shape, cell, 0.03)
+    cut = np.quantile(field[:: max(1, shape[0] // 200), :: max(1, shape[1] // 200)], 1 - share)
+    wet = np.clip((field - cut) / 0.6, 0, 1) ** 0.7 * rng.uniform(*strength)
+    out *= 1 - wet[None]
+
+
+def mortar_joints(rng: np.random.Generator, shape: tuple[int, int], cell: float) -> np.ndarray:
+    """Masonry's recessed mortar joints: a running-bond grid of blocks 0.2-0.45 m long and
+    0.07-0.22 m high; returns each node's joint depth (0 on the blocks), (nu, nv) float32."""
+    length, height = rng.uniform(0.2, 0.45), rng.uniform(0.07, 0.22)
+    half = rng.uniform(0.004, 0.008)
+    depth = rng.uniform(0.004, 0.015)
+    u = (np.arange(shape[0], dtype=np.float64) * cell)[:, None]
+    v = (np.arange(shape[1], dtype=np.float64) * cell)[None, :]
+    row = np.floor(v / height)
+    dv = np.abs(v - (row + 0.5) * height) - height / 2
+    shifted = u + 0.5 * length * (row % 2)
+    du = np.abs(shifted - (np.floor(shifted / length) + 0.5) * length) - length / 2
+    gap = np.maximum(dv, du) + half  # > 0 inside a joint
+    return (depth * np.clip(gap / cell + 0.5, 0.0, 1.0)).astype(np.float32)
