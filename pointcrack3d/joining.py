@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-__all__ = ["join_gaps"]
+__all__ = ["join_gaps", "match_ends", "piece_ends"]
 
 #: Fewest points of a piece that gap joining looks at (fewer give no direction).
 JOIN_MIN_POINTS = 3
@@ -86,8 +86,6 @@ def join_gaps(pts: np.ndarray, labels: np.ndarray, gap: float, angle: float) -> 
     Returns:
         Labels 0..K'-1, each group numbered by its smallest piece label.
     """
-    from scipy.spatial import cKDTree
-
     n = int(labels.max(initial=-1)) + 1
     if n < 2 or gap <= 0:
         return labels
@@ -98,8 +96,25 @@ def join_gaps(pts: np.ndarray, labels: np.ndarray, gap: float, angle: float) -> 
     use = sizes[labels] >= JOIN_MIN_POINTS
     rank = np.full(n, -1)
     rank[pieces] = np.arange(pieces.size)
-    ends, dirs = piece_ends(pts[use], rank[labels[use]], pieces.size)
-    ends, dirs = ends.reshape(-1, 3), dirs.reshape(-1, 3)
+    ends = np.full((n, 2, 3), np.nan)
+    dirs = np.full((n, 2, 3), np.nan)
+    ends[pieces], dirs[pieces] = piece_ends(pts[use], rank[labels[use]], pieces.size)
+    return match_ends(ends, dirs, sizes, gap, angle)[labels]
+
+
+def match_ends(
+    ends: np.ndarray, dirs: np.ndarray, sizes: np.ndarray, gap: float, angle: float
+) -> np.ndarray:
+    """The group of each piece 0..K-1 (numbered by its smallest piece), from the pieces'
+    :func:`piece_ends` ``ends`` and ``dirs`` (K, 2, 3) and point counts ``sizes`` (K,):
+    facing ends at most ``gap`` apart matched greedily, closest first (module docstring)."""
+    from scipy.spatial import cKDTree
+
+    n = sizes.size
+    pieces = np.flatnonzero(sizes >= JOIN_MIN_POINTS)
+    if n < 2 or gap <= 0 or pieces.size < 2:
+        return np.arange(n)
+    ends, dirs = ends[pieces].reshape(-1, 3), dirs[pieces].reshape(-1, 3)
     owner = np.repeat(pieces, 2)
     pairs = cKDTree(ends).query_pairs(gap, output_type="ndarray")
     pairs = pairs[owner[pairs[:, 0]] != owner[pairs[:, 1]]]
@@ -129,4 +144,4 @@ def join_gaps(pts: np.ndarray, labels: np.ndarray, gap: float, angle: float) -> 
         used[i] = used[j] = True
         parent[max(ri, rj)] = min(ri, rj)
     roots = np.array([root(p) for p in range(n)])
-    return np.unique(roots, return_inverse=True)[1].ravel()[labels]
+    return np.unique(roots, return_inverse=True)[1].ravel()

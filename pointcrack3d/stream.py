@@ -13,16 +13,17 @@ The scan is read in chunks (:mod:`pointcrack3d.io.chunks`) three times:
    probabilities of its core points: the probabilities of a whole-scan run. Blocks run one after
    another, or on Dask workers (:func:`dask_client`).
 
-The crack candidates (points at or above Δ_H) of all blocks are then clustered together as a
-whole-scan run clusters them, a third pass writes the labelled cloud chunk by chunk and
+The crack candidates (points at or above Δ_H) of all blocks are then clustered as a whole-scan
+run clusters them, a batch of whole connected components at a time
+(:mod:`pointcrack3d.cluster_blocks`), a third pass writes the labelled cloud chunk by chunk and
 gathers the surface near the cracks, and the cracks are measured. The result equals the
 whole-scan run's (:func:`pointcrack3d.detect.detect_cloud`): the same ``crack_prob`` (to
 float rounding of the mean over a point's tiles), the same crack ids and the same table,
 wherever every descriptor neighbourhood lies within the halo (ties in distance between
 neighbours go to the lower index, so a block and the whole scan choose alike).
 
-Memory holds one block (and, in the parent, the candidates and the surface near cracks), so
-the block side is chosen from ``memory_limit`` and the points per cube.
+Memory holds one block (and, in the parent, a batch of candidates, the crack points and the
+surface near cracks), so the block side is chosen from ``memory_limit`` and the points per cube.
 """
 
 from __future__ import annotations
@@ -325,7 +326,7 @@ def detect_file(
     Raises:
         ConfigError: ``memory_limit`` is below what one block of one tile needs.
     """
-    from pointcrack3d.cluster import cluster_cracks
+    from pointcrack3d.cluster_blocks import BYTES_PER_CANDIDATE, CandidateStore
     from pointcrack3d.detect import BlockContext, detection_params, with_descriptor_spacing
     from pointcrack3d.features import (
         ROBUST_SAMPLE,
@@ -431,7 +432,7 @@ def detect_file(
         probs = np.lib.format.open_memmap(scratch / "probs.npy", mode="w+", dtype=np.float32,
                                           shape=(found.n,))  # fmt: skip
         probs[:] = np.nan
-        cand_index, cand_xyz, cand_prob = [], [], []
+        candidates = CandidateStore(scratch / "candidates", params)
         blocks = sorted(buckets.blocks)
         futures = None
         if client is not None:
@@ -449,12 +450,13 @@ def detect_file(
             clock["read"] += time.perf_counter() - t1
             return index[core], cloud, core, context
 
-        def take(index, cloud_xyz, core_probs, block_check, timings):
+        def take(block, index, cloud_xyz, core_probs, block_check, timings):
             probs[index] = core_probs
             hit = core_probs >= params.threshold
-            cand_index.append(index[hit])
-            cand_xyz.append(cloud_xyz[hit])
-            cand_prob.append(core_probs[hit])
+            t1 = time.perf_counter()
+            lo = anchor + np.array(block) * side * s
+            candidates.add(index[hit], cloud_xyz[hit], core_probs[hit], lo, lo + side * s)
+            clock["cluster"] += time.perf_counter() - t1
             if check is not None and block_check is not None:
                 check.merge(block_check)
             for key, value in timings.items():
@@ -472,7 +474,7 @@ def detect_file(
                     continue
                 result = run_block(cloud, core, bundle, params, context, config.batch_size,
                                    config.device)  # fmt: skip
-                take(index, cloud.xyz[core], *result)
+                take(block, index, cloud.xyz[core], *result)
                 bar.update(1)
         else:
             from dask.distributed import as_completed
@@ -482,19 +484,20 @@ def detect_file(
             running = as_completed()
             while pending or futures:
                 while pending and len(futures) < limit:
-                    index, cloud, core, context = job(pending.pop(0))
+                    block = pending.pop(0)
+                    index, cloud, core, context = job(block)
                     if not core.any():
                         bar.update(1)
                         continue
                     fut = client.submit(run_block, cloud, core, remote_bundle, params, context,
                                         config.batch_size, "cpu", 1, pure=False)  # fmt: skip
-                    futures[fut] = (index, cloud.xyz[core])
+                    futures[fut] = (block, index, cloud.xyz[core])
                     running.add(fut)
                 if not futures:
                     break
                 fut = next(running)
-                index, xyz = futures.pop(fut)
-                take(index, xyz, *fut.result())
+                block, index, xyz = futures.pop(fut)
+                take(block, index, xyz, *fut.result())
                 bar.update(1)
         bar.close()
         if check is not None:
@@ -504,21 +507,13 @@ def detect_file(
                 warnings.warn(f"{path}: {message}", RuntimeWarning, stacklevel=2)
 
         t0 = time.perf_counter()
-        cand_index = np.concatenate(cand_index) if cand_index else np.zeros(0, np.int64)
-        order = np.argsort(cand_index, kind="stable")
-        cand_index = cand_index[order]
-        cand_xyz = np.concatenate(cand_xyz)[order] if len(order) else np.zeros((0, 3))
-        cand_prob = np.concatenate(cand_prob)[order] if len(order) else np.zeros(0, np.float32)
-        crack_ids = (
-            cluster_cracks(cand_xyz, cand_prob, params)
-            if len(cand_index)
-            else np.zeros(0, np.int32)
-        )
+        # the crack points only, in scan order: a batch of whole components at a time
+        batch = max(1, (memory_limit - BASE_BYTES) // 4 // BYTES_PER_CANDIDATE)
+        cand_index, cand_xyz, cand_prob, crack_ids = candidates.cluster(batch)
         clock["cluster"] += time.perf_counter() - t0
 
         t0 = time.perf_counter()
-        cracked = crack_ids > 0
-        cells = SurfaceCells(cand_xyz[cracked])
+        cells = SurfaceCells(cand_xyz)
         writer = ChunkWriter(outputs["cloud"], found.n, summary, overwrite=overwrite,
                              format=output_format)  # fmt: skip
         store = _SurfaceStore(scratch)
