@@ -1,12 +1,15 @@
 """Write docs/model-card.md from docs/model-card.template.md and evaluate's pooled scores.
 
-    python scripts/model_card.py WORKDIR [WORKDIR ...] [--real REALWORK] [--crossval CVDIR ...]
+    python scripts/model_card.py WORKDIR[,ROCKWORK] ... [--real REALWORK[,ROCKREAL]]
+        [--crossval CVDIR ...]
 
 Each WORKDIR is one run of scripts/evaluate_default_model.sh (its metrics-all.json,
-true-widths-all.json and per-scan true-widths-test_*.json); each gives a section of the card,
-named by its seeds. REALWORK is a run of scripts/evaluate_real.sh (the shipped model on real
-labelled scans, out of the box); each CVDIR a run of ``pointcrack3d crossval`` (its
-crossval.csv), for the section on training with a user's own scans.
+true-widths-all.json and per-scan true-widths-test_*.json) with the default model, and
+ROCKWORK the same test set's run with the rock model (``--model rock``); each gives a section
+of the card, named by its seeds, with a column per model. REALWORK (and ROCKREAL) is a run of
+scripts/evaluate_real.sh (a shipped model on real labelled scans, out of the box); each CVDIR
+a run of ``pointcrack3d crossval`` (its crossval.csv), for the section on training with a
+user's own scans.
 """
 
 from __future__ import annotations
@@ -49,21 +52,30 @@ def _cell(value, digits: int) -> str:
     return f"{value:.{digits}f}" if digits else str(int(value))
 
 
-def table(work: Path) -> str:
-    """The pooled scores of one test set: by measured widths and by the simulator's."""
-    measured = json.loads((work / "metrics-all.json").read_text())
-    true = json.loads((work / "true-widths-all.json").read_text())
-    lines = ["| score | value |", "| --- | --: |"]
+#: Column names of the models a comma-separated WORKDIR list scores, in order.
+MODELS = ("default", "rock")
+
+
+def table(works: list[Path]) -> str:
+    """The pooled scores of one test set, a column per model: by measured widths and by the
+    simulator's."""
+    measured = [json.loads((w / "metrics-all.json").read_text()) for w in works]
+    true = [json.loads((w / "true-widths-all.json").read_text()) for w in works]
+    names = " | ".join(MODELS[: len(works)])
+    lines = [f"| score | {names} |", "| --- |" + " --: |" * len(works)]
     for label, key, digits in ROWS:
-        lines.append(f"| {label} | {_cell(measured.get(key), digits)} |")
+        cells = " | ".join(_cell(m.get(key), digits) for m in measured)
+        lines.append(f"| {label} | {cells} |")
     for label, key, digits in TRUE_ROWS:
-        lines.append(f"| {label} | {_cell(true.get(key), digits)} |")
-    ratios = [json.loads(p.read_text()).get("count_ratio") for p in
-              sorted(work.glob("true-widths-test_*.json"))]  # fmt: skip
-    ratios = [r for r in ratios if r is not None]
-    if ratios:
-        span = f"{min(ratios):.2f} – {max(ratios):.2f}"
-        lines.append(f"| predicted / real cracks, lowest and highest scan | {span} |")
+        cells = " | ".join(_cell(m.get(key), digits) for m in true)
+        lines.append(f"| {label} | {cells} |")
+    spans = []
+    for work in works:
+        ratios = [json.loads(p.read_text()).get("count_ratio") for p in
+                  sorted(work.glob("true-widths-test_*.json"))]  # fmt: skip
+        ratios = [r for r in ratios if r is not None]
+        spans.append(f"{min(ratios):.2f} – {max(ratios):.2f}" if ratios else "nan")
+    lines.append(f"| predicted / real cracks, lowest and highest scan | {' | '.join(spans)} |")
     return "\n".join(lines)
 
 
@@ -72,22 +84,25 @@ def seeds(work: Path) -> str:
     return f"{numbers[0]}–{numbers[-1]}" if numbers else work.name
 
 
-def real_table(work: Path) -> str:
-    """Per real scan: the shipped model's point scores at its operating point, and the best
+def real_table(works: list[Path]) -> str:
+    """Per real scan and model: the point scores at the model's operating point, and the best
     single threshold's F1 on its probabilities."""
-    head = "| scan | points | crack points | P | R | F1 | best threshold F1 | cracks |"
-    lines = [head, "| --- | --: | --: | --: | --: | --: | --: | --: |"]
-    for path in sorted(work.glob("metrics-*.json")):
-        if path.stem == "metrics-all":
-            continue
-        m = json.loads(path.read_text())
-        best = m.get("best_threshold_f1")
-        points, crack = m["tp"] + m["fp"] + m["fn"] + m["tn"], m["tp"] + m["fn"]
-        lines.append(
-            f"| {Path(m['cloud']).name} | {points} | {crack} | "
-            f"{_cell(m.get('precision'), 3)} | {_cell(m.get('recall'), 3)} | "
-            f"{_cell(m.get('f1'), 3)} | {_cell(best, 3)} | {m['n_pred']} for {m['n_true']} |"
-        )
+    head = "| scan | model | points | crack points | P | R | F1 | best threshold F1 | cracks |"
+    lines = [head, "| --- | --- | --: | --: | --: | --: | --: | --: | --: |"]
+    rows = []
+    for name, work in zip(MODELS, works, strict=False):
+        for path in sorted(work.glob("metrics-*.json")):
+            if path.stem == "metrics-all":
+                continue
+            m = json.loads(path.read_text())
+            best = m.get("best_threshold_f1")
+            points, crack = m["tp"] + m["fp"] + m["fn"] + m["tn"], m["tp"] + m["fn"]
+            rows.append((Path(m["cloud"]).name, MODELS.index(name), (
+                f"| {Path(m['cloud']).name} | {name} | {points} | {crack} | "
+                f"{_cell(m.get('precision'), 3)} | {_cell(m.get('recall'), 3)} | "
+                f"{_cell(m.get('f1'), 3)} | {_cell(best, 3)} | {m['n_pred']} for {m['n_true']} |"
+            )))  # fmt: skip
+    lines += [row for _, _, row in sorted(rows)]
     return "\n".join(lines)
 
 
@@ -110,7 +125,7 @@ def main(args: list[str]) -> None:
         elif arg == "--crossval":
             target = cv
         elif target == "real":
-            real, target = Path(arg), works
+            real, target = [Path(w) for w in arg.split(",")], works
         else:
             target.append(arg)
     text = (ROOT / "docs" / "model-card.template.md").read_text()
@@ -118,7 +133,10 @@ def main(args: list[str]) -> None:
                             capture_output=True, text=True).stdout.strip()  # fmt: skip
     text = text.replace("{{DATE}}", datetime.date.today().isoformat())
     text = text.replace("{{COMMIT}}", commit or "unknown")
-    sections = [f"### Seeds {seeds(Path(w))}\n\n{table(Path(w))}" for w in works]
+    sections = []
+    for arg in works:
+        dirs = [Path(w) for w in arg.split(",")]
+        sections.append(f"### Seeds {seeds(dirs[0])}\n\n{table(dirs)}")
     text = text.replace("{{TABLES}}", "\n\n".join(sections) or "Not scored.")
     text = text.replace("{{REAL}}", real_table(real) if real else "Not scored.")
     cv_sections = [f"#### {Path(d).name}\n\n{crossval_table(Path(d))}" for d in cv]

@@ -1,51 +1,54 @@
 #!/usr/bin/env bash
-# Re-create the shipped default model from simulated scans (about 3 hours on 2 CPU cores).
+# Re-create the shipped default model from simulated scans (about 1.5 hours on 2 CPU cores).
 #   bash scripts/train_default_model.sh [WORKDIR]
-# 1. train: 10 epochs on twelve scans of the synthetic "train" preset, with
-#    pointcrack3d/data/default_model.yaml: seeds 11, 12, 14, 18 and 21 (cliffs, one scanner
-#    pose), 15 and 22 (cliffs merged from two poses), 13, 17 and 20 (tunnels, one pose), 16 and
-#    19 (tunnels, two poses).
-# 2. calibrate: Δ_H, Δ_r, Δ_n, Δ_S, Δ_p and the trace splitting angle chosen on
-#    24 whole scans of their own, seeds 101-124 (cliffs and tunnels, one or two scanner poses,
-#    113-124 repeating the kinds and poses of 101-112; 360 cracks), at 2048 points per tile.
-# 3. fine-tune: one more epoch from that model at a quarter of the learning rate, on the twelve
-#    scans and six more simulated at 1.6 times the preset's point spacing (seeds 61-66), which
-#    sample more of their cracks sparsely.
-# 4. calibrate the fine-tuned network as in 2.
+# 1. train: 10 epochs on 24 simulated scans with pointcrack3d/data/default_model.yaml (colour
+#    and intensity scaled per scan, so any scanner's units give the same features):
+#    - twelve rock scans of the "train" preset, seeds 11-22 (cliffs and tunnels, one or two
+#      scanner poses);
+#    - twelve more, seeds 31-42: concrete and masonry walls and tunnel linings (cracks as
+#      shallow rough damaged zones with a narrow open core; paint, stains, bug holes, mortar
+#      joints) and rock with mineral veins, at point spacings of 2.5-10 mm, range noise of
+#      0.5-2 mm and intensity in scanner units (0..1, counts with an offset, 0..65535, dB).
+# 2. calibrate: the detection values chosen on 14 whole scans of their own: rock seeds
+#    101-108 (as the twelve) and seeds 131-136 (as the twelve more), at 2048 points per tile.
 # The scenes used to score the model (scripts/evaluate_default_model.sh) use other seeds.
+# The model is never trained or calibrated on real scans.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 work="${1:-runs/default_model}"
 mkdir -p "$work"
 
-synth() {  # synth PREFIX SEED:KIND:SCANS[:SPACING] ...: simulate what is missing, print the paths
-  local prefix="$1" spec seed kind nscans spacing
+synth() {  # synth PREFIX SEED:KIND:SCANS[:SPACING:MATERIAL:UNITS:VEINS:NOISE] ...: simulate
+  local prefix="$1" spec seed kind nscans spacing material units veins noise extra
   shift
   for spec in "$@"; do
-    IFS=: read -r seed kind nscans spacing <<< "$spec"
+    IFS=: read -r seed kind nscans spacing material units veins noise <<< "$spec"
+    extra=()
+    [ -n "$spacing" ] && extra+=(--spacing "$spacing")
+    [ -n "$material" ] && extra+=(--material "$material" --intensity-units "$units" \
+      --veins "$veins" --range-noise "$noise")
     [ -f "${prefix}_$seed.ply" ] || pointcrack3d synth "${prefix}_$seed.ply" --preset train \
-      --seed "$seed" --kind "$kind" --scans "$nscans" ${spacing:+--spacing "$spacing"} > /dev/null
+      --seed "$seed" --kind "$kind" --scans "$nscans" "${extra[@]}" > /dev/null
     echo "${prefix}_$seed.ply"
   done
 }
 
 mapfile -t scans < <(synth "$work/train" 11:cliff:1 12:cliff:1 13:tunnel:1 14:cliff:1 \
-  15:cliff:2 16:tunnel:2 17:tunnel:1 18:cliff:1 19:tunnel:2 20:tunnel:1 21:cliff:1 22:cliff:2)
+  15:cliff:2 16:tunnel:2 17:tunnel:1 18:cliff:1 19:tunnel:2 20:tunnel:1 21:cliff:1 22:cliff:2 \
+  31:cliff:1:0.004:concrete:random:0:0.001 32:cliff:1:0.003:masonry:random:0:0.0008 \
+  33:tunnel:1:0.006:concrete:random:0:0.0015 34:cliff:2:0.008:concrete:random:0:0.001 \
+  35:cliff:1:0.0025:concrete:random:0:0.0005 36:tunnel:2:0.01:masonry:random:0:0.002 \
+  37:cliff:1:0.005:rock:random:4:0.002 38:tunnel:1:0.008:rock:random:4:0.0015 \
+  39:cliff:1:0.004:masonry:random:0:0.001 40:cliff:2:0.006:concrete:random:0:0.0012 \
+  41:cliff:1:0.0035:rock:random:4:0.001 42:tunnel:1:0.004:concrete:random:0:0.001)
 mapfile -t held_out < <(synth "$work/cal" 101:cliff:1 102:cliff:2 103:tunnel:1 104:tunnel:2 \
-  105:cliff:2 106:tunnel:1 107:tunnel:2 108:cliff:1 109:cliff:2 110:tunnel:1 111:tunnel:2 \
-  112:cliff:1 113:cliff:1 114:cliff:2 115:tunnel:1 116:tunnel:2 117:cliff:2 118:tunnel:1 \
-  119:tunnel:2 120:cliff:1 121:cliff:2 122:tunnel:1 123:tunnel:2 124:cliff:1)
-
-mapfile -t sparse < <(synth "$work/sparse" 61:cliff:1:0.0056 62:tunnel:1:0.0096 \
-  63:cliff:2:0.0056 64:cliff:1:0.0056 65:tunnel:2:0.0096 66:cliff:1:0.0056)
+  105:cliff:2 106:tunnel:1 107:tunnel:2 108:cliff:1 \
+  131:cliff:1:0.004:concrete:random:0:0.001 132:cliff:1:0.006:masonry:random:0:0.001 \
+  133:tunnel:1:0.005:concrete:random:0:0.0015 134:cliff:1:0.0035:rock:random:4:0.0015 \
+  135:cliff:2:0.008:concrete:random:0:0.0008 136:cliff:1:0.003:concrete:random:0:0.0006)
 
 pointcrack3d train "${scans[@]}" -o "$work/run" \
   --config pointcrack3d/data/default_model.yaml --no-progress
 pointcrack3d calibrate "${held_out[@]}" --model "$work/run/model.safetensors" \
-  --tile-points 2048 -o "$work/base.safetensors" --overwrite
-pointcrack3d train "${scans[@]}" "${sparse[@]}" -o "$work/finetune" \
-  --init "$work/base.safetensors" --config pointcrack3d/data/default_model.yaml \
-  --set train.lr=0.0025 --set train.lr_step=10 --epochs 1 --seed 1 --no-progress
-pointcrack3d calibrate "${held_out[@]}" --model "$work/finetune/model.safetensors" \
   --tile-points 2048 -o pointcrack3d/data/default_model.safetensors --overwrite
 echo "default model: pointcrack3d/data/default_model.safetensors"

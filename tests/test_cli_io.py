@@ -243,7 +243,26 @@ def test_info_on_a_model_file_lists_its_features_training_ranges(capsys):
 
     assert main(["info", str(default_model_path())]) == 0
     out = capsys.readouterr().out
-    assert "kind       network" in out and "per-scan   none" in out
-    assert "trained on intensity 0 to 1" in out and "detection  Δ_H 0.51" in out
+    assert "kind       network" in out and "per-scan   robust" in out
+    assert "trained on intensity 0 to 1" in out and "detection  Δ_H 0.53" in out
+    assert main(["info", "rock"]) == 0  # a shipped model by its name
+    out = capsys.readouterr().out
+    assert "rock_model.safetensors" in out and "per-scan   none" in out and "Δ_H 0.51" in out
     assert main(["info", "missing.safetensors"]) == 1
     assert "no such model file" in capsys.readouterr().err
+
+
+def test_shipped_models_by_name_and_files_first(tmp_path, monkeypatch):
+    from pathlib import Path
+
+    from pointcrack3d.errors import ModelFileError
+    from pointcrack3d.model.file import default_model_path, load_model, model_path
+
+    assert model_path(None) == model_path("default") == default_model_path()
+    assert model_path("rock").name == "rock_model.safetensors" and model_path("rock").is_file()
+    assert load_model("rock").normalizer != load_model().normalizer
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "rock").write_text("not a model")  # a file of that name is the file
+    assert model_path("rock") == Path("rock")
+    with pytest.raises(ModelFileError, match="not a safetensors model file"):
+        load_model("rock")

@@ -83,7 +83,7 @@ def test_range_check_names_the_clipped_channel():
     assert inside.messages() == []
 
 
-def test_detect_warns_when_intensity_is_in_scanner_units(tmp_path, capsys):
+def test_detect_warns_when_intensity_is_in_units_the_model_does_not_scale(tmp_path, capsys):
     from pointcrack3d.cli import main
     from pointcrack3d.io import write_cloud
     from pointcrack3d.synth import make_scene
@@ -91,7 +91,10 @@ def test_detect_warns_when_intensity_is_in_scanner_units(tmp_path, capsys):
     cloud = make_scene("tiny", seed=5).cloud
     cloud.intensity = cloud.intensity * 2000 + 1600
     scan = write_cloud(cloud, tmp_path / "units.ply")
-    assert main(["detect", str(scan), "-o", str(tmp_path / "out"), "--no-progress"]) == 0
+    args = ["detect", str(scan), "-o", str(tmp_path / "out"), "--no-progress", "--overwrite"]
+    assert main([*args, "--model", "rock"]) == 0  # the rock model takes intensity as 0..1
     err = capsys.readouterr().err
     assert "warning:" in err and "feature 'intensity' ranges 16" in err
     assert "clipped" in err and "Traceback" not in err
+    assert main(args) == 0  # the default scales it per scan: nothing to warn of
+    assert "warning:" not in capsys.readouterr().err

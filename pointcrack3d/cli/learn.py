@@ -172,7 +172,12 @@ def add_parsers(sub) -> None:
     )
     p.add_argument("data", nargs="+", metavar="SCAN", help="labelled scans, any supported format")
     p.add_argument("-o", "--out", required=True, metavar="FILE", help="calibrated model file")
-    p.add_argument("--model", metavar="FILE", help="model file (default: the shipped model)")
+    p.add_argument(
+        "--model",
+        metavar="FILE",
+        help="model file, or a shipped model: default "
+        "(the default) or rock (trained on simulated rock alone)",
+    )
     add_config_option(
         p,
         "detect.radius",

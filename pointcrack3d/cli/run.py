@@ -101,14 +101,14 @@ def _report(scan: str, outputs, n_points, n_nonfinite, cracks, n_crack, timings)
 def _cmd_detect(args: argparse.Namespace) -> int:
     from pointcrack3d.config import save_config
     from pointcrack3d.detect import detect_cloud, resolve_device, resolved_config, write_detection
-    from pointcrack3d.model.file import default_model_path, load_model
+    from pointcrack3d.model.file import load_model, model_path
     from pointcrack3d.stream import dask_client, parse_size
 
     config = resolve_config(args)
     plans = _plan(args)
     memory_limit = parse_size(args.memory_limit)
-    model_path = Path(args.model) if args.model else default_model_path()
-    bundle = load_model(model_path, device=resolve_device(config.detect.device))
+    path = model_path(args.model)
+    bundle = load_model(path, device=resolve_device(config.detect.device))
     # Bad detection values are refused here, before any network time or file.
     config = replace(config, detect=resolved_config(config.detect, bundle))
     forced = args.block_size is not None or args.workers or args.dask
@@ -116,7 +116,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
         from pointcrack3d.errors import ConfigError
 
         raise ConfigError("--block-size, --workers and --dask run network models; "
-                          f"{model_path} is a baseline, which runs whole scans")  # fmt: skip
+                          f"{path} is a baseline, which runs whole scans")  # fmt: skip
     client = dask_client(args.dask, args.workers)
     try:
         for scan, outputs, complete in plans:
@@ -147,7 +147,7 @@ def _cmd_detect(args: argparse.Namespace) -> int:
     finally:
         if client is not None:
             client.close()
-    print(f"model: {model_path}; configuration of each scan: NAME.cracks.config.yaml")
+    print(f"model: {path}; configuration of each scan: NAME.cracks.config.yaml")
     return 0
 
 
@@ -290,7 +290,12 @@ def _add_detect(sub) -> None:
     )
     p.add_argument("scans", nargs="+", metavar="SCAN", help="scans, any supported format")
     p.add_argument("-o", "--out", required=True, metavar="OUTDIR", help="output folder")
-    p.add_argument("--model", metavar="FILE", help="model file (default: the shipped model)")
+    p.add_argument(
+        "--model",
+        metavar="FILE",
+        help="model file, or a shipped model: default "
+        "(the default) or rock (trained on simulated rock alone)",
+    )
     p.add_argument("--format", metavar="SUFFIX", help="output cloud format, e.g. ply, laz, npz")
     add_config_option(p, "detect.threshold", metavar="P")
     add_config_option(p, "detect.radius", metavar="M")
@@ -385,7 +390,12 @@ def add_parsers(sub) -> None:
                    help="synthetic preset: train (the default, ~0.3 M points, 15 cracks), tiny or "
                    "benchmark")  # fmt: skip
     p.add_argument("--seed", type=int, default=2026, help="seed of the synthetic scan")
-    p.add_argument("--model", metavar="FILE", help="model file (default: the shipped model)")
+    p.add_argument(
+        "--model",
+        metavar="FILE",
+        help="model file, or a shipped model: default "
+        "(the default) or rock (trained on simulated rock alone)",
+    )
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_demo)

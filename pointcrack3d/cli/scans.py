@@ -75,10 +75,10 @@ def _describe_model(path: str) -> None:
     """A model file: its kind, features, per-scan rule, training range of each feature column
     and detection values (to set beside a scan's ranges)."""
     from pointcrack3d.features import FeatureNormalizer, column_names
-    from pointcrack3d.model.file import load_model
+    from pointcrack3d.model.file import load_model, model_path
 
     bundle = load_model(path)
-    print(f"{path}")
+    print(f"{model_path(path)}")
     print(f"  kind       {bundle.model.hparams.get('kind', 'network')}")
     print(f"  features   {', '.join(bundle.features) or '-'}")
     if bundle.features and not getattr(bundle.model, "pointwise", False):
@@ -98,10 +98,14 @@ def _describe_model(path: str) -> None:
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
+    from pointcrack3d.model.file import BUILTIN_MODELS
+
     status = 0
     for path in args.files:
         try:
-            if Path(path).suffix.lower() == ".safetensors":
+            if Path(path).suffix.lower() == ".safetensors" or (
+                path in BUILTIN_MODELS and not Path(path).exists()
+            ):
                 _describe_model(path)
                 continue
             cloud = read_input(path, args)

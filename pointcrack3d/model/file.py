@@ -82,10 +82,11 @@ def save_model(bundle: ModelBundle, path: str | Path, *, overwrite: bool = False
 
 
 def read_header(path: str | Path) -> dict[str, Any]:
-    """The JSON header of a model file, checked for format and version."""
+    """The JSON header of a model file (or shipped model's name), checked for format and
+    version."""
     from safetensors import safe_open
 
-    path = Path(path)
+    path = model_path(path)
     if not path.is_file():
         raise ModelFileError(path, "no such model file")
     try:
@@ -111,13 +112,13 @@ def read_header(path: str | Path) -> dict[str, Any]:
 
 
 def load_model(path: str | Path | None = None, device: str | torch.device = "cpu") -> ModelBundle:
-    """Read a model file written by :func:`save_model` (None: the shipped default model); the
-    network is in eval mode."""
+    """Read a model file written by :func:`save_model` (None: the shipped default model; a name
+    of :data:`BUILTIN_MODELS`: that shipped model); the network is in eval mode."""
     from safetensors.torch import load_file
 
     from pointcrack3d.features import FEATURE_COLUMNS
 
-    path = default_model_path() if path is None else path
+    path = model_path(path)
     header = read_header(path)
     try:
         model = _network_class(header["hparams"]).from_hparams(header["hparams"])
@@ -172,6 +173,22 @@ def _detection(header: dict[str, Any]) -> DetectionParams | None:
     return detection_from_dict(old, "detection")
 
 
+#: Models shipped inside the package, by the name ``--model`` takes: the default (simulated
+#: rock, concrete and masonry; colour and intensity scaled per scan) and the earlier one trained
+#: on simulated rock alone (``docs/model-card.md`` scores both).
+BUILTIN_MODELS = {"default": "default_model.safetensors", "rock": "rock_model.safetensors"}
+
+
 def default_model_path() -> Path:
     """The model shipped inside the package, used when no ``--model`` is given."""
-    return Path(__file__).parent.parent / "data" / "default_model.safetensors"
+    return Path(__file__).parent.parent / "data" / BUILTIN_MODELS["default"]
+
+
+def model_path(path: str | Path | None) -> Path:
+    """The file of ``path``: None is the default model, and a name of :data:`BUILTIN_MODELS`
+    with no file of that name the shipped model of that name."""
+    if path is None:
+        return default_model_path()
+    if str(path) in BUILTIN_MODELS and not Path(path).exists():
+        return Path(__file__).parent.parent / "data" / BUILTIN_MODELS[str(path)]
+    return Path(path)
