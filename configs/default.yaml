@@ -74,4 +74,8 @@ synth:
   survey_offset: []
   orientation: []
   width_range: []
+  material: null
+  intensity_units: null
+  n_veins: null
+  range_noise: null
   panels: 1
