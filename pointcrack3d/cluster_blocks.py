@@ -19,8 +19,9 @@ inside one, and so does the geodesic growth, whose chains are chains of candidat
    across gaps from their ends, and given ids by size with the whole run's tie rule.
 
 So the crack ids equal the whole run's, and memory holds one batch (at least the largest
-component), the shells, and the reached candidates' index, label and probability. With trace
-splitting (``split_angle``) the candidates are clustered in one piece as before.
+component), the shells, and the reached candidates' index, label and probability. Trace
+splitting (``split_angle``) looks at each crack's points alone, so it runs on the crack points
+at the end, as the whole run does.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from pointcrack3d.cluster import mean_probabilities
 from pointcrack3d.config import DetectionParams
 from pointcrack3d.joining import JOIN_MIN_POINTS, match_ends, piece_ends
 from pointcrack3d.linkage import _grow_ranked, euclidean_clusters
+from pointcrack3d.splitting import split_traces
 
 #: Bytes a candidate takes at the peak of clustering a batch (measured, ~130, and a margin).
 BYTES_PER_CANDIDATE = 160
@@ -144,11 +146,8 @@ class CandidateStore:
         Returns:
             ``(index, xyz, prob, crack_id)`` of the points in a crack, in scan order.
         """
-        params = self.params
         if self.n == 0:
             return _empty()
-        if params.split_angle:
-            return self._whole()
         comp = self._components()
         batch_of = self._batches(comp, budget)[comp]
         n_batches = int(batch_of.max(initial=-1)) + 1
@@ -267,22 +266,10 @@ class CandidateStore:
                 out.append(values[crack])
         index, xyz, prob, ids = (np.concatenate(v) for v in parts)
         order = np.argsort(index, kind="stable")
-        return index[order], xyz[order], prob[order], ids[order]
-
-    def _whole(self) -> tuple[np.ndarray, ...]:
-        """All candidates at once, as before (for trace splitting)."""
-        from pointcrack3d.cluster import cluster_cracks
-
-        cols = [[] for _ in _COLUMNS]
-        for b in range(self._blocks):
-            for out, (name, dtype, shape) in zip(cols, _COLUMNS, strict=True):
-                out.append(_read(self._path(name, b), dtype, shape))
-        index, xyz, prob = (np.concatenate(c) for c in cols)
-        order = np.argsort(index, kind="stable")
-        index, xyz, prob = index[order], xyz[order], prob[order]
-        ids = cluster_cracks(xyz, prob, self.params)
-        crack = ids > 0
-        return index[crack], xyz[crack], prob[crack], ids[crack]
+        index, xyz, prob, ids = index[order], xyz[order], prob[order], ids[order]
+        if p.split_angle and ids.size:  # it looks at each crack's points alone
+            ids = split_traces(xyz, ids, p.split_angle, p.min_points)
+        return index, xyz, prob, ids
 
 
 def _lex_min(pts: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:

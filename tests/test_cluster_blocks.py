@@ -64,6 +64,7 @@ PARAMS = {
     "seeded": DetectionParams(0.5, 0.03, 5, 0.0, 0.65),
     "single linkage, gaps joined": DetectionParams(0.5, 0.04, 5, 0.0, 0.0, 0.0, 0.15, 45.0),
     "single linkage": DetectionParams(0.45, 0.02, 3),
+    "seeded, traces split": DetectionParams(0.5, 0.04, 10, 0.56, 0.58, 30.0),
 }
 
 
@@ -96,9 +97,9 @@ def test_components_without_seeds_and_empty_stores(tmp_path):
     assert index.size == ids.size == 0
 
 
-def test_trace_splitting_clusters_at_once(tmp_path):
+def test_trace_splitting_with_gap_joining(tmp_path):
     xyz, prob = _cracks(np.random.default_rng(5), n_cracks=3, n=1500)
-    params = DetectionParams(0.5, 0.04, 5, 0.0, 0.6, 45.0)
+    params = DetectionParams(0.5, 0.04, 5, 0.0, 0.6, 45.0, 0.2, 30.0)
     np.testing.assert_array_equal(
         _by_blocks(tmp_path, xyz, prob, params, 0.3, 100), _whole(xyz, prob, params)
     )
