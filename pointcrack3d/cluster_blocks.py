@@ -32,18 +32,14 @@ import numpy as np
 
 from pointcrack3d.cluster import mean_probabilities
 from pointcrack3d.config import DetectionParams
-from pointcrack3d.joining import JOIN_MIN_POINTS, match_ends, piece_ends
+from pointcrack3d.joining import joinable_ends, match_ends
 from pointcrack3d.linkage import _grow_ranked, euclidean_clusters
 from pointcrack3d.splitting import split_traces
+from pointcrack3d.stream import _append
 
 #: Bytes a candidate takes at the peak of clustering a batch (measured, ~130, and a margin).
 BYTES_PER_CANDIDATE = 160
 _COLUMNS = (("index", np.int64, ()), ("xyz", np.float64, (3,)), ("prob", np.float32, ()))
-
-
-def _append(path: Path, values: np.ndarray) -> None:
-    with open(path, "ab") as fh:
-        fh.write(np.ascontiguousarray(values).tobytes())
 
 
 def _read(path: Path, dtype, shape: tuple) -> np.ndarray:
@@ -188,16 +184,10 @@ class CandidateStore:
             np.minimum.at(key, labels, index)
         n = int(labels.max()) + 1
         sizes = np.bincount(labels, minlength=n)
-        ends = np.full((n, 2, 3), np.nan)
-        dirs = np.full((n, 2, 3), np.nan)
         if p.join_gap > 0:
-            joinable = np.flatnonzero(sizes >= JOIN_MIN_POINTS)
-            rank = np.full(n, -1)
-            rank[joinable] = np.arange(joinable.size)
-            use = sizes[labels] >= JOIN_MIN_POINTS
-            if joinable.size:
-                e, d = piece_ends(pts[use], rank[labels[use]], joinable.size)
-                ends[joinable], dirs[joinable] = e, d
+            ends, dirs = joinable_ends(pts, labels, sizes)
+        else:
+            ends = dirs = np.full((n, 2, 3), np.nan)
         for name, values in (("index", index), ("label", labels), ("xyz", pts), ("prob", prob)):
             np.save(self._path("reached_" + name, k).with_suffix(".npy"), values)
         return {
@@ -235,20 +225,18 @@ class CandidateStore:
         def final(k: int) -> np.ndarray:
             return group[rank_of[self._reached(k, "label") + offsets[k]]]
 
-        # Δ_p: the mean probability summed in scan order, as the whole run sums it
-        index = np.concatenate([self._reached(k, "index") for k in range(len(pieces))])
-        order = np.argsort(index, kind="stable")
-        del index
-        label = np.concatenate([final(k) for k in range(len(pieces))])[order]
         n_groups = int(group.max()) + 1
-        big = np.bincount(group, weights=sizes, minlength=n_groups) >= p.min_points
-        if p.min_mean_prob > 0:
-            prob = np.concatenate([self._reached(k, "prob") for k in range(len(pieces))])
-            big &= mean_probabilities(label, prob[order]) >= p.min_mean_prob
-            del prob
-        del label, order
-        # ids by size, largest first, ties to the smaller smallest point (as _ids_by_size)
         g_sizes = np.bincount(group, weights=sizes, minlength=n_groups)
+        big = g_sizes >= p.min_points
+        if p.min_mean_prob > 0:  # the mean probability summed in scan order, as the whole run
+            batches = range(len(pieces))
+            order = np.argsort(np.concatenate([self._reached(k, "index") for k in batches]),
+                               kind="stable")  # fmt: skip
+            label = np.concatenate([final(k) for k in batches])[order]
+            prob = np.concatenate([self._reached(k, "prob") for k in batches])[order]
+            big &= mean_probabilities(label, prob) >= p.min_mean_prob
+            del order, label, prob
+        # ids by size, largest first, ties to the smaller smallest point (as _ids_by_size)
         first = _lex_min(lex, group, n_groups)
         kept = np.flatnonzero(big)
         kept = kept[np.lexsort((first[kept, 2], first[kept, 1], first[kept, 0], -g_sizes[kept]))]

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-__all__ = ["join_gaps", "match_ends", "piece_ends"]
+__all__ = ["join_gaps", "joinable_ends", "match_ends", "piece_ends"]
 
 #: Fewest points of a piece that gap joining looks at (fewer give no direction).
 JOIN_MIN_POINTS = 3
@@ -90,16 +90,27 @@ def join_gaps(pts: np.ndarray, labels: np.ndarray, gap: float, angle: float) -> 
     if n < 2 or gap <= 0:
         return labels
     sizes = np.bincount(labels, minlength=n)
-    pieces = np.flatnonzero(sizes >= JOIN_MIN_POINTS)
-    if pieces.size < 2:
+    if np.count_nonzero(sizes >= JOIN_MIN_POINTS) < 2:
         return labels
-    use = sizes[labels] >= JOIN_MIN_POINTS
-    rank = np.full(n, -1)
-    rank[pieces] = np.arange(pieces.size)
+    ends, dirs = joinable_ends(pts, labels, sizes)
+    return match_ends(ends, dirs, sizes, gap, angle)[labels]
+
+
+def joinable_ends(
+    pts: np.ndarray, labels: np.ndarray, sizes: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`piece_ends` of the pieces 0..K-1 of at least :data:`JOIN_MIN_POINTS` points
+    (``sizes``: each piece's count), NaN for the others: (K, 2, 3) each."""
+    n = sizes.size
+    pieces = np.flatnonzero(sizes >= JOIN_MIN_POINTS)
     ends = np.full((n, 2, 3), np.nan)
     dirs = np.full((n, 2, 3), np.nan)
-    ends[pieces], dirs[pieces] = piece_ends(pts[use], rank[labels[use]], pieces.size)
-    return match_ends(ends, dirs, sizes, gap, angle)[labels]
+    if pieces.size:
+        use = sizes[labels] >= JOIN_MIN_POINTS
+        rank = np.full(n, -1)
+        rank[pieces] = np.arange(pieces.size)
+        ends[pieces], dirs[pieces] = piece_ends(pts[use], rank[labels[use]], pieces.size)
+    return ends, dirs
 
 
 def match_ends(

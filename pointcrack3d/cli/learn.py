@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 from pointcrack3d.cli.options import (
+    MODEL_HELP,
     add_config_arguments,
     add_config_option,
     add_input_arguments,
@@ -172,12 +173,7 @@ def add_parsers(sub) -> None:
     )
     p.add_argument("data", nargs="+", metavar="SCAN", help="labelled scans, any supported format")
     p.add_argument("-o", "--out", required=True, metavar="FILE", help="calibrated model file")
-    p.add_argument(
-        "--model",
-        metavar="FILE",
-        help="model file, or a shipped model: default "
-        "(the default) or rock (trained on simulated rock alone)",
-    )
+    p.add_argument("--model", metavar="FILE", help=MODEL_HELP)
     add_config_option(
         p,
         "detect.radius",

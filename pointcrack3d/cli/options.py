@@ -26,6 +26,11 @@ from pointcrack3d.errors import ConfigError
 
 #: Prefix of the ``dest`` of an option that sets a configuration value.
 _DEST = "config:"
+#: Help of every ``--model`` option.
+MODEL_HELP = (
+    "model file, or a shipped model: default (the default) or rock (trained on simulated "
+    "rock alone)"
+)
 
 
 def field_docs(cls: type) -> dict[str, str]:

@@ -9,6 +9,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from pointcrack3d.cli.options import (
+    MODEL_HELP,
     add_config_arguments,
     add_config_option,
     add_input_arguments,
@@ -290,12 +291,7 @@ def _add_detect(sub) -> None:
     )
     p.add_argument("scans", nargs="+", metavar="SCAN", help="scans, any supported format")
     p.add_argument("-o", "--out", required=True, metavar="OUTDIR", help="output folder")
-    p.add_argument(
-        "--model",
-        metavar="FILE",
-        help="model file, or a shipped model: default "
-        "(the default) or rock (trained on simulated rock alone)",
-    )
+    p.add_argument("--model", metavar="FILE", help=MODEL_HELP)
     p.add_argument("--format", metavar="SUFFIX", help="output cloud format, e.g. ply, laz, npz")
     add_config_option(p, "detect.threshold", metavar="P")
     add_config_option(p, "detect.radius", metavar="M")
@@ -390,12 +386,7 @@ def add_parsers(sub) -> None:
                    help="synthetic preset: train (the default, ~0.3 M points, 15 cracks), tiny or "
                    "benchmark")  # fmt: skip
     p.add_argument("--seed", type=int, default=2026, help="seed of the synthetic scan")
-    p.add_argument(
-        "--model",
-        metavar="FILE",
-        help="model file, or a shipped model: default "
-        "(the default) or rock (trained on simulated rock alone)",
-    )
+    p.add_argument("--model", metavar="FILE", help=MODEL_HELP)
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_demo)

@@ -98,14 +98,12 @@ def _describe_model(path: str) -> None:
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
-    from pointcrack3d.model.file import BUILTIN_MODELS
+    from pointcrack3d.model.file import model_path
 
     status = 0
     for path in args.files:
         try:
-            if Path(path).suffix.lower() == ".safetensors" or (
-                path in BUILTIN_MODELS and not Path(path).exists()
-            ):
+            if model_path(path).suffix.lower() == ".safetensors":  # a file, or a shipped name
                 _describe_model(path)
                 continue
             cloud = read_input(path, args)

@@ -234,23 +234,32 @@ def densify(uv: np.ndarray, widths: np.ndarray, step: float) -> tuple[np.ndarray
     return out, np.interp(grid, s, widths)
 
 
-def carve_crack(panel: Panel, crack_id: int, path: CrackPath, depth_cap: float) -> None:
-    """Cut a groove along ``path`` into ``panel.h``; record openings and instance ids."""
-    cell = panel.cell
-    nu, nv = panel.h.shape
-    uv, w = densify(path.uv, path.widths, cell / 2)
-    reach = float(w.max()) / 2 + 3 * cell
+def _nodes_near(
+    uv: np.ndarray, reach: float, cell: float, shape: tuple[int, int]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The grid nodes within ``reach`` of the vertices ``uv`` (a densified polyline): their
+    indices (i, j), distance and nearest vertex."""
     lo = np.floor((uv.min(axis=0) - reach) / cell).astype(int)
     hi = np.ceil((uv.max(axis=0) + reach) / cell).astype(int) + 1
     i0, j0 = max(lo[0], 0), max(lo[1], 0)
-    i1, j1 = min(hi[0], nu), min(hi[1], nv)
+    i1, j1 = min(hi[0], shape[0]), min(hi[1], shape[1])
     if i0 >= i1 or j0 >= j1:
-        return
+        empty = np.zeros(0, dtype=np.int64)
+        return empty, empty, np.zeros(0), empty
     iu, jv = np.meshgrid(np.arange(i0, i1), np.arange(j0, j1), indexing="ij")
     q = np.stack([iu.ravel() * cell, jv.ravel() * cell], axis=1)
     dist, idx = cKDTree(uv).query(q, distance_upper_bound=reach)
     found = np.isfinite(dist)
-    iu, jv, dist, idx = iu.ravel()[found], jv.ravel()[found], dist[found], idx[found]
+    return iu.ravel()[found], jv.ravel()[found], dist[found], idx[found]
+
+
+def carve_crack(panel: Panel, crack_id: int, path: CrackPath, depth_cap: float) -> None:
+    """Cut a groove along ``path`` into ``panel.h``; record openings and instance ids."""
+    cell = panel.cell
+    uv, w = densify(path.uv, path.widths, cell / 2)
+    iu, jv, dist, idx = _nodes_near(uv, float(w.max()) / 2 + 3 * cell, cell, panel.h.shape)
+    if iu.size == 0:
+        return
     half = w[idx] / 2
     opening = (half - dist).astype(np.float32)
     fields = panel.fields
@@ -371,19 +380,11 @@ def paint_traces(
         half = float(np.exp(rng.uniform(*np.log(width_range)))) / 2
         colour = colours[rng.integers(len(colours))]
         strength = rng.uniform(0.6, 0.95)
-        reach = half + 2 * cell
-        lo = np.maximum(np.floor((uv.min(axis=0) - reach) / cell).astype(int), 0)
-        hi = np.minimum(np.ceil((uv.max(axis=0) + reach) / cell).astype(int) + 1, (nu, nv))
-        if np.any(lo >= hi):
-            continue
-        iu, jv = np.meshgrid(np.arange(lo[0], hi[0]), np.arange(lo[1], hi[1]), indexing="ij")
-        q = np.stack([iu.ravel() * cell, jv.ravel() * cell], axis=1)
-        dist, _ = cKDTree(densify(uv, np.zeros(len(uv)), cell / 2)[0]).query(
-            q, distance_upper_bound=reach
-        )
+        dense = densify(uv, np.zeros(len(uv)), cell / 2)[0]
+        iu, jv, dist, _ = _nodes_near(dense, half + 2 * cell, cell, (nu, nv))
         cover = np.clip((half - dist) / cell + 0.5, 0.0, 1.0) * strength
         hit = cover > 0
-        iu, jv, cover = iu.ravel()[hit], jv.ravel()[hit], cover[hit].astype(np.float32)
+        iu, jv, cover = iu[hit], jv[hit], cover[hit].astype(np.float32)
         for c in range(3):
             alb[c, iu, jv] = alb[c, iu, jv] * (1 - cover) + colour[c] * cover
 
