@@ -57,6 +57,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
+import numba
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -465,6 +466,10 @@ def read_crack_table(json_path: str | Path) -> list[CrackMeasure] | None:
     return rows
 
 
+#: Cells of :class:`SurfaceCells`' box up to which it looks cells up in a table of a bool each.
+DENSE_CELLS = 1 << 26
+
+
 class SurfaceCells:
     """The grid cells of side ``radius`` within one cell (26 neighbours) of a crack point; the
     grid has a corner ``2 * radius`` below the crack points' lowest corner.
@@ -489,23 +494,52 @@ class SurfaceCells:
         d = np.arange(-1, 2)
         offsets = (d[:, None, None] * self.span[1] + d[None, :, None]) * self.span[2] + d
         self.keys = np.unique((home[:, None] + offsets.ravel()[None, :]).ravel())
+        self._table = None  # a bool per cell of [lo, hi], where that is small: O(1) lookups
+        n_cells = math.prod(int(v) for v in self.span)
+        if n_cells <= DENSE_CELLS:
+            self._table = np.zeros(n_cells, dtype=bool)
+            self._table[self.keys] = True
 
     def _key(self, cells: np.ndarray) -> np.ndarray:
         c = cells - self.lo
         return (c[:, 0] * self.span[1] + c[:, 1]) * self.span[2] + c[:, 2]
 
-    def near(self, xyz: np.ndarray) -> np.ndarray:
-        """(N,) bool: the points of ``xyz`` in one of the cells."""
+    def near(self, xyz: np.ndarray, skip: np.ndarray | None = None) -> np.ndarray:
+        """(N,) bool: the points of ``xyz`` in one of the cells (False where ``skip``, an
+        (N,) bool, is True)."""
         xyz = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+        skip = np.zeros(len(xyz), dtype=bool) if skip is None else np.asarray(skip, dtype=bool)
         out = np.zeros(len(xyz), dtype=bool)
         if self.empty or not len(xyz):
             return out
+        if self._table is not None:
+            _in_table(xyz, skip, self.origin, self.radius, self.lo, self.hi, self.span,
+                      self._table, out)  # fmt: skip
+            return out
         with np.errstate(invalid="ignore"):
             cells = np.floor((xyz - self.origin) / self.radius)
-            inside = ((cells >= self.lo) & (cells <= self.hi)).all(axis=1)
+            inside = ((cells >= self.lo) & (cells <= self.hi)).all(axis=1) & ~skip
         if inside.any():
             out[inside] = np.isin(self._key(cells[inside].astype(np.int64)), self.keys)
         return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _in_table(xyz, skip, origin, side, lo, hi, span, table, out):  # pragma: no cover - compiled
+    """``out[i]``: point i is not skipped and its cell of side ``side`` from ``origin`` lies
+    in [lo, hi] and is set in ``table`` (keys as :meth:`SurfaceCells._key`); NaN is outside."""
+    for i in range(xyz.shape[0]):
+        if skip[i]:
+            continue
+        key = 0
+        inside = True
+        for a in range(3):
+            c = np.floor((xyz[i, a] - origin[a]) / side)
+            if not (c >= lo[a] and c <= hi[a]):
+                inside = False
+                break
+            key = key * span[a] + (int(c) - lo[a])
+        out[i] = inside and table[key]
 
 
 def surface_near(
@@ -524,6 +558,4 @@ def surface_near(
     if not crack_mask.any():
         return np.zeros((0, 3))
     cells = SurfaceCells(xyz[crack_mask], radius)
-    near = np.zeros(len(xyz), dtype=bool)
-    near[~crack_mask] = cells.near(xyz[~crack_mask])
-    return xyz[near]
+    return xyz[cells.near(xyz, skip=crack_mask)]

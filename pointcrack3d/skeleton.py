@@ -138,19 +138,35 @@ def _edge_distance(mask: _Mask) -> np.ndarray:
     )
 
 
+@numba.njit(cache=True, nogil=True)
+def _neighbour_table(keys: np.ndarray, width: int) -> np.ndarray:  # pragma: no cover - compiled
+    """(m, 8) index of each open pixel's 8 neighbours among the sorted unique ``keys``, -1
+    where closed. Columns: the neighbours at key offsets -(w+1), -w, -(w-1), -1, 1, w-1, w,
+    w+1 (w >= 3), so each row's neighbours come in ascending order. Each forward offset is one
+    walk of two pointers along the keys."""
+    m = keys.size
+    nb = np.full((m, 8), -1, dtype=np.int64)
+    offsets = np.array([1, width - 1, width, width + 1], dtype=np.int64)
+    for k in range(4):
+        j = 0
+        for i in range(m):
+            target = keys[i] + offsets[k]
+            while j < m and keys[j] < target:
+                j += 1
+            if j == m:
+                break
+            if keys[j] == target:
+                nb[i, 4 + k] = j
+                nb[j, 3 - k] = i
+    return nb
+
+
 def _pixel_graph(mask: _Mask) -> csr_matrix:
     """8-neighbour graph of the open pixels, edges weighted by length, plus a bridge from every
     other component to the largest one (from the pixel nearest to it, the first of equals);
     symmetric (each edge stored both ways)."""
     m, h, width = mask.keys.size, mask.h, mask.width
-    # Columns: the neighbours at key offsets -(w+1), -w, -(w-1), -1, 1, w-1, w, w+1 (w >= 3),
-    # so with sorted keys each row's neighbours come in ascending order.
-    nb = np.full((m, 8), -1, dtype=np.int64)
-    for k, off in enumerate((1, width - 1, width, width + 1)):
-        ahead = mask.lookup(mask.keys + off)
-        nb[:, 4 + k] = ahead
-        ok = ahead >= 0
-        nb[ahead[ok], 3 - k] = np.flatnonzero(ok)
+    nb = _neighbour_table(mask.keys, width)
     diag = h * math.sqrt(2)
     lengths = np.broadcast_to(np.array([diag, h, diag, h, h, diag, h, diag]), nb.shape)
     ok = nb >= 0

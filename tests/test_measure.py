@@ -249,15 +249,22 @@ def test_surface_near_is_a_tight_superset_of_the_surface_within_radius():
     assert surface_near(xyz, np.zeros(len(xyz), bool)).shape == (0, 3)
 
 
-def test_surface_near_matches_a_cell_by_cell_reference():
-    from pointcrack3d.measure import surface_near
+@pytest.mark.parametrize("dense", [True, False])
+def test_surface_near_matches_a_cell_by_cell_reference(monkeypatch, dense):
+    import pointcrack3d.measure as measure
+    from pointcrack3d.measure import SurfaceCells, surface_near
 
+    # Both ways of looking cells up: a table of the box's cells, and its sorted keys
+    monkeypatch.setattr(measure, "DENSE_CELLS", measure.DENSE_CELLS if dense else 0)
     rng = np.random.default_rng(7)
     for trial in range(20):
         r = rng.uniform(0.05, 0.3)
         xyz = rng.normal(0, rng.uniform(0.1, 1.5), (rng.integers(2, 400), 3)) + [300.0, -40.0, 9.0]
         crack = rng.random(len(xyz)) < rng.uniform(0.02, 0.5)
         crack[0] = True
+        assert (SurfaceCells(xyz[crack], r)._table is not None) == dense
+        odd = np.array([[np.nan, 0, 0], [300.0, np.inf, 9.0], [1e9, -1e9, 0]])
+        assert not SurfaceCells(xyz[crack], r).near(odd).any()
         # The documented grid, with its corner two whole cells lower as surface_near puts it
         # (points on a cell boundary then fall in the same cell).
         cells = np.floor((xyz - (xyz[crack].min(axis=0) - 2 * r)) / r).astype(int)
