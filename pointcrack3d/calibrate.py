@@ -11,8 +11,14 @@ instances may not cost much more point accuracy than that. Admissible choices ar
 the **crack score**, the harmonic mean of cr_det, cr_con and cr_pre (α = 0.5, pooled over the
 scans): it is high only when most real cracks are found, each as one instance, and few
 instances are false, so that the crack count is near the real one. Choices that are not
-admissible rank below, by point F1. Off (0) is tried first for every rule, so a rule is
-switched on only where it ranks higher. The result is a
+admissible rank below, by point F1.
+
+**A rule earns its place** (the one-standard-error rule of Breiman et al. 1984, Hastie et al.
+*The Elements of Statistical Learning* §7.10): gap joining, Δ_S and Δ_p are switched on only
+where they win by more than the noise. Of the admissible choices whose crack score is within
+one standard error of the best one's, sqrt(s (1 - s) / n) for a score s over n real cracks,
+the one with the fewest of those rules on is kept (then the best ranked); trace splitting is
+kept only where its best angle beats no splitting by more than that error. The result is a
 :class:`~pointcrack3d.config.DetectionParams`.
 """
 
@@ -42,7 +48,7 @@ CALIBRATION_SEED_STEPS = (0.0, 0.05)
 #: Δ_n tried when ``detect.min_points`` is not set: the paper's first, so it wins ties.
 CALIBRATION_MIN_POINTS = (20, 10, 5, 50, 100)
 #: Trace splitting angles ``calibrate`` tries with the values it chose (0 = off; tried first,
-#: so it stays off unless splitting ranks higher).
+#: and it stays off unless splitting wins by more than one standard error).
 CALIBRATION_SPLIT_ANGLES = (0.0, 30.0, 45.0, 60.0)
 #: Names of :func:`_table_counts`' counts, in order.
 COUNTS = ("n_true", "n_detected", "n_pred", "n_pred_hit", "tp", "con_sum", "n_kept_points")
@@ -124,6 +130,38 @@ def _key(s: dict[str, float], floor: float) -> tuple:
     return (0, s["point_f1"], s["crack_score"])
 
 
+def score_error(scores: dict[str, float], n_true: int) -> float:
+    """The standard error of a crack score over ``n_true`` real cracks, sqrt(s (1 - s) / n)
+    (module docstring), 0 without cracks."""
+    s = float(scores["crack_score"])
+    return float(np.sqrt(s * (1.0 - s) / n_true)) if n_true else 0.0
+
+
+def _n_cracks(clouds: Sequence[PointCloud]) -> int:
+    """The real cracks of clouds with known crack instances."""
+    return sum(int(np.unique(c.instance[c.instance > 0]).size) for c in clouds)
+
+
+def _rules_on(params: DetectionParams) -> int:
+    """How many of gap joining, Δ_S and Δ_p ``params`` switch on."""
+    return sum(v > 0 for v in (params.join_gap, params.seed_threshold, params.min_mean_prob))
+
+
+def _simplest(ranked: dict[int, tuple], n_true: int) -> tuple:
+    """Of the best-ranked choice per number of rules on (``ranked``: count -> (key, params,
+    scores)), the one with the fewest rules on whose crack score is within one standard error
+    of the best one's (module docstring); the best where none is admissible."""
+    key, params, scores = max(ranked.values(), key=lambda entry: entry[0])
+    if key[0] != 1:
+        return key, params, scores
+    band = scores["crack_score"] - score_error(scores, n_true)
+    for count in sorted(ranked):
+        entry = ranked[count]
+        if entry[0][0] == 1 and entry[2]["crack_score"] >= band:
+            return entry
+    return key, params, scores
+
+
 def point_f1_floor(clouds: Sequence[PointCloud], probs: Sequence[np.ndarray], slack: float):
     """F* (the best single-threshold point F1 over the clouds, pooled) and F* - ``slack``."""
     truth = np.concatenate([c.instance > 0 for c in clouds])
@@ -169,9 +207,10 @@ def choose_detection_parameters(
 
     Tries every Δ_r, gap and Δ_S = Δ_H + step of ``grid`` (a step of 0: no seeded growth), Δ_H
     within ±0.08 of ``base`` (0.01 steps), every Δ_n of ``grid`` and Δ_p = 0 (off) or Δ_H +
-    0.01 ... Δ_H + 0.12, on clouds with known crack instances. Remaining ties go to the
-    earlier Δ_r, gap and Δ_S step, then the lower Δ_H, then the earlier Δ_n, then the lower
-    Δ_p; where no choice finds a crack, ``base`` with the first of each and no Δ_S or Δ_p.
+    0.01 ... Δ_H + 0.12, on clouds with known crack instances, and keeps the simplest within
+    one standard error of the best (module docstring). Remaining ties go to the earlier Δ_r,
+    gap and Δ_S step, then the lower Δ_H, then the earlier Δ_n, then the lower Δ_p; where no
+    choice finds a crack, ``base`` with the first of each and no Δ_S or Δ_p.
 
     Returns:
         The values, and their scores (:func:`_scores`) with ``best_threshold_f1`` (F*).
@@ -184,9 +223,9 @@ def choose_detection_parameters(
     parts = _candidate_parts(clouds, probs, min(thresholds, default=1.0))
     n_crack_points = sum(int(np.count_nonzero(c.instance > 0)) for c in clouds)
     sizes = [int(n) for n in grid["min_points"]]
-    best_key = (-1,)
-    best = DetectionParams(float(base), float(grid["radii"][0]), sizes[0])
-    best_scores = _scores(np.zeros(len(COUNTS)), n_crack_points)
+    n_true = _n_cracks(clouds)
+    first = DetectionParams(float(base), float(grid["radii"][0]), sizes[0])
+    ranked = {0: ((-1,), first, _scores(np.zeros(len(COUNTS)), n_crack_points))}
     for radius, gap, step, h in itertools.product(
         grid["radii"], grid["gaps"], grid["seed_steps"], thresholds
     ):
@@ -210,9 +249,11 @@ def choose_detection_parameters(
             counts = sum((_table_counts(t, dp, n) for t in tables), np.zeros(len(COUNTS)))
             scores = _scores(counts, n_crack_points)
             key = _key(scores, floor) if counts[2] else (-1,)
-            if key > best_key:
-                best_key, best_scores = key, scores
-                best = replace(params, min_points=n, min_mean_prob=float(dp))
+            chosen = replace(params, min_points=n, min_mean_prob=float(dp))
+            count = _rules_on(chosen)
+            if count not in ranked or key > ranked[count][0]:
+                ranked[count] = (key, chosen, scores)
+    _, best, best_scores = _simplest(ranked, n_true)
     return best, {**best_scores, "best_threshold_f1": best_f1}
 
 
@@ -239,7 +280,9 @@ def _split_choice(
     floor: float,
 ) -> tuple[float, dict[str, dict[str, float]]]:
     """The trace splitting angle among ``angles`` that ranks highest with ``params`` (ties:
-    the earlier angle), and every angle's scores keyed by the angle."""
+    the earlier angle), and every angle's scores keyed by the angle. Where the first angle is
+    0 (off), another is kept only when it is admissible and beats off's crack score by more
+    than one standard error (module docstring)."""
     best, best_key, scores = float(angles[0]), None, {}
     for angle in angles:
         s = detection_scores(clouds, probs, replace(params, split_angle=float(angle)))
@@ -247,6 +290,11 @@ def _split_choice(
         key = _key(s, floor)
         if best_key is None or key > best_key:
             best, best_key = float(angle), key
+    off = scores[f"{float(angles[0]):g}"]
+    if angles[0] == 0 and best != 0 and _key(off, floor)[0] == 1:
+        n_true = _n_cracks(clouds)
+        if scores[f"{best:g}"]["crack_score"] <= off["crack_score"] + score_error(off, n_true):
+            best = 0.0
     return best, scores
 
 
@@ -301,7 +349,7 @@ def calibrate_detection(
         if len(angles) > 1:
             scores["split_angles"] = by_angle
     params = replace(params, stride=dc.stride, n_points=dc.n_points)
-    n_cracks = int(sum(np.unique(c.instance[c.instance > 0]).size for c in clouds))
+    n_cracks = _n_cracks(clouds)
     record = {**scores, "point_f1_slack": float(slack), "tile_threshold": base}
     record["val_cracks"] = n_cracks
     return params, record

@@ -248,9 +248,9 @@ def test_detection_parameters_chosen_for_the_crack_score():
     cloud = _cloud(xyz, np.repeat([1, 2, 0], 30))
     probs = np.repeat([0.6, 0.6, 0.515], 30)
     got = _choose([cloud], [probs], base=0.5)
-    # Δ_H = 0.42 keeps the blob unless Δ_p > 0.515: the first (lowest) perfect choice, without
-    # seeded growth (tried first) and at the one Δ_r given.
-    assert _chosen(got) == (0.42, 0.52) and (got["seed_threshold"], got["radius"]) == (0, 0.04)
+    # Δ_H = 0.42 keeps the blob unless Δ_p > 0.515; Δ_H = 0.52 drops it with no rule on: the
+    # lowest perfect choice of the fewest rules (no Δ_p, no seeded growth), at the one Δ_r given.
+    assert _chosen(got) == (0.52, 0.0) and (got["seed_threshold"], got["radius"]) == (0, 0.04)
     assert got["scores"] == {
         "cr_det": 1.0, "cr_con": 1.0, "cr_pre": 1.0, "crack_score": 1.0, "recall": 1.0,
         "point_f1": 1.0, "best_threshold_f1": 1.0,
@@ -269,6 +269,41 @@ def test_detection_parameters_chosen_for_the_crack_score():
     got = _choose([cloud], [np.zeros(90)], base=0.5, radii=(0.03, 0.02))
     assert _chosen(got) == (0.5, 0.0) and (got["seed_threshold"], got["radius"]) == (0, 0.03)
     assert got["scores"]["crack_score"] == 0.0
+
+
+def _cracks_and_blobs(n_blobs: int) -> tuple[PointCloud, np.ndarray]:
+    """Ten cracks of 30 points at 0.6 and one of 30 at 0.1 (never found), and ``n_blobs``
+    false blobs of 20 points at 0.65 and 20 at 0.42, 1 m apart along x."""
+    blob = np.column_stack([np.arange(40) * 0.01, np.zeros(40), np.zeros(40)])
+    parts, instance, probs = [], [], []
+    for k in range(11):
+        parts.append(LINE + [k, 0, 0])
+        instance.append(np.full(30, k + 1))
+        probs.append(np.full(30, 0.6 if k < 10 else 0.1))
+    for k in range(n_blobs):
+        parts.append(blob + [11 + k, 0, 0])
+        instance.append(np.zeros(40))
+        probs.append(np.repeat([0.65, 0.42], 20))
+    return _cloud(np.vstack(parts), np.concatenate(instance)), np.concatenate(probs)
+
+
+def test_detection_rules_switched_on_only_beyond_one_standard_error():
+    # A blob's mean probability (0.535 from Δ_H 0.42) is below the cracks' (0.6), so Δ_p drops
+    # it; without Δ_p its 0.65 points stay at every Δ_H. With Δ_p: cr_det 10/11, cr_pre 1.
+    from pointcrack3d.calibrate import score_error
+
+    # One blob: without Δ_p cr_pre 10/11, crack score 0.9375 against 0.9677, a gain of 0.030
+    # within one standard error (0.053): Δ_p stays off.
+    cloud, probs = _cracks_and_blobs(1)
+    got = _choose([cloud], [probs], 0.5, seed_steps=(0,))
+    assert got["min_mean_prob"] == 0.0
+    assert got["scores"]["crack_score"] == pytest.approx(3 / (1.1 + 1 + 1.1))
+    assert score_error({"crack_score": 3 / 3.1}, 11) == pytest.approx(0.0533, abs=1e-4)
+    # Four blobs: cr_pre 10/14 without it (crack score 0.857), a gain of 0.11: Δ_p is on.
+    cloud, probs = _cracks_and_blobs(4)
+    got = _choose([cloud], [probs], 0.5, seed_steps=(0,))
+    assert got["threshold"] == 0.42 and got["min_mean_prob"] > 0.535
+    assert got["scores"]["cr_pre"] == 1.0 and got["scores"]["cr_det"] == pytest.approx(10 / 11)
 
 
 def test_detection_parameters_keep_the_point_f1_near_the_best_single_threshold():
@@ -389,18 +424,24 @@ def test_best_threshold_on_a_hand_made_case():
     assert t == 0.21 and f1 == 1.0  # ties go to the lowest threshold
 
 
-def test_calibration_splits_traces_where_that_finds_more_cracks():
-    from pointcrack3d.calibrate import _split_choice, detection_scores
-
-    # Crack 1, 0.6 m along x, crossed at its middle by crack 2, 0.3 m along y, points 5 mm
-    # apart, all certain: one cluster, which hits crack 1 alone (2/3 of its points).
+def _crossings(n: int) -> PointCloud:
+    """``n`` crossings 1 m apart: crack 2k+1, 0.6 m along x, crossed at its middle by crack
+    2k+2, 0.3 m along y, points 5 mm apart."""
     one = np.c_[np.arange(-0.3, 0.3001, 0.005), np.zeros(121), np.zeros(121)]
     two = np.c_[np.full(61, 0.0025), np.arange(-0.15, 0.1501, 0.005), np.zeros(61)]
-    instance = np.r_[np.full(121, 1), np.full(61, 2)].astype(np.int32)
-    cloud = PointCloud(
-        xyz=np.vstack([one, two]), labels=(instance > 0).astype(np.int32), instance=instance
-    )
-    probs = np.ones(len(instance))
+    xyz = np.vstack([np.vstack([one, two]) + [k, 0, 0] for k in range(n)])
+    instance = np.concatenate([np.r_[np.full(121, 2 * k + 1), np.full(61, 2 * k + 2)]
+                               for k in range(n)]).astype(np.int32)  # fmt: skip
+    return PointCloud(xyz=xyz, labels=(instance > 0).astype(np.int32), instance=instance)
+
+
+def test_calibration_splits_traces_where_that_finds_more_cracks():
+    from pointcrack3d.calibrate import _split_choice, detection_scores, score_error
+
+    # Eight crossings, all points certain: each one cluster, which hits its first crack alone
+    # (2/3 of its points).
+    cloud = _crossings(8)
+    probs = np.ones(len(cloud))
     values = _choose([cloud], [probs], 0.5, radii=(0.02,), min_points=5)
     assert values["scores"]["cr_det"] == 0.5
     # Scored as choose_detection_parameters scores it
@@ -410,7 +451,15 @@ def test_calibration_splits_traces_where_that_finds_more_cracks():
     assert angle == 30.0  # the first that finds both; off ranks lower
     assert scores["0"]["cr_det"] == 0.5 and scores["30"]["cr_det"] == 1.0
     assert scores["30"]["cr_pre"] == 1.0 and scores["30"]["recall"] == 1.0
+    # crack score 0.75 -> 1 on 16 cracks: more than one standard error (0.108)
+    assert scores["0"]["crack_score"] == pytest.approx(0.75)
+    assert score_error(scores["0"], 16) == pytest.approx((0.75 * 0.25 / 16) ** 0.5)
+    # One crossing: the same gain on two cracks is within one standard error (0.31): off
+    one = _crossings(1)
+    angle, scores = _split_choice([one], [np.ones(len(one))], values["params"], (0.0, 30.0), 0.95)
+    assert angle == 0.0 and scores["30"]["cr_det"] == 1.0
     # Where splitting finds nothing more, it stays off
-    lone = PointCloud(xyz=one, labels=np.ones(121, np.int32), instance=np.ones(121, np.int32))
+    lone = PointCloud(xyz=one.xyz[:121], labels=np.ones(121, np.int32),
+                      instance=np.ones(121, np.int32))  # fmt: skip
     angle, _ = _split_choice([lone], [np.ones(121)], values["params"], (0.0, 30.0), 0.95)
     assert angle == 0.0
