@@ -64,7 +64,7 @@ from scipy.spatial import cKDTree
 from pointcrack3d.errors import BadInputError, OutputExistsError
 from pointcrack3d.io.atomic import atomic_path, write_csv
 from pointcrack3d.opening import trace_2d
-from pointcrack3d.skeleton import pca_axes
+from pointcrack3d.skeleton import pca_axes, simplify
 
 __all__ = ["CrackMeasure", "measure_cracks", "write_crack_table"]
 
@@ -91,6 +91,10 @@ SURFACE_REACH = 0.3
 
 #: Crack points whose median height off the plane gives a trace vertex's.
 LIFT_NEIGHBOURS = 8
+#: Trace vertices are kept where the trace departs by more than this share of the crack points'
+#: spacing from a straight line between the vertices kept (Douglas-Peucker): the GeoJSON and
+#: DXF hold a few vertices per centimetre, not one per raster pixel.
+TRACE_TOLERANCE = 0.25
 #: Side in metres of the cells that gather the points around a crack for its lips.
 LIP_CELL = 0.05
 
@@ -326,7 +330,9 @@ def _measure_one(
         trend_deg=float(trend),
         plunge_deg=float(plunge),
         mean_prob=float(probs.mean()) if probs is not None else math.nan,
-        traces=tuple(lift(t) for t in (traces.main, *traces.branches)),
+        traces=tuple(
+            lift(simplify(t, TRACE_TOLERANCE * spacing)) for t in (traces.main, *traces.branches)
+        ),
     )
 
 

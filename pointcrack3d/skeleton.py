@@ -68,6 +68,49 @@ def _smooth(path: np.ndarray, half: int) -> np.ndarray:
     return (s[i + k + 1] - s[i - k]) / (2 * k + 1)[:, None]
 
 
+@numba.njit(cache=True, nogil=True)
+def _keep_vertices(path: np.ndarray, tol: float) -> np.ndarray:  # pragma: no cover - compiled
+    """Douglas-Peucker on a polyline (m, 2): True at the vertices kept (the ends always); each
+    vertex dropped lies within ``tol`` of the segment between the kept ones around it."""
+    m = path.shape[0]
+    keep = np.zeros(m, dtype=np.bool_)
+    if m == 0:
+        return keep
+    keep[0] = keep[m - 1] = True
+    stack = np.empty((m, 2), dtype=np.int64)
+    stack[0, 0], stack[0, 1] = 0, m - 1
+    top = 1
+    while top > 0:
+        top -= 1
+        a, b = stack[top, 0], stack[top, 1]
+        if b - a < 2:
+            continue
+        ax, ay = path[a, 0], path[a, 1]
+        dx, dy = path[b, 0] - ax, path[b, 1] - ay
+        seg = dx * dx + dy * dy
+        worst, at = -1.0, -1
+        for i in range(a + 1, b):
+            px, py = path[i, 0] - ax, path[i, 1] - ay
+            t = 0.0 if seg == 0.0 else min(1.0, max(0.0, (px * dx + py * dy) / seg))
+            ex, ey = px - t * dx, py - t * dy
+            d = ex * ex + ey * ey
+            if d > worst:
+                worst, at = d, i
+        if worst > tol * tol:
+            keep[at] = True
+            stack[top, 0], stack[top, 1] = a, at
+            stack[top + 1, 0], stack[top + 1, 1] = at, b
+            top += 2
+    return keep
+
+
+def simplify(path: np.ndarray, tol: float) -> np.ndarray:
+    """The vertices of polyline ``path`` (m, 2) that Douglas-Peucker keeps at tolerance
+    ``tol`` (metres): every vertex dropped lies within ``tol`` of the simplified line."""
+    path = np.ascontiguousarray(path, dtype=np.float64)
+    return path[_keep_vertices(path, float(tol))]
+
+
 class _Mask(NamedTuple):
     """Open pixels of side ``h`` of a projected crack: their keys (row * ``width`` + column,
     sorted) and centres (m, 2), in coordinates shifted by ``shift`` from the projections'."""

@@ -84,3 +84,44 @@ def test_sweep_adding_sources_equals_a_multi_source_dijkstra(seed):
         assert set(np.flatnonzero(sweep.pred < 0)) == set(sources)
     sweep.restart([0])
     np.testing.assert_allclose(sweep.dist, dijkstra(graph, indices=0), rtol=1e-12)
+
+
+def _dp_reference(path: np.ndarray, tol: float) -> list[int]:
+    """Douglas-Peucker by recursion, the obvious way: indices kept."""
+
+    def seg_dist(p, a, b):
+        d = b - a
+        t = 0.0 if not d.any() else float(np.clip((p - a) @ d / (d @ d), 0, 1))
+        return float(np.linalg.norm(p - a - t * d))
+
+    def rec(i, j):
+        if j - i < 2:
+            return []
+        dists = [seg_dist(path[k], path[i], path[j]) for k in range(i + 1, j)]
+        k = int(np.argmax(dists)) + i + 1
+        if dists[k - i - 1] <= tol:
+            return []
+        return rec(i, k) + [k] + rec(k, j)
+
+    return [0, *rec(0, len(path) - 1), len(path) - 1] if len(path) > 1 else list(range(len(path)))
+
+
+def test_simplify_keeps_the_corners_of_a_polyline():
+    from pointcrack3d.skeleton import simplify
+
+    line = np.column_stack([np.linspace(0, 1, 101), np.zeros(101)])
+    np.testing.assert_array_equal(simplify(line, 1e-6), line[[0, -1]])
+    ell = np.vstack([line, np.column_stack([np.ones(50), np.linspace(0.02, 1, 50)])])
+    np.testing.assert_array_equal(simplify(ell, 1e-3), ell[[0, 100, -1]])
+    assert simplify(ell[:1], 0.1).shape == (1, 2) and simplify(ell[:0], 0.1).shape == (0, 2)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_simplify_equals_a_recursive_reference(seed):
+    from pointcrack3d.skeleton import simplify
+
+    rng = np.random.default_rng(seed)
+    path = np.cumsum(rng.normal(0, 0.01, (rng.integers(2, 300), 2)), axis=0)
+    for tol in (0.0, 0.003, 0.01, 0.05):
+        kept = simplify(path, tol)
+        np.testing.assert_array_equal(kept, path[_dp_reference(path, tol)])
