@@ -406,22 +406,24 @@ class CloudFeatures:
             )
         self.names = tuple(names)
         self._columns: list[np.ndarray | None] = []
+        self._stats: list[list[tuple[float, float]] | None] = []  # robust scaling, per name
         self._shape = None
         for name in self.names:
             if name not in FEATURE_COLUMNS:
                 raise ConfigError(f"unknown feature {name!r}; known: {sorted(FEATURE_COLUMNS)}")
+            stats = None
             if name == "local":
                 self._shape = self._shape or LocalShape(cloud.xyz, descriptor_spacing, origin)
-                self._columns.append(None)
-                continue
-            value = getattr(cloud, name)
-            if value is None:
-                raise missing_feature(cloud.meta.get("path"), name)
-            value = np.asarray(value).reshape(len(cloud), -1)
-            if scan_scaling == "robust":
-                stats = robust_stats(value) if scan_stats is None else scan_stats[name]
-                value = robust_apply(value, stats)
+                value = None
+            else:
+                value = getattr(cloud, name)
+                if value is None:
+                    raise missing_feature(cloud.meta.get("path"), name)
+                value = np.asarray(value).reshape(len(cloud), -1)
+                if scan_scaling == "robust":  # scaled when taken: only the points asked for
+                    stats = robust_stats(value) if scan_stats is None else scan_stats[name]
             self._columns.append(value)
+            self._stats.append(stats)
         self.n_columns = sum(FEATURE_COLUMNS[name] for name in self.names)
 
     def take(self, index: np.ndarray) -> np.ndarray:
@@ -429,9 +431,13 @@ class CloudFeatures:
         index = np.asarray(index, dtype=np.int64).reshape(-1)
         out = np.empty((index.size, self.n_columns), np.float32)
         col = 0
-        for name, values in zip(self.names, self._columns, strict=True):
+        for name, values, stats in zip(self.names, self._columns, self._stats, strict=True):
             width = FEATURE_COLUMNS[name]
-            out[:, col : col + width] = self._shape.at(index) if values is None else values[index]
+            if values is None:
+                out[:, col : col + width] = self._shape.at(index)
+            else:
+                part = values[index]
+                out[:, col : col + width] = part if stats is None else robust_apply(part, stats)
             col += width
         return out
 
