@@ -59,6 +59,7 @@ from pathlib import Path
 
 import numba
 import numpy as np
+from scipy.ndimage import maximum_filter1d
 from scipy.spatial import cKDTree
 
 from pointcrack3d.errors import BadInputError, OutputExistsError
@@ -95,6 +96,9 @@ LIFT_NEIGHBOURS = 8
 #: spacing from a straight line between the vertices kept (Douglas-Peucker): the GeoJSON and
 #: DXF hold a few vertices per centimetre, not one per raster pixel.
 TRACE_TOLERANCE = 0.25
+#: Cells of a box up to which cells are looked up (:class:`SurfaceCells`) or dilated
+#: (``_Cells``) in a box of a bool each.
+DENSE_CELLS = 1 << 26
 #: Side in metres of the cells that gather the points around a crack for its lips.
 LIP_CELL = 0.05
 
@@ -170,16 +174,30 @@ class _Cells:
     def _key(self, ijk: np.ndarray) -> np.ndarray:
         return (ijk[..., 0] * self.span[1] + ijk[..., 1]) * self.span[2] + ijk[..., 2]
 
+    def _dilated(self, ijk: np.ndarray, k: int) -> np.ndarray:
+        """Sorted keys of the cells within ``k`` cells along every axis of cells ``ijk``
+        (which lie at least ``k`` inside the grid): in a box of bools dilated axis by axis
+        where the box is small, else every cell's offsets gathered."""
+        lo, hi = ijk.min(axis=0) - k, ijk.max(axis=0) + k
+        shape = tuple(int(v) for v in hi - lo + 1)
+        if math.prod(shape) > DENSE_CELLS:
+            home = np.unique(self._key(ijk))
+            d = np.arange(-k, k + 1)
+            offsets = ((d[:, None, None] * self.span[1] + d[None, :, None]) * self.span[2]) + d
+            return np.unique((home[:, None] + offsets.ravel()[None, :]).ravel())
+        box = np.zeros(shape, dtype=bool)
+        box[tuple((ijk - lo).T)] = True
+        for axis in range(3):
+            box = maximum_filter1d(box, 2 * k + 1, axis=axis, mode="constant")
+        return self._key(np.argwhere(box) + lo)  # row-major: ascending keys
+
     def near(self, pts: np.ndarray, radius: float) -> np.ndarray:
         """Indices of the points in cells within ``radius`` of a point of ``pts`` along every
         axis (a superset of those within ``radius``), each once, in increasing order."""
         k = min(self.pad, int(math.ceil(radius / self.side)))
         ijk = np.floor((pts - self.origin) / self.side).astype(np.int64)
         ijk = np.clip(ijk, k, self.span - k - 1)
-        home = np.unique(self._key(ijk))
-        d = np.arange(-k, k + 1)
-        offsets = ((d[:, None, None] * self.span[1] + d[None, :, None]) * self.span[2]) + d
-        cells = np.unique((home[:, None] + offsets.ravel()[None, :]).ravel())
+        cells = self._dilated(ijk, k)
         lo = np.searchsorted(self.keys, cells, side="left")
         n = np.searchsorted(self.keys, cells, side="right") - lo
         lo, n = lo[n > 0], n[n > 0]
@@ -470,10 +488,6 @@ def read_crack_table(json_path: str | Path) -> list[CrackMeasure] | None:
     except (OSError, ValueError, TypeError, KeyError):
         return None
     return rows
-
-
-#: Cells of :class:`SurfaceCells`' box up to which it looks cells up in a table of a bool each.
-DENSE_CELLS = 1 << 26
 
 
 class SurfaceCells:

@@ -362,7 +362,8 @@ def test_a_short_hole_in_the_surface_or_another_crack_is_no_opening():
     assert abs(lipped.width_max_m - 0.08) <= 0.02
 
 
-def test_cells_gather_every_point_within_the_radius():
+def test_cells_gather_every_point_within_the_radius(monkeypatch):
+    import pointcrack3d.measure as measure
     from pointcrack3d.measure import LIP_CELL, _Cells
 
     rng = np.random.default_rng(5)
@@ -373,6 +374,10 @@ def test_cells_gather_every_point_within_the_radius():
         probe = probe + rng.normal(0, 0.02, probe.shape)
         radius = float(rng.uniform(0.0, 0.3))
         got = cells.near(probe, radius)
+        # The dilation in a box of bools equals every cell's offsets gathered
+        monkeypatch.setattr(measure, "DENSE_CELLS", 0)
+        np.testing.assert_array_equal(cells.near(probe, radius), got)
+        monkeypatch.undo()
         cheb = np.abs(pts[:, None, :] - probe[None, :, :]).max(axis=2).min(axis=1)
         assert np.all(np.diff(got) > 0), trial  # each once, in order
         assert set(np.flatnonzero(cheb <= radius)) <= set(got.tolist()), trial
