@@ -138,7 +138,9 @@ def predict_cloud(
             coords = np.stack([tile_coordinates(cloud.xyz, t, tile_cfg.size) for t in batch])
             feats = None
             if source is not None:
-                raw = np.stack([source.take(t.sample) for t in batch])
+                # One call for the batch: the neighbour searches run on more points at once
+                raw = source.take(np.concatenate([t.sample for t in batch]))
+                raw = raw.reshape(len(batch), -1, raw.shape[1])
                 check.add(raw)
                 feats = normalizer.transform(raw)
             now = time.perf_counter()
