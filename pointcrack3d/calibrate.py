@@ -11,14 +11,12 @@ instances may not cost much more point accuracy than that. Admissible choices ar
 the **crack score**, the harmonic mean of cr_det, cr_con and cr_pre (α = 0.5, pooled over the
 scans): it is high only when most real cracks are found, each as one instance, and few
 instances are false, so that the crack count is near the real one. Choices that are not
-admissible rank below, by point F1.
-
-**A rule earns its place** (the one-standard-error rule of Breiman et al. 1984, Hastie et al.
-*The Elements of Statistical Learning* §7.10): gap joining, Δ_S and Δ_p are switched on only
-where they win by more than the noise. Of the admissible choices whose crack score is within
-one standard error of the best one's, sqrt(s (1 - s) / n) for a score s over n real cracks,
-the one with the fewest of those rules on is kept (then the best ranked); trace splitting is
-kept only where its best angle beats no splitting by more than that error. The result is a
+admissible rank below, by point F1. Off (0) is tried first for every rule, so a rule is
+switched on only where it ranks higher. Trace splitting, tried last with the other values
+fixed, must win by more than the noise (the one-standard-error rule of Breiman et al. 1984,
+Hastie et al. *The Elements of Statistical Learning* §7.10): its best angle is kept only where
+it beats no splitting's crack score by more than one standard error of that score,
+sqrt(s (1 - s) / n) for a score s over n real cracks. The result is a
 :class:`~pointcrack3d.config.DetectionParams`.
 """
 
@@ -142,26 +140,6 @@ def _n_cracks(clouds: Sequence[PointCloud]) -> int:
     return sum(int(np.unique(c.instance[c.instance > 0]).size) for c in clouds)
 
 
-def _rules_on(params: DetectionParams) -> int:
-    """How many of gap joining, Δ_S and Δ_p ``params`` switch on."""
-    return sum(v > 0 for v in (params.join_gap, params.seed_threshold, params.min_mean_prob))
-
-
-def _simplest(ranked: dict[int, tuple], n_true: int) -> tuple:
-    """Of the best-ranked choice per number of rules on (``ranked``: count -> (key, params,
-    scores)), the one with the fewest rules on whose crack score is within one standard error
-    of the best one's (module docstring); the best where none is admissible."""
-    key, params, scores = max(ranked.values(), key=lambda entry: entry[0])
-    if key[0] != 1:
-        return key, params, scores
-    band = scores["crack_score"] - score_error(scores, n_true)
-    for count in sorted(ranked):
-        entry = ranked[count]
-        if entry[0][0] == 1 and entry[2]["crack_score"] >= band:
-            return entry
-    return key, params, scores
-
-
 def point_f1_floor(clouds: Sequence[PointCloud], probs: Sequence[np.ndarray], slack: float):
     """F* (the best single-threshold point F1 over the clouds, pooled) and F* - ``slack``."""
     truth = np.concatenate([c.instance > 0 for c in clouds])
@@ -207,10 +185,9 @@ def choose_detection_parameters(
 
     Tries every Δ_r, gap and Δ_S = Δ_H + step of ``grid`` (a step of 0: no seeded growth), Δ_H
     within ±0.08 of ``base`` (0.01 steps), every Δ_n of ``grid`` and Δ_p = 0 (off) or Δ_H +
-    0.01 ... Δ_H + 0.12, on clouds with known crack instances, and keeps the simplest within
-    one standard error of the best (module docstring). Remaining ties go to the earlier Δ_r,
-    gap and Δ_S step, then the lower Δ_H, then the earlier Δ_n, then the lower Δ_p; where no
-    choice finds a crack, ``base`` with the first of each and no Δ_S or Δ_p.
+    0.01 ... Δ_H + 0.12, on clouds with known crack instances. Remaining ties go to the
+    earlier Δ_r, gap and Δ_S step, then the lower Δ_H, then the earlier Δ_n, then the lower
+    Δ_p; where no choice finds a crack, ``base`` with the first of each and no Δ_S or Δ_p.
 
     Returns:
         The values, and their scores (:func:`_scores`) with ``best_threshold_f1`` (F*).
@@ -223,9 +200,9 @@ def choose_detection_parameters(
     parts = _candidate_parts(clouds, probs, min(thresholds, default=1.0))
     n_crack_points = sum(int(np.count_nonzero(c.instance > 0)) for c in clouds)
     sizes = [int(n) for n in grid["min_points"]]
-    n_true = _n_cracks(clouds)
-    first = DetectionParams(float(base), float(grid["radii"][0]), sizes[0])
-    ranked = {0: ((-1,), first, _scores(np.zeros(len(COUNTS)), n_crack_points))}
+    best_key = (-1,)
+    best = DetectionParams(float(base), float(grid["radii"][0]), sizes[0])
+    best_scores = _scores(np.zeros(len(COUNTS)), n_crack_points)
     for radius, gap, step, h in itertools.product(
         grid["radii"], grid["gaps"], grid["seed_steps"], thresholds
     ):
@@ -249,11 +226,9 @@ def choose_detection_parameters(
             counts = sum((_table_counts(t, dp, n) for t in tables), np.zeros(len(COUNTS)))
             scores = _scores(counts, n_crack_points)
             key = _key(scores, floor) if counts[2] else (-1,)
-            chosen = replace(params, min_points=n, min_mean_prob=float(dp))
-            count = _rules_on(chosen)
-            if count not in ranked or key > ranked[count][0]:
-                ranked[count] = (key, chosen, scores)
-    _, best, best_scores = _simplest(ranked, n_true)
+            if key > best_key:
+                best_key, best_scores = key, scores
+                best = replace(params, min_points=n, min_mean_prob=float(dp))
     return best, {**best_scores, "best_threshold_f1": best_f1}
 
 

@@ -248,9 +248,9 @@ def test_detection_parameters_chosen_for_the_crack_score():
     cloud = _cloud(xyz, np.repeat([1, 2, 0], 30))
     probs = np.repeat([0.6, 0.6, 0.515], 30)
     got = _choose([cloud], [probs], base=0.5)
-    # Δ_H = 0.42 keeps the blob unless Δ_p > 0.515; Δ_H = 0.52 drops it with no rule on: the
-    # lowest perfect choice of the fewest rules (no Δ_p, no seeded growth), at the one Δ_r given.
-    assert _chosen(got) == (0.52, 0.0) and (got["seed_threshold"], got["radius"]) == (0, 0.04)
+    # Δ_H = 0.42 keeps the blob unless Δ_p > 0.515: the first (lowest) perfect choice, without
+    # seeded growth (tried first) and at the one Δ_r given.
+    assert _chosen(got) == (0.42, 0.52) and (got["seed_threshold"], got["radius"]) == (0, 0.04)
     assert got["scores"] == {
         "cr_det": 1.0, "cr_con": 1.0, "cr_pre": 1.0, "crack_score": 1.0, "recall": 1.0,
         "point_f1": 1.0, "best_threshold_f1": 1.0,
@@ -269,41 +269,6 @@ def test_detection_parameters_chosen_for_the_crack_score():
     got = _choose([cloud], [np.zeros(90)], base=0.5, radii=(0.03, 0.02))
     assert _chosen(got) == (0.5, 0.0) and (got["seed_threshold"], got["radius"]) == (0, 0.03)
     assert got["scores"]["crack_score"] == 0.0
-
-
-def _cracks_and_blobs(n_blobs: int) -> tuple[PointCloud, np.ndarray]:
-    """Ten cracks of 30 points at 0.6 and one of 30 at 0.1 (never found), and ``n_blobs``
-    false blobs of 20 points at 0.65 and 20 at 0.42, 1 m apart along x."""
-    blob = np.column_stack([np.arange(40) * 0.01, np.zeros(40), np.zeros(40)])
-    parts, instance, probs = [], [], []
-    for k in range(11):
-        parts.append(LINE + [k, 0, 0])
-        instance.append(np.full(30, k + 1))
-        probs.append(np.full(30, 0.6 if k < 10 else 0.1))
-    for k in range(n_blobs):
-        parts.append(blob + [11 + k, 0, 0])
-        instance.append(np.zeros(40))
-        probs.append(np.repeat([0.65, 0.42], 20))
-    return _cloud(np.vstack(parts), np.concatenate(instance)), np.concatenate(probs)
-
-
-def test_detection_rules_switched_on_only_beyond_one_standard_error():
-    # A blob's mean probability (0.535 from Δ_H 0.42) is below the cracks' (0.6), so Δ_p drops
-    # it; without Δ_p its 0.65 points stay at every Δ_H. With Δ_p: cr_det 10/11, cr_pre 1.
-    from pointcrack3d.calibrate import score_error
-
-    # One blob: without Δ_p cr_pre 10/11, crack score 0.9375 against 0.9677, a gain of 0.030
-    # within one standard error (0.053): Δ_p stays off.
-    cloud, probs = _cracks_and_blobs(1)
-    got = _choose([cloud], [probs], 0.5, seed_steps=(0,))
-    assert got["min_mean_prob"] == 0.0
-    assert got["scores"]["crack_score"] == pytest.approx(3 / (1.1 + 1 + 1.1))
-    assert score_error({"crack_score": 3 / 3.1}, 11) == pytest.approx(0.0533, abs=1e-4)
-    # Four blobs: cr_pre 10/14 without it (crack score 0.857), a gain of 0.11: Δ_p is on.
-    cloud, probs = _cracks_and_blobs(4)
-    got = _choose([cloud], [probs], 0.5, seed_steps=(0,))
-    assert got["threshold"] == 0.42 and got["min_mean_prob"] > 0.535
-    assert got["scores"]["cr_pre"] == 1.0 and got["scores"]["cr_det"] == pytest.approx(10 / 11)
 
 
 def test_detection_parameters_keep_the_point_f1_near_the_best_single_threshold():

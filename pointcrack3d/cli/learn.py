@@ -121,9 +121,11 @@ def detection_text(p) -> str:
     """Detection values in a line."""
     split = f"traces split at {p.split_angle:g}°" if p.split_angle else "no trace splitting"
     join = f"gaps to {p.join_gap:g} m joined" if p.join_gap else "no gap joining"
+    seed = f"Δ_S {p.seed_threshold:.2f}" if p.seed_threshold else "no seeded growth"
+    faint = f"Δ_p {p.min_mean_prob:.2f}" if p.min_mean_prob else "no Δ_p"
     return (
         f"Δ_H {p.threshold:.2f}, Δ_r {p.radius:.2f} m, Δ_n {p.min_points}, "
-        f"Δ_S {p.seed_threshold:.2f}, Δ_p {p.min_mean_prob:.2f}, {join}, {split}"
+        f"{seed}, {faint}, {join}, {split}"
     )
 
 
