@@ -96,8 +96,8 @@ LIFT_NEIGHBOURS = 8
 #: spacing from a straight line between the vertices kept (Douglas-Peucker): the GeoJSON and
 #: DXF hold a few vertices per centimetre, not one per raster pixel.
 TRACE_TOLERANCE = 0.25
-#: Cells of a box up to which cells are looked up (:class:`SurfaceCells`) or dilated
-#: (``_Cells``) in a box of a bool each.
+#: Cells of a box up to which cells are dilated (:func:`_dilated_keys`) and looked up
+#: (:class:`SurfaceCells`) in a box of a bool each.
 DENSE_CELLS = 1 << 26
 #: Side in metres of the cells that gather the points around a crack for its lips.
 LIP_CELL = 0.05
@@ -155,6 +155,26 @@ def _trend_plunge(direction: np.ndarray) -> tuple[float, float]:
     return trend, max(0.0, plunge)
 
 
+def _dilated_keys(ijk: np.ndarray, k: int, key) -> np.ndarray:
+    """Sorted keys (``key``: (M, 3) cell indices -> keys, linear in them and ascending in
+    row-major order) of the cells within ``k`` cells along every axis of cells ``ijk``: in a
+    box of bools dilated axis by axis where the box is small, else every cell's offsets
+    gathered."""
+    lo, hi = ijk.min(axis=0) - k, ijk.max(axis=0) + k
+    shape = tuple(int(v) for v in hi - lo + 1)
+    if math.prod(shape) > DENSE_CELLS:
+        d = np.arange(-k, k + 1)
+        step = np.stack(np.meshgrid(d, d, d, indexing="ij"), axis=-1).reshape(-1, 3)
+        offsets = key(step) - key(np.zeros((1, 3), np.int64))
+        home = np.unique(key(ijk))
+        return np.unique((home[:, None] + offsets[None, :]).ravel())
+    box = np.zeros(shape, dtype=bool)
+    box[tuple((ijk - lo).T)] = True
+    for axis in range(3):
+        box = maximum_filter1d(box, 2 * k + 1, axis=axis, mode="constant")
+    return key(np.argwhere(box) + lo)  # row-major: ascending keys
+
+
 class _Cells:
     """Points binned in cubic cells of side ``side``, to gather those near a crack at once."""
 
@@ -174,30 +194,13 @@ class _Cells:
     def _key(self, ijk: np.ndarray) -> np.ndarray:
         return (ijk[..., 0] * self.span[1] + ijk[..., 1]) * self.span[2] + ijk[..., 2]
 
-    def _dilated(self, ijk: np.ndarray, k: int) -> np.ndarray:
-        """Sorted keys of the cells within ``k`` cells along every axis of cells ``ijk``
-        (which lie at least ``k`` inside the grid): in a box of bools dilated axis by axis
-        where the box is small, else every cell's offsets gathered."""
-        lo, hi = ijk.min(axis=0) - k, ijk.max(axis=0) + k
-        shape = tuple(int(v) for v in hi - lo + 1)
-        if math.prod(shape) > DENSE_CELLS:
-            home = np.unique(self._key(ijk))
-            d = np.arange(-k, k + 1)
-            offsets = ((d[:, None, None] * self.span[1] + d[None, :, None]) * self.span[2]) + d
-            return np.unique((home[:, None] + offsets.ravel()[None, :]).ravel())
-        box = np.zeros(shape, dtype=bool)
-        box[tuple((ijk - lo).T)] = True
-        for axis in range(3):
-            box = maximum_filter1d(box, 2 * k + 1, axis=axis, mode="constant")
-        return self._key(np.argwhere(box) + lo)  # row-major: ascending keys
-
     def near(self, pts: np.ndarray, radius: float) -> np.ndarray:
         """Indices of the points in cells within ``radius`` of a point of ``pts`` along every
         axis (a superset of those within ``radius``), each once, in increasing order."""
         k = min(self.pad, int(math.ceil(radius / self.side)))
         ijk = np.floor((pts - self.origin) / self.side).astype(np.int64)
         ijk = np.clip(ijk, k, self.span - k - 1)
-        cells = self._dilated(ijk, k)
+        cells = _dilated_keys(ijk, k, self._key)
         lo = np.searchsorted(self.keys, cells, side="left")
         n = np.searchsorted(self.keys, cells, side="right") - lo
         lo, n = lo[n > 0], n[n > 0]
@@ -510,10 +513,7 @@ class SurfaceCells:
         self.hi = cells.max(axis=0) + 1
         self.span = self.hi - self.lo + 1
         # Within [lo, hi] a neighbour's key is the cell's plus a fixed offset.
-        home = np.unique(self._key(cells))
-        d = np.arange(-1, 2)
-        offsets = (d[:, None, None] * self.span[1] + d[None, :, None]) * self.span[2] + d
-        self.keys = np.unique((home[:, None] + offsets.ravel()[None, :]).ravel())
+        self.keys = _dilated_keys(cells, 1, self._key)
         self._table = None  # a bool per cell of [lo, hi], where that is small: O(1) lookups
         n_cells = math.prod(int(v) for v in self.span)
         if n_cells <= DENSE_CELLS:
