@@ -177,11 +177,13 @@ def _detection(header: dict[str, Any]) -> DetectionParams | None:
 #: rock, concrete and masonry; colour and intensity scaled per scan) and the earlier one trained
 #: on simulated rock alone (``docs/model-card.md`` scores both).
 BUILTIN_MODELS = {"default": "default_model.safetensors", "rock": "rock_model.safetensors"}
+#: Where the shipped models are.
+_DATA = Path(__file__).parent.parent / "data"
 
 
 def default_model_path() -> Path:
     """The model shipped inside the package, used when no ``--model`` is given."""
-    return Path(__file__).parent.parent / "data" / BUILTIN_MODELS["default"]
+    return _DATA / BUILTIN_MODELS["default"]
 
 
 def model_path(path: str | Path | None) -> Path:
@@ -190,5 +192,5 @@ def model_path(path: str | Path | None) -> Path:
     if path is None:
         return default_model_path()
     if str(path) in BUILTIN_MODELS and not Path(path).exists():
-        return Path(__file__).parent.parent / "data" / BUILTIN_MODELS[str(path)]
+        return _DATA / BUILTIN_MODELS[str(path)]
     return Path(path)
