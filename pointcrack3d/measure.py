@@ -185,10 +185,15 @@ class _Cells:
         # ``low``: the lowest corner of the whole set when ``pts`` is a part of it, so that a
         # part's cells are the whole set's
         self.origin = (pts.min(axis=0) if low is None else low) - (pad + 1) * side
-        ijk = np.floor((pts - self.origin) / side).astype(np.int64)
-        self.span = ijk.max(axis=0) + pad + 2
-        keys = self._key(ijk)
-        self.order = np.argsort(keys, kind="stable")
+        # floor((x - origin) / side) rises with x, so the highest cell is the highest point's
+        top = np.floor((pts.max(axis=0) - self.origin) / side).astype(np.int64)
+        self.span = top + pad + 2
+        keys = _cell_keys(pts, self.origin, float(side), self.span)
+        n_cells = math.prod(int(v) for v in self.span)
+        if n_cells <= DENSE_CELLS:  # a counting sort: the stable argsort's order in O(N)
+            self.order = _counting_order(keys, n_cells)
+        else:
+            self.order = np.argsort(keys, kind="stable")
         self.keys = keys[self.order]
 
     def _key(self, ijk: np.ndarray) -> np.ndarray:
@@ -208,6 +213,34 @@ class _Cells:
             return np.zeros(0, np.int64)
         at = np.repeat(lo - np.concatenate([[0], np.cumsum(n)[:-1]]), n) + np.arange(n.sum())
         return np.sort(self.order[at])
+
+
+@numba.njit(cache=True, nogil=True)
+def _cell_keys(pts, origin, side, span):  # pragma: no cover - compiled
+    """Each point's :meth:`_Cells._key` of its cell of side ``side`` from ``origin``."""
+    keys = np.empty(pts.shape[0], dtype=np.int64)
+    for i in range(pts.shape[0]):
+        key = 0
+        for a in range(3):
+            key = key * span[a] + np.int64(np.floor((pts[i, a] - origin[a]) / side))
+        keys[i] = key
+    return keys
+
+
+@numba.njit(cache=True, nogil=True)
+def _counting_order(keys, n_keys):  # pragma: no cover - compiled
+    """The positions of ``keys`` (each in [0, ``n_keys``)) in ascending order, equal keys in
+    their order: ``np.argsort(keys, kind="stable")``."""
+    start = np.zeros(n_keys + 1, dtype=np.int64)
+    for k in keys:
+        start[k + 1] += 1
+    for k in range(n_keys):
+        start[k + 1] += start[k]
+    order = np.empty(keys.size, dtype=np.int64)
+    for i in range(keys.size):
+        order[start[keys[i]]] = i
+        start[keys[i]] += 1
+    return order
 
 
 class _Surroundings:

@@ -385,6 +385,31 @@ def test_cells_gather_every_point_within_the_radius(monkeypatch):
         assert np.all(cheb[got] <= radius + 2 * LIP_CELL + 1e-9), trial
 
 
+def test_cells_sort_points_as_a_stable_argsort_of_their_keys(monkeypatch):
+    import pointcrack3d.measure as measure
+    from pointcrack3d.measure import _Cells
+
+    rng = np.random.default_rng(6)
+    for trial in range(6):
+        n = int(rng.integers(1, 3000))
+        pts = rng.uniform(-2, 2, (n, 3)) * rng.uniform(0.01, 1, 3)
+        pts[: n // 3] = pts[n // 3 : 2 * (n // 3)]  # points sharing a cell keep their order
+        side, pad = float(rng.uniform(0.01, 0.2)), int(rng.integers(0, 7))
+        low = None if trial % 2 else pts.min(axis=0) - rng.uniform(0, 0.5, 3)
+        origin = (pts.min(axis=0) if low is None else low) - (pad + 1) * side
+        ijk = np.floor((pts - origin) / side).astype(np.int64)
+        span = ijk.max(axis=0) + pad + 2
+        keys = (ijk[:, 0] * span[1] + ijk[:, 1]) * span[2] + ijk[:, 2]
+        order = np.argsort(keys, kind="stable")
+        for dense in (measure.DENSE_CELLS, 0):  # counting sort, then argsort
+            monkeypatch.setattr(measure, "DENSE_CELLS", dense)
+            cells = _Cells(pts, side, pad, low)
+            np.testing.assert_array_equal(cells.span, span)
+            np.testing.assert_array_equal(cells.order, order)
+            np.testing.assert_array_equal(cells.keys, keys[order])
+        monkeypatch.undo()
+
+
 def test_looks_for_lips_match_a_tree_reference():
     from scipy.spatial import cKDTree
 
