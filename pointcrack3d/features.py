@@ -122,6 +122,20 @@ def _by_index(dist: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return np.take_along_axis(dist, order, axis=1), np.take_along_axis(idx, order, axis=1)
 
 
+@numba.njit(cache=True, nogil=True)
+def _unknown(flat, values):  # pragma: no cover - compiled
+    """The indices of ``flat`` whose ``values`` are NaN, each once (first seen first); their
+    values are set to -inf (pending)."""
+    out = np.empty(flat.size, dtype=np.int64)
+    m = 0
+    for j in flat:
+        if np.isnan(values[j]):
+            values[j] = -np.inf
+            out[m] = j
+            m += 1
+    return out[:m]
+
+
 @numba.njit(cache=True, parallel=True)
 def _shape_kernel(xyz, pts, idx, ks, out):  # pragma: no cover - compiled
     """For each query point and each k in ``ks``: curvature, linearity, offset (3 columns)."""
@@ -248,10 +262,14 @@ class LocalShape:
     def _spacing(self, idx: np.ndarray) -> np.ndarray:
         """log of the distance to the 8th neighbour of pool points ``idx`` (any shape)."""
         flat = idx.reshape(-1)
-        todo = np.unique(flat[np.isnan(self._log_spacing[flat])])
+        todo = _unknown(flat, self._log_spacing)  # now -inf: pending
         if todo.size:
             k = min(DENSITY_K + 1, self.n_pool)  # the first neighbour is the point itself
-            dist, _ = _query(self._tree, self._local[todo], k)
+            try:
+                dist, _ = _query(self._tree, self._local[todo], k)
+            except BaseException:
+                self._log_spacing[todo] = np.nan
+                raise
             self._log_spacing[todo] = np.log(np.maximum(dist[:, -1], SPACING_FLOOR))
         return self._log_spacing[flat].reshape(idx.shape)
 

@@ -215,3 +215,16 @@ def test_descriptors_of_a_part_equal_the_whole_despite_tied_neighbours():
     inside = np.flatnonzero(xyz[part, 0] < 0.1)
     got = LocalShape(xyz[part], None, origin=lo).at(inside)
     np.testing.assert_array_equal(got, whole.at(part[inside]))
+
+
+def test_points_asked_for_again_and_in_parts_get_the_same_rows() -> None:
+    rng = np.random.default_rng(12)
+    xyz = rng.random((900, 3)) * [0.6, 0.5, 0.03]
+    whole = local_descriptors(xyz)
+    shape = LocalShape(xyz)
+    for _ in range(4):  # repeats within a call and across calls (the spacing is cached)
+        index = rng.integers(0, len(xyz), int(rng.integers(1, 400)))
+        np.testing.assert_array_equal(
+            shape.at(index, chunk=int(rng.integers(1, 200))), whole[index]
+        )
+    assert np.isfinite(shape._log_spacing[~np.isnan(shape._log_spacing)]).all()
