@@ -137,6 +137,54 @@ def _unknown(flat, values):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, parallel=True)
+def _spacing_in_sets(pool, idx, dist, k_nb, k_own, known, whole, out):  # pragma: no cover
+    """``out[q, c]``: the distance from pool point ``idx[q, c]`` (c < ``k_nb``) to its
+    ``k_own``-th nearest pool point (itself first), where the query's neighbours ``idx[q]``
+    (at ``dist[q]``, nearest first) are sure to hold all of them, else NaN (and NaN where
+    ``known`` is not NaN: nothing to do). Every pool point off the list lies at least the
+    farthest one's distance R from the query, so at least R - d from a neighbour at d: a
+    neighbour whose k_own-th nearest on the list is nearer than that has it for its own
+    (``whole``: the list is the whole pool, always so). The distances are computed as the
+    k-d tree computes them, so they are the same numbers."""
+    m, k = idx.shape
+    for q in numba.prange(m):
+        far = dist[q, k - 1]
+        pts = np.empty((k, 3))
+        for e in range(k):
+            pts[e] = pool[idx[q, e]]
+        d2 = np.empty(k)
+        best = np.empty(k_own)
+        for c in range(k_nb):
+            out[q, c] = np.nan
+            if not np.isnan(known[idx[q, c]]):
+                continue
+            reach = np.inf if whole else (far - dist[q, c]) * (1.0 - 1e-9)
+            if reach <= 0.0:
+                continue
+            limit = reach * reach
+            for e in range(k):
+                dx = pts[e, 0] - pts[c, 0]
+                dy = pts[e, 1] - pts[c, 1]
+                dz = pts[e, 2] - pts[c, 2]
+                d2[e] = dx * dx + dy * dy + dz * dz
+            n_in = 0  # the k_own smallest squared distances under the limit, ascending
+            for e in range(k):
+                v = d2[e]
+                if v >= limit or (n_in == k_own and v >= best[k_own - 1]):
+                    continue
+                at = min(n_in, k_own - 1)
+                n_in = min(n_in + 1, k_own)
+                while at > 0 and best[at - 1] > v:
+                    best[at] = best[at - 1]
+                    at -= 1
+                best[at] = v
+            if n_in == k_own:
+                d = np.sqrt(best[k_own - 1])
+                if d < reach:
+                    out[q, c] = d
+
+
+@numba.njit(cache=True, parallel=True)
 def _shape_kernel(xyz, pts, idx, ks, out):  # pragma: no cover - compiled
     """For each query point and each k in ``ks``: curvature, linearity, offset (3 columns)."""
     m = idx.shape[0]
@@ -297,6 +345,13 @@ class LocalShape:
             # The point's own spacing: the distance to its 8th neighbour besides itself, the
             # nearest pool point standing for it where it is not in the pool.
             own = np.log(np.maximum(dist[:, k_own - 1], SPACING_FLOOR))
+            near = np.empty((len(sel), k_nb))
+            _spacing_in_sets(self._local, idx, dist, k_nb, k_own, self._log_spacing,
+                             k_max == n, near)  # fmt: skip
+            found = ~np.isnan(near)
+            self._log_spacing[idx[:, :k_nb][found]] = np.log(
+                np.maximum(near[found], SPACING_FLOOR)
+            )
             rel = own - np.median(self._spacing(idx[:, :k_nb]), axis=1)
             out[lo : lo + chunk, :-1] = block
             out[lo : lo + chunk, -1] = np.clip(rel, -DENSITY_CLIP, DENSITY_CLIP)

@@ -228,3 +228,23 @@ def test_points_asked_for_again_and_in_parts_get_the_same_rows() -> None:
             shape.at(index, chunk=int(rng.integers(1, 200))), whole[index]
         )
     assert np.isfinite(shape._log_spacing[~np.isnan(shape._log_spacing)]).all()
+
+
+@pytest.mark.parametrize("case", ["rounded", "thinned", "small"])
+def test_spacing_from_the_neighbour_lists_equals_the_tree_s(case, monkeypatch) -> None:
+    import pointcrack3d.features as features
+
+    rng = np.random.default_rng({"rounded": 1, "thinned": 2, "small": 3}[case])
+    n = 40 if case == "small" else 3000
+    xyz = rng.random((n, 3)) * [0.8, 0.6, 0.02]
+    if case == "rounded":  # to the millimetre: many equal distances
+        xyz = np.round(xyz, 3)
+    spacing = 0.02 if case == "thinned" else None
+    index = rng.integers(0, n, 2 * n)
+    got = LocalShape(xyz, spacing).at(index, chunk=500)
+
+    def nothing_known(pool, idx, dist, k_nb, k_own, known, whole, out):
+        out[:] = np.nan
+
+    monkeypatch.setattr(features, "_spacing_in_sets", nothing_known)
+    np.testing.assert_array_equal(got, LocalShape(xyz, spacing).at(index, chunk=500))
