@@ -253,11 +253,12 @@ def _split_choice(
     params: DetectionParams,
     angles: Sequence[float],
     floor: float,
+    n_true: int,
 ) -> tuple[float, dict[str, dict[str, float]]]:
     """The trace splitting angle among ``angles`` that ranks highest with ``params`` (ties:
     the earlier angle), and every angle's scores keyed by the angle. Where the first angle is
     0 (off), another is kept only when it is admissible and beats off's crack score by more
-    than one standard error (module docstring)."""
+    than one standard error (module docstring) of its score over the ``n_true`` real cracks."""
     best, best_key, scores = float(angles[0]), None, {}
     for angle in angles:
         s = detection_scores(clouds, probs, replace(params, split_angle=float(angle)))
@@ -267,7 +268,6 @@ def _split_choice(
             best, best_key = float(angle), key
     off = scores[f"{float(angles[0]):g}"]
     if angles[0] == 0 and best != 0 and _key(off, floor)[0] == 1:
-        n_true = _n_cracks(clouds)
         if scores[f"{best:g}"]["crack_score"] <= off["crack_score"] + score_error(off, n_true):
             best = 0.0
     return best, scores
@@ -316,15 +316,15 @@ def calibrate_detection(
     if dc.join_angle is not None:
         params = replace(params, join_angle=dc.join_angle)
     floor = scores["best_threshold_f1"] - slack
+    n_cracks = _n_cracks(clouds)
     angles = CALIBRATION_SPLIT_ANGLES if dc.split_angle is None else (float(dc.split_angle),)
     if angles != (0.0,):  # off, as asked: nothing more to score
-        angle, by_angle = _split_choice(clouds, probs, params, angles, floor)
+        angle, by_angle = _split_choice(clouds, probs, params, angles, floor, n_cracks)
         params = replace(params, split_angle=angle)
         scores = {**by_angle[f"{angle:g}"], "best_threshold_f1": scores["best_threshold_f1"]}
         if len(angles) > 1:
             scores["split_angles"] = by_angle
     params = replace(params, stride=dc.stride, n_points=dc.n_points)
-    n_cracks = _n_cracks(clouds)
     record = {**scores, "point_f1_slack": float(slack), "tile_threshold": base}
     record["val_cracks"] = n_cracks
     return params, record

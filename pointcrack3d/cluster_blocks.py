@@ -35,7 +35,7 @@ from pointcrack3d.config import DetectionParams
 from pointcrack3d.joining import joinable_ends, match_ends
 from pointcrack3d.linkage import _grow_ranked, euclidean_clusters
 from pointcrack3d.splitting import split_traces
-from pointcrack3d.stream import _append
+from pointcrack3d.stream import append_raw
 
 #: Bytes a candidate takes at the peak of clustering a batch (measured, ~130, and a margin).
 BYTES_PER_CANDIDATE = 160
@@ -85,8 +85,8 @@ class CandidateStore:
         node = local + self._nodes
         b = self._blocks
         for (name, dtype, _), values in zip(_COLUMNS, (index, xyz, prob), strict=True):
-            _append(self._path(name, b), np.asarray(values, dtype))
-        _append(self._path("node", b), node.astype(np.int64))
+            append_raw(self._path(name, b), np.asarray(values, dtype))
+        append_raw(self._path("node", b), node.astype(np.int64))
         self._node_sizes.append(np.bincount(local, minlength=k))
         if self.params.seeded:
             self._node_seeds.append(
@@ -155,7 +155,7 @@ class CandidateStore:
             for k in range(n_batches):
                 rows = order[starts[k] : starts[k + 1]]
                 for (name, _, _), values in zip(_COLUMNS, cols, strict=True):
-                    _append(self._path("batch_" + name, k), values[rows])
+                    append_raw(self._path("batch_" + name, k), values[rows])
             for name in ("node", *(c[0] for c in _COLUMNS)):
                 self._path(name, b).unlink()
         pieces = [self._pieces(k) for k in range(n_batches)]

@@ -349,9 +349,7 @@ class LocalShape:
             _spacing_in_sets(self._local, idx, dist, k_nb, k_own, self._log_spacing,
                              k_max == n, near)  # fmt: skip
             found = ~np.isnan(near)
-            self._log_spacing[idx[:, :k_nb][found]] = np.log(
-                np.maximum(near[found], SPACING_FLOOR)
-            )
+            self._log_spacing[idx[:, :k_nb][found]] = np.log(np.maximum(near[found], SPACING_FLOOR))
             rel = own - np.median(self._spacing(idx[:, :k_nb]), axis=1)
             out[lo : lo + chunk, :-1] = block
             out[lo : lo + chunk, -1] = np.clip(rel, -DENSITY_CLIP, DENSITY_CLIP)

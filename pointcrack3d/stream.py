@@ -191,7 +191,8 @@ def _by_key(keys: np.ndarray):
             yield tuple(int(v) for v in keys[rows[0]]), rows
 
 
-def _append(path: Path, values: np.ndarray) -> None:
+def append_raw(path: Path, values: np.ndarray) -> None:
+    """Add ``values``' bytes (C order) to the end of the file ``path`` (made if missing)."""
     with open(path, "ab") as f:
         np.ascontiguousarray(values).tofile(f)
 
@@ -217,7 +218,7 @@ class _Buckets:
             if self.intensity:
                 columns["intensity"] = cloud.intensity[part]
             for name, values in columns.items():
-                _append(self._path(block, name), values)
+                append_raw(self._path(block, name), values)
 
     def load(self, block: tuple) -> tuple[np.ndarray, PointCloud]:
         """Scan indices and the cloud of the points of ``block``'s region; files removed."""
@@ -578,8 +579,8 @@ class _SurfaceStore:
         self.low = np.minimum(self.low, xyz.min(axis=0))
         for key, part in _by_key(np.floor(xyz / self.CELL).astype(np.int64)):
             self.cells.add(key)
-            _append(self._path(key, "ord"), ordinal[part])
-            _append(self._path(key, "xyz"), xyz[part])
+            append_raw(self._path(key, "ord"), ordinal[part])
+            append_raw(self._path(key, "xyz"), xyz[part])
 
     def _load(self, key: tuple) -> tuple[np.ndarray, np.ndarray]:
         with self._lock:

@@ -412,7 +412,7 @@ def test_calibration_splits_traces_where_that_finds_more_cracks():
     # Scored as choose_detection_parameters scores it
     unsplit = detection_scores([cloud], [probs], values["params"])
     assert unsplit == {k: v for k, v in values["scores"].items() if k != "best_threshold_f1"}
-    angle, scores = _split_choice([cloud], [probs], values["params"], (0.0, 30.0, 45.0), 0.95)
+    angle, scores = _split_choice([cloud], [probs], values["params"], (0.0, 30.0, 45.0), 0.95, 16)
     assert angle == 30.0  # the first that finds both; off ranks lower
     assert scores["0"]["cr_det"] == 0.5 and scores["30"]["cr_det"] == 1.0
     assert scores["30"]["cr_pre"] == 1.0 and scores["30"]["recall"] == 1.0
@@ -421,10 +421,12 @@ def test_calibration_splits_traces_where_that_finds_more_cracks():
     assert score_error(scores["0"], 16) == pytest.approx((0.75 * 0.25 / 16) ** 0.5)
     # One crossing: the same gain on two cracks is within one standard error (0.31): off
     one = _crossings(1)
-    angle, scores = _split_choice([one], [np.ones(len(one))], values["params"], (0.0, 30.0), 0.95)
+    angle, scores = _split_choice(
+        [one], [np.ones(len(one))], values["params"], (0.0, 30.0), 0.95, 2
+    )
     assert angle == 0.0 and scores["30"]["cr_det"] == 1.0
     # Where splitting finds nothing more, it stays off
     lone = PointCloud(xyz=one.xyz[:121], labels=np.ones(121, np.int32),
                       instance=np.ones(121, np.int32))  # fmt: skip
-    angle, _ = _split_choice([lone], [np.ones(121)], values["params"], (0.0, 30.0), 0.95)
+    angle, _ = _split_choice([lone], [np.ones(121)], values["params"], (0.0, 30.0), 0.95, 1)
     assert angle == 0.0
