@@ -450,10 +450,13 @@ def measure_cracks(
 
 def crack_runs(crack_ids: np.ndarray) -> list[tuple[int, np.ndarray]]:
     """(id, indices of its points) of each crack id but 0, in increasing id order."""
-    order = np.argsort(crack_ids, kind="stable")
+    cracked = np.flatnonzero(crack_ids != 0)  # most points are no crack's: not sorted
+    if not cracked.size:
+        return []
+    order = cracked[np.argsort(crack_ids[cracked], kind="stable")]
     ids, starts = np.unique(crack_ids[order], return_index=True)
     ends = np.append(starts[1:], order.size)
-    return [(int(c), order[s0:s1]) for c, s0, s1 in zip(ids, starts, ends, strict=True) if c]
+    return [(int(c), order[s0:s1]) for c, s0, s1 in zip(ids, starts, ends, strict=True)]
 
 
 def map_cracks(fn, jobs: list, threads: int | None, largest_first: bool) -> list:

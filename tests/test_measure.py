@@ -446,3 +446,16 @@ def test_looks_for_lips_match_a_tree_reference():
         np.testing.assert_array_equal(k, want, str(trial))
         first = i.reshape(40, t.size)[np.arange(40), np.maximum(want, 0)]
         np.testing.assert_array_equal(lip[k >= 0], is_lip[first[k >= 0]], str(trial))
+
+
+def test_crack_runs_are_each_crack_s_points_in_scan_order():
+    from pointcrack3d.measure import crack_runs
+
+    rng = np.random.default_rng(4)
+    for n in (0, 1, 7, 500):
+        ids = rng.integers(0, 6, n) * (rng.random(n) < 0.4)
+        runs = crack_runs(ids)
+        want = [c for c in range(1, 6) if (ids == c).any()]
+        assert [c for c, _ in runs] == want
+        for c, idx in runs:
+            np.testing.assert_array_equal(idx, np.flatnonzero(ids == c))
