@@ -158,7 +158,8 @@ def _spacing_in_sets(pool, idx, dist, k_nb, k_own, known, whole, out):  # pragma
             out[q, c] = np.nan
             if not np.isnan(known[idx[q, c]]):
                 continue
-            reach = np.inf if whole else (far - dist[q, c]) * (1.0 - 1e-9)
+            # A margin of the distances' size, far above their rounding (a few ulps of far)
+            reach = np.inf if whole else far * (1.0 - 1e-12) - dist[q, c] * (1.0 + 1e-12)
             if reach <= 0.0:
                 continue
             limit = reach * reach
@@ -271,7 +272,8 @@ class LocalShape:
 
     Detection needs them only at the points the network sees (a few per cent of a dense scan),
     so they are computed for given indices, each in the context of the whole cloud, and the
-    spacing of each point is kept once computed.
+    spacing of each point is kept once computed. Not for several threads at once (the kept
+    spacings are filled in place).
 
     Args:
         xyz: (N, 3) coordinates (float64; ``origin`` is removed first).
@@ -315,10 +317,10 @@ class LocalShape:
             k = min(DENSITY_K + 1, self.n_pool)  # the first neighbour is the point itself
             try:
                 dist, _ = _query(self._tree, self._local[todo], k)
-            except BaseException:
-                self._log_spacing[todo] = np.nan
-                raise
-            self._log_spacing[todo] = np.log(np.maximum(dist[:, -1], SPACING_FLOOR))
+                self._log_spacing[todo] = np.log(np.maximum(dist[:, -1], SPACING_FLOOR))
+            finally:  # never left pending
+                left = todo[self._log_spacing[todo] == -np.inf]
+                self._log_spacing[left] = np.nan
         return self._log_spacing[flat].reshape(idx.shape)
 
     def at(self, index: np.ndarray, chunk: int = _CHUNK) -> np.ndarray:

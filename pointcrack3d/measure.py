@@ -99,6 +99,9 @@ TRACE_TOLERANCE = 0.25
 #: Cells of a box up to which cells are dilated (:func:`_dilated_keys`) and looked up
 #: (:class:`SurfaceCells`) in a box of a bool each.
 DENSE_CELLS = 1 << 26
+#: Points are ordered by cell with a counting sort (an integer per cell of their box) where
+#: the box has at most this many cells per point, else by argsort.
+COUNTING_CELLS_PER_POINT = 8
 #: Side in metres of the cells that gather the points around a crack for its lips.
 LIP_CELL = 0.05
 
@@ -190,7 +193,8 @@ class _Cells:
         self.span = top + pad + 2
         keys = _cell_keys(pts, self.origin, float(side), self.span)
         n_cells = math.prod(int(v) for v in self.span)
-        if n_cells <= DENSE_CELLS:  # a counting sort: the stable argsort's order in O(N)
+        if n_cells <= min(DENSE_CELLS, COUNTING_CELLS_PER_POINT * len(pts)):
+            # a counting sort: the stable argsort's order in O(N)
             self.order = _counting_order(keys, n_cells)
         else:
             self.order = np.argsort(keys, kind="stable")
@@ -429,6 +433,8 @@ def measure_cracks(
         probs = np.asarray(probs, dtype=np.float64)
         if probs.shape != (n,):
             raise BadInputError(None, f"probs must have shape ({n},), got {probs.shape}")
+    if not np.isfinite(xyz).all():
+        raise BadInputError(None, "xyz holds NaN or infinite coordinates")
     if not (math.isfinite(lip_reach) and lip_reach >= 0):
         raise BadInputError(None, f"lip_reach must be >= 0 metres, got {lip_reach!r}")
     env = None
@@ -438,6 +444,8 @@ def measure_cracks(
             raise BadInputError(
                 None, f"surface_xyz must have shape (S, 3), got {surface_xyz.shape}"
             )
+        if not np.isfinite(surface_xyz).all():
+            raise BadInputError(None, "surface_xyz holds NaN or infinite coordinates")
         env = _Surroundings.of(xyz, crack_ids, surface_xyz, lip_reach)
 
     def one(job: tuple[int, np.ndarray]) -> CrackMeasure:

@@ -243,8 +243,18 @@ def test_spacing_from_the_neighbour_lists_equals_the_tree_s(case, monkeypatch) -
     index = rng.integers(0, n, 2 * n)
     got = LocalShape(xyz, spacing).at(index, chunk=500)
 
+    found = []
+
+    def counted(pool, idx, dist, k_nb, k_own, known, whole, out):
+        kernel(pool, idx, dist, k_nb, k_own, known, whole, out)
+        found.append((np.count_nonzero(~np.isnan(out)), np.count_nonzero(np.isnan(known))))
+
     def nothing_known(pool, idx, dist, k_nb, k_own, known, whole, out):
         out[:] = np.nan
 
+    kernel = features._spacing_in_sets
+    monkeypatch.setattr(features, "_spacing_in_sets", counted)
+    LocalShape(xyz, spacing).at(index[:500])
+    assert found[0][0] >= 0.5 * min(found[0][1], 500 * DENSITY_NEIGHBOURS)  # most from the lists
     monkeypatch.setattr(features, "_spacing_in_sets", nothing_known)
     np.testing.assert_array_equal(got, LocalShape(xyz, spacing).at(index, chunk=500))

@@ -410,6 +410,35 @@ def test_cells_sort_points_as_a_stable_argsort_of_their_keys(monkeypatch):
         monkeypatch.undo()
 
 
+def test_cells_of_a_part_far_from_the_scan_s_corner_are_not_counted_out(monkeypatch):
+    import pointcrack3d.measure as measure
+    from pointcrack3d.measure import _Cells
+
+    def no_table(keys, n_keys):
+        raise AssertionError(f"a table of {n_keys} cells for {keys.size} points")
+
+    rng = np.random.default_rng(7)
+    pts = rng.random((2000, 3))
+    low = np.array([-20.0, -20.0, -20.0])  # a crack 20 m from the scan's corner
+    want = _Cells(pts, 0.05, 6, low)  # sorted as it may
+    monkeypatch.setattr(measure, "_counting_order", no_table)
+    got = _Cells(pts, 0.05, 6, low)  # a box of 8e7 cells for 2000 points: argsort
+    np.testing.assert_array_equal(got.order, want.order)
+
+
+def test_measure_refuses_coordinates_that_are_not_finite():
+    from pointcrack3d.errors import BadInputError
+
+    xyz = np.random.default_rng(0).random((50, 3))
+    ids = np.r_[np.ones(20, int), np.zeros(30, int)]
+    bad = xyz.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(BadInputError, match="xyz holds NaN"):
+        measure_cracks(bad, ids)
+    with pytest.raises(BadInputError, match="surface_xyz holds NaN"):
+        measure_cracks(xyz, ids, surface_xyz=bad[:30])
+
+
 def test_looks_for_lips_match_a_tree_reference():
     from scipy.spatial import cKDTree
 
