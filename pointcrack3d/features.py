@@ -122,6 +122,11 @@ def _by_index(dist: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return np.take_along_axis(dist, order, axis=1), np.take_along_axis(idx, order, axis=1)
 
 
+def _log_distance(d: np.ndarray) -> np.ndarray:
+    """log of distances, those below :data:`SPACING_FLOOR` taken as it."""
+    return np.log(np.maximum(d, SPACING_FLOOR))
+
+
 @numba.njit(cache=True, nogil=True)
 def _unknown(flat, values):  # pragma: no cover - compiled
     """The indices of ``flat`` whose ``values`` are NaN, each once (first seen first); their
@@ -317,7 +322,7 @@ class LocalShape:
             k = min(DENSITY_K + 1, self.n_pool)  # the first neighbour is the point itself
             try:
                 dist, _ = _query(self._tree, self._local[todo], k)
-                self._log_spacing[todo] = np.log(np.maximum(dist[:, -1], SPACING_FLOOR))
+                self._log_spacing[todo] = _log_distance(dist[:, -1])
             finally:  # never left pending
                 left = todo[self._log_spacing[todo] == -np.inf]
                 self._log_spacing[left] = np.nan
@@ -346,12 +351,12 @@ class LocalShape:
             _shape_kernel(self._local, pts, idx, ks, block)
             # The point's own spacing: the distance to its 8th neighbour besides itself, the
             # nearest pool point standing for it where it is not in the pool.
-            own = np.log(np.maximum(dist[:, k_own - 1], SPACING_FLOOR))
+            own = _log_distance(dist[:, k_own - 1])
             near = np.empty((len(sel), k_nb))
             _spacing_in_sets(self._local, idx, dist, k_nb, k_own, self._log_spacing,
                              k_max == n, near)  # fmt: skip
             found = ~np.isnan(near)
-            self._log_spacing[idx[:, :k_nb][found]] = np.log(np.maximum(near[found], SPACING_FLOOR))
+            self._log_spacing[idx[:, :k_nb][found]] = _log_distance(near[found])
             rel = own - np.median(self._spacing(idx[:, :k_nb]), axis=1)
             out[lo : lo + chunk, :-1] = block
             out[lo : lo + chunk, -1] = np.clip(rel, -DENSITY_CLIP, DENSITY_CLIP)

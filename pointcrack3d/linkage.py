@@ -216,14 +216,15 @@ def _sift_down(heap, slot, dist, label, x: int, size: int) -> None:
     slot[x] = at
 
 
-def _check_xyz(xyz: np.ndarray) -> np.ndarray:
+def _check_xyz(xyz: np.ndarray, name: str = "xyz") -> np.ndarray:
+    """``xyz`` as contiguous float64 (M, 3) coordinates, all finite (``name``: for messages)."""
     xyz = np.asarray(xyz)
     if xyz.ndim != 2 or xyz.shape[1] != 3:
-        raise BadInputError(None, f"xyz must have shape (M, 3), got {xyz.shape}")
+        raise BadInputError(None, f"{name} must have shape (M, 3), got {xyz.shape}")
     xyz = np.ascontiguousarray(xyz, dtype=np.float64)
     if not np.isfinite(xyz).all():
         bad = int((~np.isfinite(xyz)).any(axis=1).sum())
-        raise BadInputError(None, f"xyz holds {bad} point(s) with NaN or infinite coordinates")
+        raise BadInputError(None, f"{name} holds {bad} point(s) with NaN or infinite coordinates")
     return xyz
 
 

@@ -64,6 +64,7 @@ from scipy.spatial import cKDTree
 
 from pointcrack3d.errors import BadInputError, OutputExistsError
 from pointcrack3d.io.atomic import atomic_path, write_csv
+from pointcrack3d.linkage import _check_xyz
 from pointcrack3d.opening import trace_2d
 from pointcrack3d.skeleton import pca_axes, simplify
 
@@ -422,9 +423,7 @@ def measure_cracks(
     Returns:
         One :class:`CrackMeasure` per crack id, in increasing id order.
     """
-    xyz = np.asarray(xyz, dtype=np.float64)
-    if xyz.ndim != 2 or xyz.shape[1] != 3:
-        raise BadInputError(None, f"xyz must have shape (N, 3), got {xyz.shape}")
+    xyz = _check_xyz(xyz)
     n = xyz.shape[0]
     crack_ids = np.asarray(crack_ids)
     if crack_ids.shape != (n,):
@@ -433,19 +432,11 @@ def measure_cracks(
         probs = np.asarray(probs, dtype=np.float64)
         if probs.shape != (n,):
             raise BadInputError(None, f"probs must have shape ({n},), got {probs.shape}")
-    if not np.isfinite(xyz).all():
-        raise BadInputError(None, "xyz holds NaN or infinite coordinates")
     if not (math.isfinite(lip_reach) and lip_reach >= 0):
         raise BadInputError(None, f"lip_reach must be >= 0 metres, got {lip_reach!r}")
     env = None
     if surface_xyz is not None:
-        surface_xyz = np.asarray(surface_xyz, dtype=np.float64)
-        if surface_xyz.ndim != 2 or surface_xyz.shape[1] != 3:
-            raise BadInputError(
-                None, f"surface_xyz must have shape (S, 3), got {surface_xyz.shape}"
-            )
-        if not np.isfinite(surface_xyz).all():
-            raise BadInputError(None, "surface_xyz holds NaN or infinite coordinates")
+        surface_xyz = _check_xyz(surface_xyz, "surface_xyz")
         env = _Surroundings.of(xyz, crack_ids, surface_xyz, lip_reach)
 
     def one(job: tuple[int, np.ndarray]) -> CrackMeasure:

@@ -433,9 +433,9 @@ def test_measure_refuses_coordinates_that_are_not_finite():
     ids = np.r_[np.ones(20, int), np.zeros(30, int)]
     bad = xyz.copy()
     bad[3, 1] = np.nan
-    with pytest.raises(BadInputError, match="xyz holds NaN"):
+    with pytest.raises(BadInputError, match="^xyz holds 1 point"):
         measure_cracks(bad, ids)
-    with pytest.raises(BadInputError, match="surface_xyz holds NaN"):
+    with pytest.raises(BadInputError, match="surface_xyz holds 1 point"):
         measure_cracks(xyz, ids, surface_xyz=bad[:30])
 
 
