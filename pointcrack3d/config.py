@@ -57,8 +57,10 @@ class ModelConfig:
     """PointConv segmentation network (paper §III-B, Fig. 2).
 
     Attributes:
-        features: Input features beside xyz: any of "intensity", "rgb" (Table III) and "local"
-            (full-resolution shape descriptors, :mod:`pointcrack3d.descriptors`).
+        features: Input features beside xyz: any of "intensity", "rgb" (Table III), "local"
+            (full-resolution shape descriptors, :mod:`pointcrack3d.descriptors`) and
+            "rgb_contrast" / "intensity_contrast" (each channel less its mean over the 16 and
+            64 nearest points, :class:`~pointcrack3d.features.CloudFeatures`).
         width: Channel multiplier; 1.0 is the paper's network, smaller trains faster on a CPU.
         n_centroids: Points kept at each encoder level (the first equals the tile size).
         k_encoder: Neighbours per PointConv in the encoder.

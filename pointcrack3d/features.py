@@ -57,6 +57,7 @@ __all__ = [
     "LocalShape",
     "RangeCheck",
     "cloud_features",
+    "channels",
     "column_names",
     "local_descriptors",
     "robust_apply",
@@ -370,9 +371,24 @@ def local_descriptors(xyz: np.ndarray, spacing: float | None = None) -> np.ndarr
     return shape.at(np.arange(shape.n))
 
 
+#: Neighbourhoods (k nearest points of the full-resolution scan, the point included) the
+#: contrast columns are taken over.
+CONTRAST_K = (16, 64)
+
 #: Feature names understood by :func:`cloud_features`, with their column counts: the scan's
-#: colour and intensity (paper Table III) and the full-resolution shape descriptors.
-FEATURE_COLUMNS = {"rgb": 3, "intensity": 1, "local": len(DESCRIPTOR_NAMES)}
+#: colour and intensity (paper Table III), the full-resolution shape descriptors, and the
+#: colour's and intensity's contrast to the nearest points (one column per channel and k of
+#: :data:`CONTRAST_K`, k outer).
+FEATURE_COLUMNS = {
+    "rgb": 3,
+    "intensity": 1,
+    "local": len(DESCRIPTOR_NAMES),
+    "rgb_contrast": 3 * len(CONTRAST_K),
+    "intensity_contrast": len(CONTRAST_K),
+}
+#: Features taken from each point's neighbours: a block of a scan needs a halo for them.
+NEIGHBOURHOOD_FEATURES = ("local", "rgb_contrast", "intensity_contrast")
+_CONTRAST = "_contrast"
 #: Rules that put a scan's colour and intensity on one scale before the min-max scaling.
 SCAN_SCALINGS = ("none", "robust")
 #: Robust z-scores are clipped to this many (robust) standard deviations, then mapped to [0, 1].
@@ -389,6 +405,9 @@ def column_names(names: Sequence[str]) -> list[str]:
             out += ["red", "green", "blue"]
         elif name == "local":
             out += list(DESCRIPTOR_NAMES)
+        elif name.endswith(_CONTRAST):
+            base = column_names([name[: -len(_CONTRAST)]])
+            out += [f"{b}_contrast_{k}" for k in CONTRAST_K for b in base]
         else:
             out.append(name)
     return out
@@ -458,7 +477,11 @@ class CloudFeatures:
 
     Columns come in the order of ``names``: "rgb" gives 3 (0..255), "intensity" 1, "local" the
     :data:`~pointcrack3d.descriptors.DESCRIPTOR_NAMES` columns, computed from the whole cloud
-    only for the points asked for (detection needs them only at the tiles' samples). With
+    only for the points asked for (detection needs them only at the tiles' samples);
+    "rgb_contrast" and "intensity_contrast" each channel's value minus its mean over the
+    point's k nearest points of the whole cloud (the point included), for each k of
+    :data:`CONTRAST_K` (a dark crack among light rock is negative however the tile is
+    down-sampled; ties in distance go to the lower index, as the descriptors'). With
     ``scan_scaling="robust"`` colour and intensity are first scaled by the whole scan's
     statistics (:func:`robust_scale`). A block of a larger scan passes the scan's
     ``scan_stats`` (name -> :func:`robust_stats`, see :func:`scan_statistics`) and ``origin``
@@ -485,7 +508,7 @@ class CloudFeatures:
         self.names = tuple(names)
         self._columns: list[np.ndarray | None] = []
         self._stats: list[list[tuple[float, float]] | None] = []  # robust scaling, per name
-        self._shape = None
+        self._shape = self._near = None
         for name in self.names:
             if name not in FEATURE_COLUMNS:
                 raise ConfigError(f"unknown feature {name!r}; known: {sorted(FEATURE_COLUMNS)}")
@@ -494,37 +517,90 @@ class CloudFeatures:
                 self._shape = self._shape or LocalShape(cloud.xyz, descriptor_spacing, origin)
                 value = None
             else:
-                value = getattr(cloud, name)
+                base = name.removesuffix(_CONTRAST)
+                value = getattr(cloud, base)
                 if value is None:
-                    raise missing_feature(cloud.meta.get("path"), name)
+                    raise missing_feature(cloud.meta.get("path"), base)
                 value = np.asarray(value).reshape(len(cloud), -1)
                 if scan_scaling == "robust":  # scaled when taken: only the points asked for
-                    stats = robust_stats(value) if scan_stats is None else scan_stats[name]
+                    stats = robust_stats(value) if scan_stats is None else scan_stats[base]
+                if base != name and self._near is None:
+                    self._near = _Nearest(cloud.xyz, origin)
             self._columns.append(value)
             self._stats.append(stats)
         self.n_columns = sum(FEATURE_COLUMNS[name] for name in self.names)
 
-    def take(self, index: np.ndarray) -> np.ndarray:
+    def take(self, index: np.ndarray, chunk: int = _CHUNK) -> np.ndarray:
         """(len(index), n_columns) float32 features of the points ``index``."""
         index = np.asarray(index, dtype=np.int64).reshape(-1)
         out = np.empty((index.size, self.n_columns), np.float32)
+        for lo in range(0, max(index.size, 1), chunk):
+            self._take(index[lo : lo + chunk], out[lo : lo + chunk])
+        return out
+
+    def _take(self, index: np.ndarray, out: np.ndarray) -> None:
+        near = None
+        if self._near is not None and index.size:
+            near = self._near.query(index, max(CONTRAST_K))
         col = 0
         for name, values, stats in zip(self.names, self._columns, self._stats, strict=True):
             width = FEATURE_COLUMNS[name]
             if values is None:
                 out[:, col : col + width] = self._shape.at(index)
+            elif name.endswith(_CONTRAST):
+                out[:, col : col + width] = _contrast(values, stats, index, near)
             else:
-                part = values[index]
-                out[:, col : col + width] = part if stats is None else robust_apply(part, stats)
+                out[:, col : col + width] = _scaled(values, stats, index)
             col += width
+
+
+def _scaled(values: np.ndarray, stats, index: np.ndarray) -> np.ndarray:
+    part = values[index]
+    return part.astype(np.float32) if stats is None else robust_apply(part, stats)
+
+
+def _contrast(values, stats, index: np.ndarray, near: np.ndarray | None) -> np.ndarray:
+    """(len(index), C * len(CONTRAST_K)) each point's value minus its neighbours' mean."""
+    c = values.shape[1]
+    out = np.zeros((index.size, c * len(CONTRAST_K)), np.float32)
+    if near is None:
         return out
+    own = _scaled(values, stats, index).reshape(index.size, c)
+    around = _scaled(values, stats, near.reshape(-1)).reshape(*near.shape, c)
+    for j, k in enumerate(CONTRAST_K):
+        out[:, j * c : (j + 1) * c] = own - around[:, :k].mean(axis=1)
+    return out
+
+
+class _Nearest:
+    """The nearest points of a cloud's points, ties in distance to the lower index."""
+
+    def __init__(self, xyz: np.ndarray, origin: np.ndarray | None) -> None:
+        from pykdtree.kdtree import KDTree
+
+        xyz = np.asarray(xyz, dtype=np.float64)
+        self.n = len(xyz)
+        if self.n and origin is None:
+            origin = xyz.min(axis=0)
+        self._xyz = np.ascontiguousarray(xyz - origin) if self.n else xyz
+        self._tree = KDTree(self._xyz) if self.n else None
+
+    def query(self, index: np.ndarray, k: int) -> np.ndarray:
+        """(len(index), min(k, n)) indices of the nearest points of points ``index``."""
+        return _query(self._tree, self._xyz[index], min(k, self.n), self.n)[1]
+
+
+def channels(names: Sequence[str]) -> tuple[str, ...]:
+    """The cloud's colour / intensity attributes that features ``names`` read, in order."""
+    return tuple(dict.fromkeys(n.removesuffix(_CONTRAST) for n in names if n != "local"))
 
 
 def scan_statistics(cloud: PointCloud, names: Sequence[str]) -> dict:
-    """name -> :func:`robust_stats` of the colour / intensity features among ``names``."""
+    """name -> :func:`robust_stats` of the colour / intensity among ``names`` (their contrast
+    columns included)."""
     out = {}
-    for name in names:
-        value = getattr(cloud, name, None) if name in ("rgb", "intensity") else None
+    for name in channels(names):
+        value = getattr(cloud, name, None)
         if value is not None:
             out[name] = robust_stats(np.asarray(value).reshape(len(cloud), -1))
     return out

@@ -330,9 +330,11 @@ def detect_file(
     from pointcrack3d.cluster_blocks import BYTES_PER_CANDIDATE, CandidateStore
     from pointcrack3d.detect import BlockContext, detection_params, with_descriptor_spacing
     from pointcrack3d.features import (
+        NEIGHBOURHOOD_FEATURES,
         ROBUST_SAMPLE,
         FeatureNormalizer,
         RangeCheck,
+        channels,
         missing_feature,
         robust_stats,
     )
@@ -352,7 +354,8 @@ def detect_file(
     d = float(bundle.tile.size)
     reach = max(int(math.ceil(d / s - 1e-9)), 1)
     features = tuple(bundle.features or ())
-    halo = int(math.ceil(DESCRIPTOR_HALO / s)) if "local" in features else 0
+    near = any(name in NEIGHBOURHOOD_FEATURES for name in features)
+    halo = int(math.ceil(DESCRIPTOR_HALO / s)) if near else 0
     spare = memory_limit - BASE_BYTES
     chunk_points = int(min(CHUNK_POINTS, max(10_000, spare // 2 // 200))) if spare > 0 else 10_000
 
@@ -393,8 +396,8 @@ def detect_file(
     copies = math.ceil(1 + 2 * grid.ext / side) ** 3  # most blocks a point's region is in
     clock["read"] += time.perf_counter() - t0
 
-    need_rgb = "rgb" in features
-    need_intensity = "intensity" in features
+    needed = channels(features)
+    need_rgb, need_intensity = "rgb" in needed, "intensity" in needed
     folder = Path(outputs["cloud"]).parent
     folder.mkdir(parents=True, exist_ok=True)
     scratch = Path(tempfile.mkdtemp(prefix=".pointcrack3d-blocks-", dir=folder))
@@ -412,9 +415,9 @@ def detect_file(
             summary.update(part)
             for name in ("rgb", "intensity"):
                 values = getattr(part, name)
-                if name in features and values is None:
+                if name in needed and values is None:
                     raise missing_feature(path, name)
-                if values is not None and name in features:
+                if values is not None and name in needed:
                     at = np.flatnonzero((finite_done + np.arange(len(part))) % step == 0)
                     samples[name].append(np.asarray(values[at]).reshape(len(at), -1))
             # a point goes to up to `copies` blocks: bucket a slice at a time, so the (point,

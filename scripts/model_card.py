@@ -2,6 +2,8 @@
 
     python scripts/model_card.py WORKDIR[,ROCKWORK] ... [--real REALWORK[,ROCKREAL]]
         [--crossval CVDIR ...]
+    python scripts/model_card.py --crossval CVDIR ... --keep
+
 
 Each WORKDIR is one run of scripts/evaluate_default_model.sh (its metrics-all.json,
 true-widths-all.json and per-scan true-widths-test_*.json) with the default model, and
@@ -9,7 +11,8 @@ ROCKWORK the same test set's run with the rock model (``--model rock``); each gi
 of the card, named by its seeds, with a column per model. REALWORK (and ROCKREAL) is a run of
 scripts/evaluate_real.sh (a shipped model on real labelled scans, out of the box); each CVDIR
 a run of ``pointcrack3d crossval`` (its crossval.csv), for the section on training with a
-user's own scans.
+user's own scans. With ``--keep`` only the cross-validation tables of the card as it stands are
+written anew (between its ``<!-- crossval -->`` marks), the rest kept.
 """
 
 from __future__ import annotations
@@ -21,6 +24,8 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).parent.parent
+#: The marks around the cross-validation tables in the card (``--keep`` rewrites between them).
+CV_OPEN, CV_CLOSE = "<!-- crossval -->\n", "<!-- /crossval -->"
 #: (label, key in evaluate's JSON, digits) of the rows of each table.
 ROWS = (
     ("real cracks", "n_true", 0),
@@ -119,6 +124,8 @@ def crossval_table(folder: Path) -> str:
 def main(args: list[str]) -> None:
     works, real, cv = [], None, []
     target = works
+    keep = "--keep" in args
+    args = [a for a in args if a != "--keep"]
     for arg in args:
         if arg == "--real":
             target = "real"
@@ -128,6 +135,14 @@ def main(args: list[str]) -> None:
             real, target = [Path(w) for w in arg.split(",")], works
         else:
             target.append(arg)
+    out = ROOT / "docs" / "model-card.md"
+    cv_sections = [f"#### {Path(d).name}\n\n{crossval_table(Path(d))}" for d in cv]
+    if keep:
+        head, rest = out.read_text().split(CV_OPEN, 1)
+        tail = rest.split(CV_CLOSE, 1)[1]
+        out.write_text(head + CV_OPEN + "\n\n".join(cv_sections) + "\n" + CV_CLOSE + tail)
+        print(f"wrote {out} (cross-validation tables only)")
+        return
     text = (ROOT / "docs" / "model-card.template.md").read_text()
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT,
                             capture_output=True, text=True).stdout.strip()  # fmt: skip
@@ -139,9 +154,7 @@ def main(args: list[str]) -> None:
         sections.append(f"### Seeds {seeds(dirs[0])}\n\n{table(dirs)}")
     text = text.replace("{{TABLES}}", "\n\n".join(sections) or "Not scored.")
     text = text.replace("{{REAL}}", real_table(real) if real else "Not scored.")
-    cv_sections = [f"#### {Path(d).name}\n\n{crossval_table(Path(d))}" for d in cv]
     text = text.replace("{{CROSSVAL}}", "\n\n".join(cv_sections) or "Not scored.")
-    out = ROOT / "docs" / "model-card.md"
     out.write_text(text)
     print(f"wrote {out}")
 

@@ -179,3 +179,21 @@ def test_evaluate_takes_the_table_of_its_own_run(tmp_path):
                       tmp_path / "a.cracks.cracks.json")  # fmt: skip
     got = _detected_table(read_cloud(path), ids)
     assert [r.width_max_m for r in got] == [9.9]
+
+
+def test_a_gbm_file_of_other_feature_columns_is_refused(tmp_path):
+    """Trees index columns by position: a file fitted on another column order is refused."""
+    from pointcrack3d.config import TileConfig
+    from pointcrack3d.errors import ModelFileError
+    from pointcrack3d.model.file import ModelBundle, load_model, save_model
+
+    model = TreeEnsemble(1, 1, 4, ("rgb", "intensity"))
+    assert model.hparams["columns"][4:6] == ["red_contrast_16", "green_contrast_16"]
+    normalizer = {"kind": "minmax", "low": [0.0] * 4, "high": [1.0] * 4}
+    bundle = ModelBundle(model, ("rgb", "intensity"), normalizer, TileConfig())
+    save_model(bundle, tmp_path / "ok.safetensors")
+    assert load_model(tmp_path / "ok.safetensors").model.hparams == model.hparams
+    model.hparams["columns"] = model.hparams["columns"][::-1]
+    save_model(bundle, tmp_path / "old.safetensors")
+    with pytest.raises(ModelFileError, match="old.safetensors.*train the model again"):
+        load_model(tmp_path / "old.safetensors")

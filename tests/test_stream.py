@@ -68,6 +68,30 @@ def test_a_crack_through_a_block_corner_is_one_crack(tmp_path):
     assert result.cracks[0].length_m == pytest.approx(whole.cracks[0].length_m, abs=1e-12)
 
 
+class DarkerThanAroundIsCrack(torch.nn.Module):
+    """A stand-in network: a point is a crack where it is darker than its 16 nearest points."""
+
+    def forward(self, xyz, feats):
+        return 40.0 * (0.45 - feats[..., 0])
+
+
+def test_contrast_features_by_blocks_equal_the_whole_scan(tmp_path):
+    """The contrast columns come from each point's neighbours: the blocks' halo holds them."""
+    normalizer = {"kind": "minmax", "low": [-1.0, -1.0], "high": [1.0, 1.0], "scan_scaling": "none"}
+    base = _dark_bundle()
+    bundle = ModelBundle(DarkerThanAroundIsCrack(), ("intensity_contrast",), normalizer,
+                         base.tile, detection=base.detection)  # fmt: skip
+    cloud = _plane_with_line()
+    path = write_cloud(cloud, tmp_path / "scan.ply")
+    whole = _whole(cloud, bundle)
+    result, got = _blocks(path, bundle, tmp_path / "out", 0.5)
+    assert result.n_blocks >= 16
+    dark = cloud.intensity < 0.5
+    assert (whole.crack_ids[dark] == 1).mean() > 0.9 and len(whole.cracks) == 1
+    np.testing.assert_array_equal(got.fields["crack_prob"], whole.probs)
+    np.testing.assert_array_equal(got.fields["crack_id"], whole.crack_ids)
+
+
 @pytest.fixture(scope="module")
 def shipped():
     return load_model(default_model_path())

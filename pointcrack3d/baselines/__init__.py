@@ -7,7 +7,8 @@ gradient-boosting baseline's features are:
 - the scan's colour and intensity, each scaled by the scan's own median and spread
   (:func:`~pointcrack3d.features.robust_scale`: any scanner's units);
 - their contrast to the point's surroundings: the point's value minus the mean over its
-  :data:`CONTRAST_K` nearest points (a crack is darker than the rock around it);
+  :data:`~pointcrack3d.features.CONTRAST_K` nearest points (a crack is darker than the rock
+  around it);
 - the shape descriptors of :mod:`pointcrack3d.features` (curvature, linearity, offset from the
   local plane, relative density).
 

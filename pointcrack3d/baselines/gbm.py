@@ -14,8 +14,6 @@ from pointcrack3d.cloud import PointCloud
 from pointcrack3d.config import Config
 from pointcrack3d.errors import BadInputError, MissingDependencyError, PointCrackError
 
-#: Neighbourhoods (k nearest points, the point included) the contrast columns are taken over.
-CONTRAST_K = (16, 64)
 #: Training points are an even sample of at most this many from the training scans.
 MAX_TRAIN_POINTS = 2_000_000
 #: Gradient boosting's settings (scikit-learn's HistGradientBoostingClassifier).
@@ -30,48 +28,35 @@ GBM_SETTINGS = {
 _CHUNK = 65536
 
 
+def _cloud_feature_names(features: Sequence[str]) -> list[str]:
+    """The :func:`~pointcrack3d.features.cloud_features` names a model's ``features`` give:
+    its colour and intensity, their contrast columns, and "local"."""
+    from pointcrack3d.features import channels
+
+    own = list(channels(features))
+    names = own + [f"{name}_contrast" for name in own]
+    return names + ["local"] if "local" in features else names
+
+
 def point_feature_names(features: Sequence[str]) -> list[str]:
     """The names of :func:`point_features`' columns for a model's ``features``."""
-    from pointcrack3d.features import DESCRIPTOR_NAMES, column_names
+    from pointcrack3d.features import column_names
 
-    own = column_names([f for f in features if f != "local"])
-    names = list(own)
-    for k in CONTRAST_K:
-        names += [f"{name}_contrast_{k}" for name in own]
-    if "local" in features:
-        names += list(DESCRIPTOR_NAMES)
-    return names
+    return column_names(_cloud_feature_names(features))
 
 
 def point_features(
     cloud: PointCloud, features: Sequence[str], descriptor_spacing: float | None = None
 ) -> np.ndarray:
-    """(N, C) float32 hand-made features of every point, columns :func:`point_feature_names`."""
-    from pykdtree.kdtree import KDTree
+    """(N, C) float32 hand-made features of every point, columns :func:`point_feature_names`:
+    colour and intensity scaled per scan, their contrast to the nearest points, and the shape
+    descriptors (:func:`~pointcrack3d.features.cloud_features`)."""
+    from pointcrack3d.features import cloud_features
 
-    from pointcrack3d.features import cloud_features, local_descriptors
-
-    colour = [f for f in features if f != "local"]
-    own = cloud_features(cloud, colour, scan_scaling="robust") if colour else None
-    columns = []
-    if own is not None:
-        columns.append(own)
-        xyz = np.ascontiguousarray(cloud.xyz - cloud.xyz.min(axis=0))
-        k_max = min(max(CONTRAST_K), len(xyz))
-        tree = KDTree(xyz)
-        contrast = [np.empty_like(own) for _ in CONTRAST_K]
-        for lo in range(0, len(xyz), _CHUNK):
-            _, idx = tree.query(xyz[lo : lo + _CHUNK], k=k_max)
-            idx = np.asarray(idx, np.int64).reshape(-1, k_max)
-            for out, k in zip(contrast, CONTRAST_K, strict=True):
-                near = own[idx[:, : min(k, k_max)]].mean(axis=1)
-                out[lo : lo + _CHUNK] = own[lo : lo + _CHUNK] - near
-        columns += contrast
-    if "local" in features:
-        columns.append(local_descriptors(cloud.xyz, descriptor_spacing))
-    if not columns:
+    names = _cloud_feature_names(features)
+    if not names:
         raise BadInputError(None, "a point classifier needs at least one feature")
-    return np.concatenate(columns, axis=1).astype(np.float32)
+    return cloud_features(cloud, names, descriptor_spacing, scan_scaling="robust")
 
 
 @numba.njit(cache=True, parallel=True)
@@ -109,7 +94,7 @@ class TreeEnsemble(torch.nn.Module):
         super().__init__()
         self.hparams = {"kind": "gbm", "n_nodes": int(n_nodes), "n_trees": int(n_trees),
                         "n_features": int(n_features), "features": list(features),
-                        "base": float(base)}  # fmt: skip
+                        "columns": point_feature_names(features), "base": float(base)}  # fmt: skip
         for name, dtype in (("feature", torch.int32), ("left", torch.int32),
                             ("right", torch.int32), ("missing_left", torch.uint8)):  # fmt: skip
             self.register_buffer(name, torch.zeros(n_nodes, dtype=dtype))
@@ -120,7 +105,13 @@ class TreeEnsemble(torch.nn.Module):
     @classmethod
     def from_hparams(cls, hparams: dict[str, Any]) -> TreeEnsemble:
         h = hparams
-        return cls(h["n_nodes"], h["n_trees"], h["n_features"], h["features"], h["base"])
+        model = cls(h["n_nodes"], h["n_trees"], h["n_features"], h["features"], h["base"])
+        if h.get("columns") != model.hparams["columns"]:  # trees index the columns by position
+            raise ValueError(
+                f"its trees were fitted on feature columns {h.get('columns')}, this release "
+                f"makes {model.hparams['columns']}: train the model again"
+            )
+        return model
 
     @classmethod
     def from_sklearn(cls, est, features: Sequence[str]) -> TreeEnsemble:
