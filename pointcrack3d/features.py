@@ -389,6 +389,7 @@ FEATURE_COLUMNS = {
 #: Features taken from each point's neighbours: a block of a scan needs a halo for them.
 NEIGHBOURHOOD_FEATURES = ("local", "rgb_contrast", "intensity_contrast")
 _CONTRAST = "_contrast"
+_CONTRAST_ROWS = 8192
 #: Rules that put a scan's colour and intensity on one scale before the min-max scaling.
 SCAN_SCALINGS = ("none", "robust")
 #: Robust z-scores are clipped to this many (robust) standard deviations, then mapped to [0, 1].
@@ -524,8 +525,9 @@ class CloudFeatures:
                 value = np.asarray(value).reshape(len(cloud), -1)
                 if scan_scaling == "robust":  # scaled when taken: only the points asked for
                     stats = robust_stats(value) if scan_stats is None else scan_stats[base]
-                if base != name and self._near is None:
-                    self._near = _Nearest(cloud.xyz, origin)
+                if base != name:  # every point's scaled value, for the neighbours' means
+                    value, stats = _scaled(value, stats, slice(None)), None
+                    self._near = self._near or _Nearest(cloud.xyz, origin)
             self._columns.append(value)
             self._stats.append(stats)
         self.n_columns = sum(FEATURE_COLUMNS[name] for name in self.names)
@@ -548,27 +550,29 @@ class CloudFeatures:
             if values is None:
                 out[:, col : col + width] = self._shape.at(index)
             elif name.endswith(_CONTRAST):
-                out[:, col : col + width] = _contrast(values, stats, index, near)
+                out[:, col : col + width] = _contrast(values, index, near)
             else:
                 out[:, col : col + width] = _scaled(values, stats, index)
             col += width
 
 
-def _scaled(values: np.ndarray, stats, index: np.ndarray) -> np.ndarray:
+def _scaled(values: np.ndarray, stats, index) -> np.ndarray:
     part = values[index]
     return part.astype(np.float32) if stats is None else robust_apply(part, stats)
 
 
-def _contrast(values, stats, index: np.ndarray, near: np.ndarray | None) -> np.ndarray:
-    """(len(index), C * len(CONTRAST_K)) each point's value minus its neighbours' mean."""
-    c = values.shape[1]
+def _contrast(scaled: np.ndarray, index: np.ndarray, near: np.ndarray | None) -> np.ndarray:
+    """(len(index), C * len(CONTRAST_K)) each point's (scaled) value less its neighbours'
+    mean, a few thousand rows at a time (a row gathers 64 neighbours' values)."""
+    c = scaled.shape[1]
     out = np.zeros((index.size, c * len(CONTRAST_K)), np.float32)
     if near is None:
         return out
-    own = _scaled(values, stats, index).reshape(index.size, c)
-    around = _scaled(values, stats, near.reshape(-1)).reshape(*near.shape, c)
-    for j, k in enumerate(CONTRAST_K):
-        out[:, j * c : (j + 1) * c] = own - around[:, :k].mean(axis=1)
+    for lo in range(0, index.size, _CONTRAST_ROWS):
+        rows = slice(lo, lo + _CONTRAST_ROWS)
+        own, around = scaled[index[rows]], scaled[near[rows]]
+        for j, k in enumerate(CONTRAST_K):
+            out[rows, j * c : (j + 1) * c] = own - around[:, :k].mean(axis=1)
     return out
 
 

@@ -54,6 +54,10 @@ DESCRIPTOR_HALO = 0.15
 BASE_BYTES = 500 * 2**20
 #: Peak memory per point of a block's region while it runs (measured, as above).
 BLOCK_BYTES_PER_POINT = 400
+#: Added per point of a block's region where the model reads contrast features: a second
+#: k-d tree over the coordinates and the scaled colour and intensity (38 bytes measured on a
+#: 2 M-point cloud).
+CONTRAST_BYTES_PER_POINT = 64
 #: Peak memory per point of a whole-scan run (measured, as above).
 WHOLE_BYTES_PER_POINT = 300
 #: Default ``--memory-limit``: a laptop's share.
@@ -374,7 +378,9 @@ def detect_file(
     shift = np.round(anchor / s).astype(np.int64)
     counts = {tuple(np.array(k) - shift): v for k, v in found.cubes.items()}
     _, worst_one = _worst(counts, grid)
-    need = BASE_BYTES + BLOCK_BYTES_PER_POINT * worst_one
+    contrast = any(name.endswith("_contrast") for name in features)
+    per_point = BLOCK_BYTES_PER_POINT + (CONTRAST_BYTES_PER_POINT if contrast else 0)
+    need = BASE_BYTES + per_point * worst_one
     if block_size is None:
         if memory_limit < need:
             raise ConfigError(
@@ -382,7 +388,7 @@ def detect_file(
                 f"here (about {_size(need)}: {_size(BASE_BYTES)} for the model and "
                 f"{worst_one:,} points); give at least {_size(need * 1.2)}"
             )
-        budget = (memory_limit - BASE_BYTES) // BLOCK_BYTES_PER_POINT
+        budget = (memory_limit - BASE_BYTES) // per_point
         side = plan_side(counts, grid, max(budget, worst_one))
         if client is not None:  # enough blocks to keep every worker busy
             n_workers = max(1, len(client.scheduler_info().get("workers", {})))
