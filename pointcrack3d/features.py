@@ -526,10 +526,15 @@ class CloudFeatures:
                 if scan_scaling == "robust":  # scaled when taken: only the points asked for
                     stats = robust_stats(value) if scan_stats is None else scan_stats[base]
                 if base != name:  # every point's scaled value, for the neighbours' means
-                    value, stats = _scaled(value, stats, slice(None)), None
-                    self._near = self._near or _Nearest(cloud.xyz, origin)
+                    value, stats = _scaled_all(value, stats), None
             self._columns.append(value)
             self._stats.append(stats)
+        if any(name.endswith(_CONTRAST) for name in self.names):
+            shape = self._shape
+            if shape is not None and shape.n_pool == shape.n >= 2:  # every point: one tree
+                self._near = _Nearest.of_points(shape._query_xyz, shape._tree)
+            else:
+                self._near = _Nearest(cloud.xyz, origin)
         self.n_columns = sum(FEATURE_COLUMNS[name] for name in self.names)
 
     def take(self, index: np.ndarray, chunk: int = _CHUNK) -> np.ndarray:
@@ -561,6 +566,15 @@ def _scaled(values: np.ndarray, stats, index) -> np.ndarray:
     return part.astype(np.float32) if stats is None else robust_apply(part, stats)
 
 
+def _scaled_all(values: np.ndarray, stats) -> np.ndarray:
+    """Every row of ``values`` scaled (float32), a slice at a time (the scaling works in
+    float64)."""
+    out = np.empty(values.shape, np.float32)
+    for lo in range(0, len(values), _CHUNK * 16):
+        out[lo : lo + _CHUNK * 16] = _scaled(values, stats, slice(lo, lo + _CHUNK * 16))
+    return out
+
+
 def _contrast(scaled: np.ndarray, index: np.ndarray, near: np.ndarray | None) -> np.ndarray:
     """(len(index), C * len(CONTRAST_K)) each point's (scaled) value less its neighbours'
     mean, a few thousand rows at a time (a row gathers 64 neighbours' values)."""
@@ -588,6 +602,14 @@ class _Nearest:
             origin = xyz.min(axis=0)
         self._xyz = np.ascontiguousarray(xyz - origin) if self.n else xyz
         self._tree = KDTree(self._xyz) if self.n else None
+
+    @classmethod
+    def of_points(cls, local: np.ndarray, tree) -> _Nearest:
+        """Over coordinates already taken from their origin and their k-d tree (shared with
+        the cloud's :class:`LocalShape` when it keeps every point)."""
+        near = cls.__new__(cls)
+        near.n, near._xyz, near._tree = len(local), local, tree
+        return near
 
     def query(self, index: np.ndarray, k: int) -> np.ndarray:
         """(len(index), min(k, n)) indices of the nearest points of points ``index``."""

@@ -6,8 +6,9 @@ The scan is read in chunks (:mod:`pointcrack3d.io.chunks`) three times:
 2. **Buckets.** Each point goes to a temporary file of every block whose region holds it: a
    block is a box of ``side`` × ``side`` × ``side`` tile cubes (its core) on the scan's tile
    grid, and its region adds the cubes of the tiles that cover its core and a halo for the
-   shape descriptors' neighbourhoods (:data:`DESCRIPTOR_HALO`). Every ``N // 1e6``-th point's
-   colour and intensity are kept for the per-scan scaling, as a whole-scan run takes them.
+   neighbourhoods of the shape descriptors and the contrast features
+   (:data:`DESCRIPTOR_HALO`). Every ``N // 1e6``-th point's colour and intensity are kept for
+   the per-scan scaling, as a whole-scan run takes them.
 3. **Blocks.** Each block runs the network on the tiles that cover its core, with the scan's
    tile grid, cube seeds, slab axis, descriptor frame and scaling statistics, and keeps the
    probabilities of its core points: the probabilities of a whole-scan run. Blocks run one after
@@ -46,17 +47,19 @@ from pointcrack3d.config import DetectConfig, DetectionParams
 from pointcrack3d.errors import BadInputError, ConfigError
 from pointcrack3d.model.file import ModelBundle
 
-#: Metres beyond a block's tiles within which its points' descriptor neighbourhoods are
-#: taken to lie (the 64 nearest points and their 8 nearest: a few centimetres at 2–10 mm).
+#: Metres beyond a block's tiles within which its points' descriptor and contrast
+#: neighbourhoods are taken to lie (the 64 nearest points and their 8 nearest: a few
+#: centimetres at 2–10 mm).
 DESCRIPTOR_HALO = 0.15
 #: Memory of the process before any block: Python, PyTorch, the model (measured:
 #: ``python benchmarks/stream.py``).
 BASE_BYTES = 500 * 2**20
 #: Peak memory per point of a block's region while it runs (measured, as above).
 BLOCK_BYTES_PER_POINT = 400
-#: Added per point of a block's region where the model reads contrast features: a second
-#: k-d tree over the coordinates and the scaled colour and intensity (38 bytes measured on a
-#: 2 M-point cloud).
+#: Added per point (of a block's region, or of a whole scan) where the model reads contrast
+#: features: the scaled colour and intensity, and a k-d tree of their own where the shape
+#: descriptors' does not serve (measured on 2 M points: 38 held and 42 at the peak beside the
+#: descriptors, 63 without them).
 CONTRAST_BYTES_PER_POINT = 64
 #: Peak memory per point of a whole-scan run (measured, as above).
 WHOLE_BYTES_PER_POINT = 300
@@ -378,8 +381,7 @@ def detect_file(
     shift = np.round(anchor / s).astype(np.int64)
     counts = {tuple(np.array(k) - shift): v for k, v in found.cubes.items()}
     _, worst_one = _worst(counts, grid)
-    contrast = any(name.endswith("_contrast") for name in features)
-    per_point = BLOCK_BYTES_PER_POINT + (CONTRAST_BYTES_PER_POINT if contrast else 0)
+    per_point = BLOCK_BYTES_PER_POINT + _contrast_bytes(features)
     need = BASE_BYTES + per_point * worst_one
     if block_size is None:
         if memory_limit < need:
@@ -729,6 +731,11 @@ def _n_blocks(counts: dict, side: int) -> int:
     return len(np.unique(np.floor_divide(cubes, side), axis=0))
 
 
-def estimated_whole_bytes(n_points: int) -> int:
-    """Peak memory of a whole-scan run of ``n_points`` points (measured constants)."""
-    return BASE_BYTES + WHOLE_BYTES_PER_POINT * int(n_points)
+def _contrast_bytes(features) -> int:
+    return CONTRAST_BYTES_PER_POINT if any(f.endswith("_contrast") for f in features) else 0
+
+
+def estimated_whole_bytes(n_points: int, features=()) -> int:
+    """Peak memory of a whole-scan run of ``n_points`` points by a model reading ``features``
+    (measured constants)."""
+    return BASE_BYTES + (WHOLE_BYTES_PER_POINT + _contrast_bytes(features)) * int(n_points)

@@ -194,6 +194,21 @@ def test_a_gbm_file_of_other_feature_columns_is_refused(tmp_path):
     save_model(bundle, tmp_path / "ok.safetensors")
     assert load_model(tmp_path / "ok.safetensors").model.hparams == model.hparams
     model.hparams["columns"] = model.hparams["columns"][::-1]
+    save_model(bundle, tmp_path / "other.safetensors")
+    with pytest.raises(ModelFileError, match="other.safetensors.*train the model again"):
+        load_model(tmp_path / "other.safetensors")
+    # files written before the columns were recorded: read where their order is this one's
+    # (one channel set), refused where it is not (colour and intensity: old order r g b i,
+    # then r16 g16 b16 i16)
+    del model.hparams["columns"]
     save_model(bundle, tmp_path / "old.safetensors")
-    with pytest.raises(ModelFileError, match="old.safetensors.*train the model again"):
+    with pytest.raises(ModelFileError, match="intensity_contrast_16', 'red_contrast_64"):
         load_model(tmp_path / "old.safetensors")
+    alone = TreeEnsemble(1, 1, 3, ("intensity",))
+    del alone.hparams["columns"]
+    one = ModelBundle(alone, ("intensity",), {"kind": "minmax", "low": [0.0], "high": [1.0]},
+                      TileConfig())  # fmt: skip
+    save_model(one, tmp_path / "alone.safetensors")
+    assert load_model(tmp_path / "alone.safetensors").model.hparams["columns"] == [
+        "intensity", "intensity_contrast_16", "intensity_contrast_64"
+    ]  # fmt: skip

@@ -60,6 +60,9 @@ def test_contrast_is_of_the_scaled_values() -> None:
     for j, k in enumerate(CONTRAST_K):
         want = scaled - scaled[idx[:, :k]].mean(axis=1)
         np.testing.assert_allclose(got[:, 3 + 3 * j : 6 + 3 * j], want, atol=1e-6)
+    # with the shape descriptors the contrast shares their k-d tree: the same columns
+    shared = cloud_features(cloud, ["rgb", "local", "rgb_contrast"], scan_scaling="robust")
+    np.testing.assert_array_equal(shared[:, -6:], got[:, 3:])
 
 
 def test_a_part_of_the_cloud_gives_the_whole_s_contrast_despite_ties() -> None:

@@ -45,6 +45,16 @@ def point_feature_names(features: Sequence[str]) -> list[str]:
     return column_names(_cloud_feature_names(features))
 
 
+def _columns_before(features: Sequence[str]) -> list[str]:
+    """The columns of files written before they were recorded: each channel, then all of
+    them less their mean over 16, then over 64 points, then the shape descriptors."""
+    from pointcrack3d.features import CONTRAST_K, DESCRIPTOR_NAMES, column_names
+
+    own = column_names([f for f in features if f in ("rgb", "intensity")])
+    names = own + [f"{name}_contrast_{k}" for k in CONTRAST_K for name in own]
+    return names + list(DESCRIPTOR_NAMES) if "local" in features else names
+
+
 def point_features(
     cloud: PointCloud, features: Sequence[str], descriptor_spacing: float | None = None
 ) -> np.ndarray:
@@ -106,10 +116,11 @@ class TreeEnsemble(torch.nn.Module):
     def from_hparams(cls, hparams: dict[str, Any]) -> TreeEnsemble:
         h = hparams
         model = cls(h["n_nodes"], h["n_trees"], h["n_features"], h["features"], h["base"])
-        if h.get("columns") != model.hparams["columns"]:  # trees index the columns by position
+        columns = h.get("columns") or _columns_before(h["features"])  # files without the list
+        if columns != model.hparams["columns"]:  # trees index the columns by position
             raise ValueError(
-                f"its trees were fitted on feature columns {h.get('columns')}, this release "
-                f"makes {model.hparams['columns']}: train the model again"
+                f"its trees were fitted on feature columns {columns}, this release makes "
+                f"{model.hparams['columns']}: train the model again"
             )
         return model
 

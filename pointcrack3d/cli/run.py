@@ -159,7 +159,7 @@ def _too_big(scan: str, memory_limit: int, bundle) -> bool:
     from pointcrack3d.stream import estimated_whole_bytes
 
     n = point_count(scan)
-    big = n is not None and estimated_whole_bytes(n) > memory_limit
+    big = n is not None and estimated_whole_bytes(n, bundle.features or ()) > memory_limit
     if big and getattr(bundle.model, "pointwise", False):
         print(f"{scan}: a baseline runs whole scans; this one may pass the memory limit")
         return False
