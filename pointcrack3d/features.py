@@ -48,6 +48,7 @@ from pointcrack3d.errors import BadInputError, ConfigError
 from pointcrack3d.sampling import mix64
 
 __all__ = [
+    "CONTRAST_FEATURES",
     "DESCRIPTOR_NAMES",
     "FEATURE_COLUMNS",
     "SCALES",
@@ -273,6 +274,14 @@ def thin_to_spacing(
     return np.sort(order[first])
 
 
+def _from_origin(xyz: np.ndarray, origin: np.ndarray | None) -> np.ndarray:
+    """Contiguous float64 ``xyz`` less ``origin`` (default: their minimum corner)."""
+    xyz = np.asarray(xyz, dtype=np.float64)
+    if not len(xyz):
+        return xyz
+    return np.ascontiguousarray(xyz - (xyz.min(axis=0) if origin is None else origin))
+
+
 class LocalShape:
     """The descriptors of any points of one cloud, computed on demand.
 
@@ -300,11 +309,8 @@ class LocalShape:
     ) -> None:
         from pykdtree.kdtree import KDTree
 
-        xyz = np.asarray(xyz, dtype=np.float64)
-        self.n = len(xyz)
-        if self.n and origin is None:
-            origin = xyz.min(axis=0)
-        local = np.ascontiguousarray(xyz - origin) if self.n else xyz
+        local = _from_origin(xyz, origin)
+        self.n = len(local)
         self._query_xyz = local
         if spacing is not None and self.n:
             if not (np.isfinite(spacing) and spacing > 0):
@@ -386,8 +392,10 @@ FEATURE_COLUMNS = {
     "rgb_contrast": 3 * len(CONTRAST_K),
     "intensity_contrast": len(CONTRAST_K),
 }
+#: The contrast features (each needs more memory per point: see :mod:`pointcrack3d.stream`).
+CONTRAST_FEATURES = ("rgb_contrast", "intensity_contrast")
 #: Features taken from each point's neighbours: a block of a scan needs a halo for them.
-NEIGHBOURHOOD_FEATURES = ("local", "rgb_contrast", "intensity_contrast")
+NEIGHBOURHOOD_FEATURES = ("local", *CONTRAST_FEATURES)
 _CONTRAST = "_contrast"
 _CONTRAST_ROWS = 8192
 #: Rules that put a scan's colour and intensity on one scale before the min-max scaling.
@@ -532,9 +540,9 @@ class CloudFeatures:
         if any(name.endswith(_CONTRAST) for name in self.names):
             shape = self._shape
             if shape is not None and shape.n_pool == shape.n >= 2:  # every point: one tree
-                self._near = _Nearest.of_points(shape._query_xyz, shape._tree)
+                self._near = _Nearest(shape._query_xyz, shape._tree)
             else:
-                self._near = _Nearest(cloud.xyz, origin)
+                self._near = _Nearest(_from_origin(cloud.xyz, origin))
         self.n_columns = sum(FEATURE_COLUMNS[name] for name in self.names)
 
     def take(self, index: np.ndarray, chunk: int = _CHUNK) -> np.ndarray:
@@ -569,9 +577,9 @@ def _scaled(values: np.ndarray, stats, index) -> np.ndarray:
 def _scaled_all(values: np.ndarray, stats) -> np.ndarray:
     """Every row of ``values`` scaled (float32), a slice at a time (the scaling works in
     float64)."""
-    out = np.empty(values.shape, np.float32)
-    for lo in range(0, len(values), _CHUNK * 16):
-        out[lo : lo + _CHUNK * 16] = _scaled(values, stats, slice(lo, lo + _CHUNK * 16))
+    out, step = np.empty(values.shape, np.float32), 16 * _CHUNK
+    for lo in range(0, len(values), step):
+        out[lo : lo + step] = _scaled(values, stats, slice(lo, lo + step))
     return out
 
 
@@ -591,25 +599,14 @@ def _contrast(scaled: np.ndarray, index: np.ndarray, near: np.ndarray | None) ->
 
 
 class _Nearest:
-    """The nearest points of a cloud's points, ties in distance to the lower index."""
+    """The nearest points of points of ``local`` (coordinates taken from their origin), ties
+    in distance to the lower index, by its k-d tree ``tree`` (default: built here)."""
 
-    def __init__(self, xyz: np.ndarray, origin: np.ndarray | None) -> None:
+    def __init__(self, local: np.ndarray, tree=None) -> None:
         from pykdtree.kdtree import KDTree
 
-        xyz = np.asarray(xyz, dtype=np.float64)
-        self.n = len(xyz)
-        if self.n and origin is None:
-            origin = xyz.min(axis=0)
-        self._xyz = np.ascontiguousarray(xyz - origin) if self.n else xyz
-        self._tree = KDTree(self._xyz) if self.n else None
-
-    @classmethod
-    def of_points(cls, local: np.ndarray, tree) -> _Nearest:
-        """Over coordinates already taken from their origin and their k-d tree (shared with
-        the cloud's :class:`LocalShape` when it keeps every point)."""
-        near = cls.__new__(cls)
-        near.n, near._xyz, near._tree = len(local), local, tree
-        return near
+        self.n, self._xyz = len(local), local
+        self._tree = tree if tree is not None or not self.n else KDTree(local)
 
     def query(self, index: np.ndarray, k: int) -> np.ndarray:
         """(len(index), min(k, n)) indices of the nearest points of points ``index``."""

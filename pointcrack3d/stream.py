@@ -732,7 +732,9 @@ def _n_blocks(counts: dict, side: int) -> int:
 
 
 def _contrast_bytes(features) -> int:
-    return CONTRAST_BYTES_PER_POINT if any(f.endswith("_contrast") for f in features) else 0
+    from pointcrack3d.features import CONTRAST_FEATURES
+
+    return CONTRAST_BYTES_PER_POINT if any(f in CONTRAST_FEATURES for f in features) else 0
 
 
 def estimated_whole_bytes(n_points: int, features=()) -> int:
