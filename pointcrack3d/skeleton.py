@@ -45,6 +45,9 @@ DIRECTION_REACH = 0.08
 MAX_PIXELS = 400_000
 
 
+#: Cells of a crack's bounding raster up to which its open pixels are marked on it (bytes).
+MAX_RASTER = 32_000_000
+
 #: Projected points closer than this (metres) are merged before measuring.
 DEDUPE = 1e-4
 
@@ -121,11 +124,6 @@ class _Mask(NamedTuple):
     h: float
     shift: np.ndarray
 
-    def lookup(self, target: np.ndarray) -> np.ndarray:
-        """Index of each key of ``target`` among the open pixels, -1 where it is not open."""
-        pos = np.minimum(np.searchsorted(self.keys, target), self.keys.size - 1)
-        return np.where(self.keys[pos] == target, pos, -1)
-
     def centres(self, keys: np.ndarray) -> np.ndarray:
         return _centres(keys, self.width, self.h)
 
@@ -144,9 +142,12 @@ def _dedupe(q: np.ndarray) -> np.ndarray:
     return q[np.unique(key, return_index=True)[1]]
 
 
-def _open_mask(q: np.ndarray, h: float, rho: float) -> tuple[_Mask, cKDTree]:
-    """Pixels of side ``h`` whose centre lies within ``rho`` of a point of ``q``, and the tree
-    of the shifted points (which also gathers the width stations' points)."""
+def _open_mask(
+    q: np.ndarray, h: float, rho: float, max_raster: int = MAX_RASTER
+) -> tuple[_Mask, cKDTree]:
+    """Pixels of side ``h`` whose centre lies nearer than ``rho`` (1 + 1e-9) to a point of
+    ``q``, and the tree of the shifted points (which also gathers the width stations' points).
+    ``max_raster``: most cells of the bounding raster to mark them on (else they are sorted)."""
     # Candidate pixels around each point's pixel: only offsets whose centre can come within
     # rho of some point of the home pixel.
     k = int(math.ceil(rho / h)) + 1
@@ -156,25 +157,43 @@ def _open_mask(q: np.ndarray, h: float, rho: float) -> tuple[_Mask, cKDTree]:
     width = int(ij[:, 1].max()) + k + 3
     di, dj = np.meshgrid(np.arange(-k, k + 1), np.arange(-k, k + 1), indexing="ij")
     gap = np.maximum(np.abs(di) - 0.5, 0.0) ** 2 + np.maximum(np.abs(dj) - 0.5, 0.0) ** 2
-    offsets = (di * width + dj)[gap * h * h <= (rho * (1 + 1e-6)) ** 2]
-    base = np.unique(ij[:, 0] * width + ij[:, 1])
-    cand = np.unique((base[:, None] + offsets[None, :]).ravel())
+    near = gap * h * h <= (rho * (1 + 1e-6)) ** 2
     shift = lo * h
-    centres = _centres(cand, width, h)
-    tree = cKDTree(q - shift)
-    near = tree.query(centres, distance_upper_bound=rho * (1 + 1e-9), workers=_workers(cand.size))[
-        0
-    ]
-    keep = np.isfinite(near)
-    return _Mask(cand[keep], centres[keep], width, h, shift), tree
+    moved = q - shift
+    bound = rho * (1 + 1e-9)
+    cells = (int(ij[:, 0].max()) + k + 3) * width
+    # Each open pixel once: marked on the raster where it is small enough, else sorted out.
+    seen = np.zeros(cells if cells <= max_raster else 0, dtype=np.bool_)
+    found = _pixels_near(moved, ij, di[near], dj[near], width, h, bound * bound, seen)
+    keys = np.flatnonzero(seen) if seen.size else np.unique(found)
+    return _Mask(keys, _centres(keys, width, h), width, h, shift), cKDTree(moved)
 
 
-def _edge_distance(mask: _Mask) -> np.ndarray:
+@numba.njit(cache=True, nogil=True)
+def _pixels_near(q, ij, di, dj, width, h, bound2, seen):  # pragma: no cover - compiled
+    """Keys of the pixels (of side ``h``; row ``ij[i, 0] + di``, column ``ij[i, 1] + dj``)
+    whose centre lies nearer than sqrt(``bound2``) to a point ``q[i]``: marked in ``seen``
+    (indexed by key) when it has cells, else returned, once per point that reaches them."""
+    out = np.empty(0 if seen.size else q.shape[0] * di.size, dtype=np.int64)
+    m = 0
+    for i in range(q.shape[0]):
+        for t in range(di.size):
+            r, c = ij[i, 0] + di[t], ij[i, 1] + dj[t]
+            dx, dy = q[i, 0] - (r + 0.5) * h, q[i, 1] - (c + 0.5) * h
+            if dx * dx + dy * dy < bound2:
+                if seen.size:
+                    seen[r * width + c] = True
+                else:
+                    out[m] = r * width + c
+                    m += 1
+    return out[:m]
+
+
+def _edge_distance(mask: _Mask, nb: np.ndarray) -> np.ndarray:
     """Distance of each open pixel's centre to the mask edge: to the nearest closed pixel
-    next to an open one, less half a pixel."""
-    four = np.array([1, -1, mask.width, -mask.width])
-    ring = (mask.keys[:, None] + four[None, :]).ravel()
-    ring = np.unique(ring[mask.lookup(ring) < 0])
+    next to an open one, less half a pixel (``nb``: the :func:`_neighbour_table`)."""
+    four = np.array([-mask.width, -1, 1, mask.width])  # columns 1, 3, 4, 6 of the table
+    ring = np.unique((mask.keys[:, None] + four[None, :])[nb[:, [1, 3, 4, 6]] < 0])
     return (
         cKDTree(mask.centres(ring)).query(mask.xy, workers=_workers(mask.keys.size))[0]
         - 0.5 * mask.h
@@ -204,17 +223,34 @@ def _neighbour_table(keys: np.ndarray, width: int) -> np.ndarray:  # pragma: no 
     return nb
 
 
-def _pixel_graph(mask: _Mask) -> csr_matrix:
+@numba.njit(cache=True, nogil=True)
+def _table_csr(nb: np.ndarray, lengths: np.ndarray):  # pragma: no cover - compiled
+    """CSR arrays (indptr, indices, data) of the neighbour table ``nb``, an edge of length
+    ``lengths[col]`` for each entry >= 0, in the table's (ascending) order."""
+    m = nb.shape[0]
+    indptr = np.zeros(m + 1, dtype=np.int64)
+    for i in range(m):
+        indptr[i + 1] = indptr[i] + (nb[i] >= 0).sum()
+    indices = np.empty(indptr[m], dtype=np.int64)
+    data = np.empty(indptr[m], dtype=np.float64)
+    for i in range(m):
+        e = indptr[i]
+        for col in range(8):
+            if nb[i, col] >= 0:
+                indices[e], data[e] = nb[i, col], lengths[col]
+                e += 1
+    return indptr, indices, data
+
+
+def _pixel_graph(mask: _Mask, nb: np.ndarray | None = None) -> csr_matrix:
     """8-neighbour graph of the open pixels, edges weighted by length, plus a bridge from every
     other component to the largest one (from the pixel nearest to it, the first of equals);
-    symmetric (each edge stored both ways)."""
+    symmetric (each edge stored both ways). ``nb``: the :func:`_neighbour_table`, if made."""
     m, h, width = mask.keys.size, mask.h, mask.width
-    nb = _neighbour_table(mask.keys, width)
+    nb = _neighbour_table(mask.keys, width) if nb is None else nb
     diag = h * math.sqrt(2)
-    lengths = np.broadcast_to(np.array([diag, h, diag, h, h, diag, h, diag]), nb.shape)
-    ok = nb >= 0
-    indptr = np.concatenate([[0], np.cumsum(ok.sum(axis=1))])
-    graph = csr_matrix((lengths[ok], nb[ok], indptr), shape=(m, m))
+    indptr, indices, data = _table_csr(nb, np.array([diag, h, diag, h, h, diag, h, diag]))
+    graph = csr_matrix((data, indices, indptr), shape=(m, m))
     n_comp, comp = connected_components(graph, directed=False)
     if n_comp == 1:
         return graph
@@ -382,8 +418,9 @@ def skeleton_2d(q: np.ndarray, spacing: float = 0.0, branches: bool = True) -> S
     delta = max(cell, spacing)
     h = min(delta, 0.5 * delta * math.sqrt(max(1.0, 4.0 * n / MAX_PIXELS)))
     mask, tree = _open_mask(q, h, delta)
-    dist = _edge_distance(mask)
-    graph = _pixel_graph(mask)
+    nb = _neighbour_table(mask.keys, mask.width)
+    dist = _edge_distance(mask, nb)
+    graph = _pixel_graph(mask, nb)
     cost = graph.copy()
     ends = np.repeat(np.arange(graph.shape[0]), np.diff(graph.indptr))
     cost.data = graph.data / (0.5 * (dist[ends] + dist[graph.indices])) ** 2

@@ -125,3 +125,24 @@ def test_simplify_equals_a_recursive_reference(seed):
     for tol in (0.0, 0.003, 0.01, 0.05):
         kept = simplify(path, tol)
         np.testing.assert_array_equal(kept, path[_dp_reference(path, tol)])
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("max_raster", [0, None])
+def test_open_mask_equals_every_pixel_checked(seed, max_raster):
+    from pointcrack3d.skeleton import MAX_RASTER, _open_mask
+
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(-0.03, 0.05, (60, 2)) * [1.0, 0.4]
+    h, rho = 0.004, 0.0075 + 0.002 * seed
+    mask, _ = _open_mask(q, h, rho, MAX_RASTER if max_raster is None else max_raster)
+    lo = np.round(mask.shift / h).astype(int)
+    got = np.column_stack([mask.keys // mask.width, mask.keys % mask.width]) + lo
+    # Every pixel of a box around the points, open where its centre is nearer than rho.
+    i, j = np.meshgrid(np.arange(-20, 20), np.arange(-20, 20), indexing="ij")
+    ij = np.column_stack([i.ravel(), j.ravel()])
+    near = cdist((ij + 0.5) * h, q).min(axis=1) < rho * (1 + 1e-9)
+    edge = near.reshape(i.shape)
+    assert near.sum() > 50 and not (edge[[0, -1]].any() or edge[:, [0, -1]].any())
+    np.testing.assert_array_equal(got, ij[near])  # both in row-major order
+    np.testing.assert_array_equal(mask.xy, _centres(mask.keys, mask.width, h))
