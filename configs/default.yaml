@@ -46,7 +46,6 @@ train:
   val_fraction: 0.3333333333333333
   crack_balance: 0.5
   point_f1_slack: 0.05
-  average_epochs: 0.0
   seed: 0
   device: auto
   threads: 0

@@ -113,10 +113,6 @@ class TrainConfig:
         point_f1_slack: The detection values are chosen (``calibrate``, and after training on
             the validation scans) among those whose point F1 is at least the best
             single-threshold point F1 less this (not in the paper).
-        average_epochs: Validate and save an exponential moving average of the weights (and
-            of batch norm's statistics) whose memory is this many epochs of steps: after
-            each step the average moves 1 / (average_epochs × steps per epoch) of the way to
-            the weights (not in the paper). 0 = the weights themselves.
         seed: Seed of every random choice in training.
         device: "cpu", "cuda" or "auto".
         threads: Torch threads (0 = leave torch's default).
@@ -138,7 +134,6 @@ class TrainConfig:
     val_fraction: float = 1 / 3
     crack_balance: float = 0.5
     point_f1_slack: float = 0.05
-    average_epochs: float = 0.0
     seed: int = 0
     device: str = "auto"
     threads: int = 0
@@ -182,7 +177,6 @@ _RULES: dict[tuple[str, str], tuple[Any, str]] = {
     ("train", "val_fraction"): (lambda v: 0 <= v < 1, "in [0, 1) (0: no validation)"),
     ("train", "crack_balance"): (lambda v: v >= 0, ">= 0"),
     ("train", "point_f1_slack"): (lambda v: 0 <= v <= 1, "in [0, 1]"),
-    ("train", "average_epochs"): (lambda v: v >= 0, ">= 0 (0: no average)"),
     ("train", "seed"): (lambda v: v >= 0, ">= 0"),
     ("train", "device"): (lambda v: v in ("cpu", "cuda", "auto"), "cpu, cuda or auto"),
     ("train", "threads"): (lambda v: v >= 0, ">= 0 (0 = torch's default)"),

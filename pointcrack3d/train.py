@@ -136,11 +136,8 @@ def _open_run(out: Path, resume: bool, init, config: Config):
     return None, config
 
 
-def _train_epoch(
-    model, optim, tiles: TileSet, config: Config, rng, device, bar, average=None
-) -> float:
-    """One pass over the tiles in the order of ``rng``, jittered; the mean training loss.
-    ``average`` (an ``AveragedModel``) follows the weights after every step."""
+def _train_epoch(model, optim, tiles: TileSet, config: Config, rng, device, bar) -> float:
+    """One pass over the tiles in the order of ``rng``, jittered; the mean training loss."""
     tc = config.train
     from pointcrack3d.dataset import jitter
 
@@ -162,8 +159,6 @@ def _train_epoch(
         optim.zero_grad(set_to_none=True)
         loss.backward()
         optim.step()
-        if average is not None:
-            average.update_parameters(model)
         total += float(loss.detach()) * idx.size
         seen += idx.size
     return total / max(seen, 1)
@@ -185,10 +180,10 @@ def _kept_threshold(val: dict) -> DetectionParams | None:
     return None if math.isnan(h) or not 0 < h < 1 else DetectionParams(threshold=h)
 
 
-def _optimiser(model, config: Config, out: Path, resume: bool, device, average=None):
-    """Adam with step decay, its state (and ``average``'s) from the run's checkpoint when
-    resuming (else the run's config.yaml and the log's header are written); the optimiser,
-    the scheduler, the first epoch to run and the best validation F1 so far."""
+def _optimiser(model, config: Config, out: Path, resume: bool, device):
+    """Adam with step decay, its state from the run's checkpoint when resuming (else the run's
+    config.yaml and the log's header are written); the optimiser, the scheduler, the first
+    epoch to run and the best validation F1 so far."""
     tc = config.train
     optim = torch.optim.Adam(model.parameters(), lr=tc.lr, betas=(0.9, 0.999), eps=1e-7)
     sched = torch.optim.lr_scheduler.StepLR(optim, step_size=tc.lr_step, gamma=tc.lr_gamma)
@@ -203,8 +198,6 @@ def _optimiser(model, config: Config, out: Path, resume: bool, device, average=N
         model.load_state_dict(state["model"])
         optim.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
-        if average is not None:
-            average.load_state_dict(state["average"])
         epoch, best = int(state["epoch"]), float(state["best_f1"])
     except Exception as exc:  # truncated, foreign or of another network: torch raises many kinds
         raise BadInputError(
@@ -212,19 +205,6 @@ def _optimiser(model, config: Config, out: Path, resume: bool, device, average=N
         ) from None
     _truncate_log(out / "log.csv", epoch)
     return optim, sched, epoch, best
-
-
-def _average(model, n_tiles: int, tc):
-    """The moving average of ``train.average_epochs`` (None when 0): after each step it moves
-    1 / (average_epochs × steps per epoch) of the way to the weights, batch norm's running
-    statistics included."""
-    if tc.average_epochs <= 0:
-        return None
-    from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
-
-    steps = max(1, math.ceil(n_tiles / max(1, tc.batch_size)))
-    decay = 1.0 - 1.0 / max(1.0, tc.average_epochs * steps)
-    return AveragedModel(model, multi_avg_fn=get_ema_multi_avg_fn(decay), use_buffers=True)
 
 
 def _truncate_log(path: Path, epoch: int) -> None:
@@ -291,9 +271,7 @@ def train_model(
     else:
         channels = feature_channels(config.model.features)
         model = PointConvSegNet(channels, config.model, pos_fraction=pos).to(device)
-    average = _average(model, len(train_tiles), tc)
-    optim, sched, start, best_f1 = _optimiser(model, config, out, resume, device, average)
-    kept = model if average is None else average.module  # what is validated and saved
+    optim, sched, start, best_f1 = _optimiser(model, config, out, resume, device)
     log_path, best_path = out / "log.csv", out / "model.safetensors"
     meta = _run_meta(
         clouds, (train_tiles, val_tiles), pos, config, start_from, init or out / "init.safetensors"
@@ -303,7 +281,7 @@ def train_model(
     end = tc.epochs if stop_after is None else min(tc.epochs, start + stop_after)
     for epoch in range(start, end):
         row, val = _run_epoch(
-            (model, average), optim, sched, (train_tiles, val_tiles), config, epoch, progress
+            model, optim, sched, (train_tiles, val_tiles), config, epoch, progress
         )
         _log_row(log_path, writer, row)
         # The best model is the one with the best F1 at its own best threshold, which detect
@@ -313,7 +291,7 @@ def train_model(
         if not math.isnan(val["threshold"]):
             extra.update(tile_threshold=val["threshold"], threshold_val_f1=val["best_f1"])
         bundle = ModelBundle(
-            kept,
+            model,
             tuple(config.model.features),
             norm,
             config.tile,
@@ -324,7 +302,7 @@ def train_model(
             best_f1 = f1
             save_model(bundle, best_path, overwrite=True)
         save_model(bundle, out / "last.safetensors", overwrite=True)
-        _save_checkpoint(out / "last.ckpt", (model, average), optim, sched, epoch + 1, best_f1)
+        _save_checkpoint(out / "last.ckpt", model, optim, sched, epoch + 1, best_f1)
         if on_epoch is not None:
             on_epoch(row)
     if writer is not None:
@@ -348,10 +326,9 @@ def _run_meta(clouds, tiles, pos: float, config: Config, start_from, init: Path)
     return meta
 
 
-def _run_epoch(models, optim, sched, tiles, config: Config, epoch: int, progress: bool):
-    """One epoch of training ``models[0]`` on ``tiles[0]`` and validation on ``tiles[1]`` of
-    its average ``models[1]`` (of it where None): its log row and the validation scores."""
-    model, average = models
+def _run_epoch(model, optim, sched, tiles, config: Config, epoch: int, progress: bool):
+    """One epoch of training on ``tiles[0]`` and validation on ``tiles[1]``: its log row
+    and the validation scores."""
     from tqdm import tqdm
 
     from pointcrack3d.detect import resolve_device
@@ -366,10 +343,10 @@ def _run_epoch(models, optim, sched, tiles, config: Config, epoch: int, progress
         label = f"epoch {epoch + 1}/{tc.epochs}"
         return tqdm(steps, desc=label, disable=not progress, leave=False)
 
-    train_loss = _train_epoch(model, optim, tiles[0], config, rng, device, bar, average)
+    train_loss = _train_epoch(model, optim, tiles[0], config, rng, device, bar)
     lr = optim.param_groups[0]["lr"]
     sched.step()
-    val = _evaluate(model if average is None else average.module, tiles[1], config, device)
+    val = _evaluate(model, tiles[1], config, device)
     row = {"epoch": epoch + 1, "lr": lr, "train_loss": train_loss, "val_loss": val["val_loss"],
            "val_precision": val["precision"], "val_recall": val["recall"], "val_f1": val["f1"],
            "val_threshold": val["threshold"], "val_best_f1": val["best_f1"],
@@ -407,14 +384,11 @@ def load_init(path: str | Path, config: Config) -> tuple[ModelBundle, Config]:
     return bundle, replace(config, tile=bundle.tile, model=model_cfg)
 
 
-def _save_checkpoint(path: Path, models, optim, sched, epoch: int, best_f1: float) -> None:
-    """Save the weights, their average (``models[1]``, if any) and the optimiser's state."""
+def _save_checkpoint(path: Path, model, optim, sched, epoch: int, best_f1: float) -> None:
     from pointcrack3d.io.atomic import atomic_path
 
-    model, average = models
     state = {
         "model": model.state_dict(),
-        **({} if average is None else {"average": average.state_dict()}),
         "optimizer": optim.state_dict(),
         "scheduler": sched.state_dict(),
         "epoch": epoch,

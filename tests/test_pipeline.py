@@ -280,14 +280,11 @@ def test_detection_tiles_take_the_points_per_tile_asked_for(scan, trained, monke
             predict_cloud(cloud, bundle, n_points=bad)
 
 
-@pytest.mark.parametrize("average", [0, 1])
-def test_resume_reaches_the_same_weights(scan, tmp_path, average):
+def test_resume_reaches_the_same_weights(scan, tmp_path):
     from pointcrack3d.train import train_model
 
     cloud = read_cloud(scan)
-    config = apply_overrides(
-        Config(), SMALL + ["train.epochs=2", f"train.average_epochs={average}"]
-    )
+    config = apply_overrides(Config(), SMALL + ["train.epochs=2"])
     full = train_model([cloud], config, tmp_path / "full")
     train_model([cloud], config, tmp_path / "part", stop_after=1)
     rows = list(csv.DictReader(open(tmp_path / "part" / "log.csv")))
@@ -300,33 +297,6 @@ def test_resume_reaches_the_same_weights(scan, tmp_path, average):
     c = load_model(tmp_path / "full" / "last.safetensors").model.state_dict()
     for key in a:
         assert torch.equal(b[key], c[key]), key
-    # The file holds the average where there is one, the checkpoint both.
-    state = torch.load(tmp_path / "part" / "last.ckpt", weights_only=True)
-    assert ("average" in state) == bool(average)
-    weights = state["average"] if average else state["model"]
-    for key, value in b.items():
-        prefix = "module." if average else ""
-        assert torch.equal(weights[prefix + key], value), key
-    if average:
-        assert any(not torch.equal(state["model"][k], b[k]) for k in b if b[k].is_floating_point())
-
-
-def test_weight_average_follows_the_steps_at_its_rate():
-    from pointcrack3d.config import TrainConfig
-    from pointcrack3d.train import _average
-
-    param = torch.nn.Parameter(torch.zeros(1))
-    model = torch.nn.Module()
-    model.p = param
-    # 20 tiles in batches of 5: 4 steps an epoch; half an epoch of memory moves it 1/2 a step.
-    average = _average(model, 20, TrainConfig(batch_size=5, average_epochs=0.5))
-    seen = []
-    for value in (4.0, 8.0, 0.0):
-        param.data.fill_(value)
-        average.update_parameters(model)
-        seen.append(average.module.p.item())
-    assert seen == [4.0, 6.0, 3.0]  # the first step copies, then half-way each step
-    assert _average(model, 20, TrainConfig(average_epochs=0)) is None
 
 
 def test_runs_killed_before_a_checkpoint_or_while_writing_one(scan, tmp_path, capsys):
