@@ -14,6 +14,8 @@ model:
   - rgb
   - intensity
   - local
+  - rgb_contrast
+  - intensity_contrast
   width: 0.25
   n_centroids:
   - 1024

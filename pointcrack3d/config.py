@@ -73,7 +73,13 @@ class ModelConfig:
             "none" (raw values, as models made before this option).
     """
 
-    features: tuple[str, ...] = ("rgb", "intensity", "local")
+    features: tuple[str, ...] = (
+        "rgb",
+        "intensity",
+        "local",
+        "rgb_contrast",
+        "intensity_contrast",
+    )
     width: float = 0.25
     n_centroids: tuple[int, ...] = (1024, 256, 64, 16)
     k_encoder: int = 32
