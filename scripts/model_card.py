@@ -122,6 +122,13 @@ def crossval_table(folder: Path) -> str:
 
 
 def main(args: list[str]) -> None:
+    if not args or {"-h", "--help"} & set(args):
+        print(__doc__)
+        return
+    missing = [a for a in args if not a.startswith("--") and not all(
+        Path(p).is_dir() for p in a.split(","))]  # fmt: skip
+    if missing:
+        raise SystemExit(f"model_card: {missing[0]}: not a folder of a run")
     works, real, cv = [], None, []
     target = works
     keep = "--keep" in args
