@@ -311,19 +311,63 @@ class _Surroundings:
             return fallback
         return pca_axes(self.tree.data[near.astype(np.int64)])[:, 2]
 
-    def around(self, cid: int, pts: np.ndarray, q: np.ndarray, frame: tuple) -> tuple | None:
-        """The lips' points of crack ``cid`` projected onto its plane (``frame``: centroid,
-        normal, in-plane axes), which are the surface's, and how far to look; None without
+    def around(self, cid: int, pts: np.ndarray, q: np.ndarray, frame: tuple) -> Around | None:
+        """The points around crack ``cid`` (points ``pts``, projected ``q``; ``frame``:
+        centroid, normal, in-plane axes) that its lips are looked for among; None without
         cells."""
         if self.cells is None:
             return None
-        centroid, normal, in_plane = frame
         # No opening is taken to be wider than half the crack's extent.
         reach = min(self.lip_reach, 0.5 * float(np.ptp(q[:, 0])))
         near = self.cells.near(pts, reach * math.sqrt(2.0))
-        near = near[self.lip_id[near] != cid]
-        rel = self.lip_xyz[near] - centroid
-        return (rel - np.outer(rel @ normal, normal)) @ in_plane, self.lip_id[near] == 0, reach
+        return Around(self, cid, near, frame, reach)
+
+
+class Around:
+    """The lips' candidates of one crack: the points of :class:`_Surroundings` in cells near
+    it but the crack's own (``len``: how many), projected onto its plane on demand within a
+    box of the plane (:meth:`within`), and how far past its edge a station looks (``reach``)."""
+
+    #: Metres by which the box of :meth:`within` is widened before the exact projections
+    #: (far above their rounding), so that the box is applied to the same numbers.
+    MARGIN = 1e-6
+
+    def __init__(self, env: _Surroundings, cid: int, near: np.ndarray, frame: tuple, reach):
+        self.env, self.cid, self.near, self.frame, self.reach = env, cid, near, frame, reach
+        self.n = int(np.count_nonzero(env.lip_id[near] != cid))
+
+    def __len__(self) -> int:
+        return self.n
+
+    def within(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Projections (m, 2) of the candidates whose projections lie in [``lo``, ``hi``]
+        (give or take :data:`MARGIN`), in scan order, and which of them are the surface's."""
+        env, (centroid, normal, in_plane) = self.env, self.frame
+        keep = self.near[_in_plane_box(env.lip_xyz, env.lip_id, self.near, self.cid, centroid,
+                                       np.ascontiguousarray(in_plane), lo - self.MARGIN,
+                                       hi + self.MARGIN)]  # fmt: skip
+        rel = env.lip_xyz[keep] - centroid
+        return (rel - np.outer(rel @ normal, normal)) @ in_plane, env.lip_id[keep] == 0
+
+
+@numba.njit(cache=True, nogil=True)
+def _in_plane_box(xyz, ids, near, cid, centroid, in_plane, lo, hi):  # pragma: no cover
+    """(len(near),) bool: point ``near[k]`` is not of crack ``cid`` and its coordinates
+    along the two ``in_plane`` axes (relative to ``centroid``) lie in [``lo``, ``hi``]."""
+    out = np.zeros(near.shape[0], dtype=np.bool_)
+    for k in range(near.shape[0]):
+        p = near[k]
+        if ids[p] == cid:
+            continue
+        inside = True
+        for a in range(2):
+            v = 0.0
+            for d in range(3):
+                v += (xyz[p, d] - centroid[d]) * in_plane[d, a]
+            if v < lo[a] or v > hi[a]:
+                inside = False
+        out[k] = inside
+    return out
 
 
 class _Lift:

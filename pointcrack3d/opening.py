@@ -7,13 +7,16 @@ projected onto its plane, (n, 2), and its skeleton (:mod:`pointcrack3d.skeleton`
 from __future__ import annotations
 
 import math
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
 
 import numba
 import numpy as np
 from scipy.ndimage import minimum_filter1d
 
 from pointcrack3d.skeleton import _arc, _smooth, skeleton_2d
+
+if TYPE_CHECKING:
+    from pointcrack3d.measure import Around
 
 __all__ = ["Traces", "trace_2d"]
 
@@ -32,19 +35,13 @@ class _Grid:
     :data:`GRID_SPAN` along a side), sorted by cell, for the station kernels."""
 
     def __init__(self, pts: np.ndarray, side: float) -> None:
+        pts = np.ascontiguousarray(pts, dtype=np.float64)
         self.lo = pts.min(axis=0)
         side = max(side, float(np.max(pts.max(axis=0) - self.lo)) / GRID_SPAN, 1e-9)
-        i = np.floor((pts[:, 0] - self.lo[0]) / side).astype(np.int64)
-        key = np.floor((pts[:, 1] - self.lo[1]) / side).astype(np.int64)
-        self.shape = np.array([i.max() + 1, key.max() + 1])
-        key += i * self.shape[1]
-        del i
-        self.order = np.argsort(key, kind="stable")
-        self.pts = np.ascontiguousarray(pts[self.order])
-        size = int(np.prod(self.shape))
         index = np.int32 if len(pts) < 2**31 else np.int64
-        self.start = np.zeros(size + 1, dtype=index)
-        np.cumsum(np.bincount(key, minlength=size), out=self.start[1:])
+        # a counting sort by cell, rows of cells along x: a stable argsort's order in O(n)
+        self.order, self.pts, self.start, nx, ny = _by_cell(pts, self.lo, side, index(0))
+        self.shape = np.array([nx, ny])
         self.side = side
         self._stamp, self.visits = None, 0
 
@@ -56,6 +53,36 @@ class _Grid:
         if self._stamp is None:
             self._stamp = np.full(self.start.size - 1, -1, dtype=np.int32)  # station ids
         return self._stamp
+
+
+@numba.njit(cache=True, nogil=True)
+def _by_cell(pts, lo, side, like):  # pragma: no cover - compiled
+    """:class:`_Grid`'s arrays: the order of ``pts`` by cell (cell (i, j) of side ``side``
+    from ``lo`` at key i * ny + j; equal keys in their order), the points in that order, the
+    first position of each key (of ``like``'s type) and one past the last, nx and ny."""
+    n = pts.shape[0]
+    key = np.empty(n, dtype=np.int64)
+    nx = ny = 0
+    for p in range(n):
+        i = np.int64(np.floor((pts[p, 0] - lo[0]) / side))
+        j = np.int64(np.floor((pts[p, 1] - lo[1]) / side))
+        key[p] = i
+        nx, ny = max(nx, i + 1), max(ny, j + 1)
+    start = np.zeros(nx * ny + 1, dtype=type(like))
+    for p in range(n):
+        key[p] = key[p] * ny + np.int64(np.floor((pts[p, 1] - lo[1]) / side))
+        start[key[p] + 1] += 1
+    for c in range(nx * ny):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    order = np.empty(n, dtype=np.int64)
+    out = np.empty((n, 2))
+    for p in range(n):
+        at = fill[key[p]]
+        fill[key[p]] += 1
+        order[at] = p
+        out[at, 0], out[at, 1] = pts[p, 0], pts[p, 1]
+    return order, out, start, nx, ny
 
 
 @numba.njit(cache=True, nogil=True)
@@ -239,17 +266,13 @@ def _unseen(lips: _Lips, centre: np.ndarray, normal: np.ndarray, edge: np.ndarra
     return np.where((k >= 0) & lip & (tk > 2 * s), tk - s, 0.0)
 
 
-def _lips(
-    q: np.ndarray,
-    around: tuple[np.ndarray, np.ndarray, float],
-    shift: np.ndarray,
-    delta: float,
-) -> _Lips:
+def _lips(q: np.ndarray, around: Around, shift: np.ndarray, delta: float) -> _Lips:
     """What the width stations look through for the lips: the crack's points and those
     around it that a look can reach (in the crack's box widened by the reach)."""
-    xy, surface, reach = around
-    box = np.all((xy >= q.min(axis=0) - reach - delta)
-                 & (xy <= q.max(axis=0) + reach + delta), axis=1)  # fmt: skip
+    reach = around.reach
+    lo, hi = q.min(axis=0) - reach - delta, q.max(axis=0) + reach + delta
+    xy, surface = around.within(lo, hi)
+    box = np.all((xy >= lo) & (xy <= hi), axis=1)
     is_lip = np.concatenate([np.zeros(len(q), dtype=bool), surface[box]])
     both = np.vstack([q, xy[box]])
     both -= shift
@@ -291,20 +314,20 @@ def _length(trace: np.ndarray) -> float:
 def trace_2d(
     q: np.ndarray,
     spacing: float = 0.0,
-    around: tuple[np.ndarray, np.ndarray, float] | None = None,
+    around: Around | None = None,
     branches: bool = True,
 ) -> Traces:
     """The traces and widths of projected points ``q`` (n, 2) (:mod:`pointcrack3d.skeleton`,
     :mod:`pointcrack3d.measure` steps 3–4); ``spacing``: the crack points' own spacing in 3D
-    (0: unknown); ``around``: the projections of the points around the crack, which of them
-    are the surface's, and how far to look for a lip, or None; ``branches``: look for
-    branches."""
+    (0: unknown); ``around``: the points around the crack, projected onto its plane on demand,
+    and how far to look for a lip (:class:`~pointcrack3d.measure.Around`), or None;
+    ``branches``: look for branches."""
     sk = skeleton_2d(q, spacing, branches)
     if sk is None:
         return Traces(np.asarray(q, dtype=np.float64)[:1].copy(), [], 0.0, 0.0, np.zeros(1))
     mask, dist, delta = sk.mask, sk.dist, sk.delta
     lips = None
-    if around is not None and len(around[0]) >= 2:
+    if around is not None and len(around) >= 2:
         lips = _lips(sk.tree.data + mask.shift, around, mask.shift, delta)
     step = max(1, int(delta / mask.h))
     grid = _Grid(sk.tree.data, delta)

@@ -477,6 +477,61 @@ def test_looks_for_lips_match_a_tree_reference():
         np.testing.assert_array_equal(lip[k >= 0], is_lip[first[k >= 0]], str(trial))
 
 
+def test_grid_orders_points_as_a_stable_argsort_of_their_cells():
+    from pointcrack3d.opening import _Grid
+
+    rng = np.random.default_rng(9)
+    for trial in range(20):
+        n = int(rng.integers(1, 3000))
+        pts = rng.normal(size=(n, 2)) * rng.uniform(0.001, 3.0)
+        if trial % 2:
+            pts = np.round(pts, 2)  # many points on a cell's edge and on top of each other
+        side = float(rng.uniform(0.0005, 0.5))
+        grid = _Grid(pts, side)
+        # the obvious way: floor to cells, rows of cells along x, a stable argsort
+        ij = np.floor((pts - pts.min(axis=0)) / grid.side).astype(np.int64)
+        ny = ij[:, 1].max() + 1
+        key = ij[:, 0] * ny + ij[:, 1]
+        order = np.argsort(key, kind="stable")
+        np.testing.assert_array_equal(grid.order, order, str(trial))
+        np.testing.assert_array_equal(grid.pts, pts[order], str(trial))
+        np.testing.assert_array_equal(grid.shape, [ij[:, 0].max() + 1, ny])
+        size = int(np.prod(grid.shape))
+        np.testing.assert_array_equal(
+            grid.start, np.concatenate([[0], np.cumsum(np.bincount(key, minlength=size))])
+        )
+
+
+def test_lip_candidates_in_a_box_are_those_whose_projections_lie_in_it():
+    from pointcrack3d.measure import _Surroundings
+
+    rng = np.random.default_rng(10)
+    for trial in range(6):
+        n = int(rng.integers(50, 4000))
+        xyz = rng.uniform(-0.5, 0.5, (n, 3)) * [1.0, 1.0, 0.05] + [300.0, -40.0, 12.0]
+        ids = rng.integers(0, 4, n)
+        env = _Surroundings(0.2)
+        env.set_lips(xyz[ids == 0], xyz[ids > 0], ids[ids > 0])
+        cid = 2
+        pts = env.lip_xyz[env.lip_id == cid]
+        axes = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+        centroid, normal, in_plane = pts.mean(axis=0), axes[:, 2], axes[:, :2]
+        q = (pts - centroid) @ in_plane
+        around = env.around(cid, pts, q, (centroid, normal, in_plane))
+        lo, hi = q.min(axis=0) - 0.05 * trial, q.max(axis=0) - 0.01 * trial
+        xy, surface = around.within(lo, hi)
+        # every candidate but the crack's own, projected as the lips are, then boxed
+        near = around.near[env.lip_id[around.near] != cid]
+        assert len(around) == near.size
+        rel = env.lip_xyz[near] - centroid
+        all_xy = (rel - np.outer(rel @ normal, normal)) @ in_plane
+        box = np.all((all_xy >= lo) & (all_xy <= hi), axis=1)
+        in_xy = np.all((xy >= lo) & (xy <= hi), axis=1)
+        np.testing.assert_array_equal(xy[in_xy], all_xy[box], str(trial))
+        np.testing.assert_array_equal(surface[in_xy], env.lip_id[near][box] == 0)
+        assert np.all(np.abs(xy - np.clip(xy, lo, hi)) <= 2e-6)  # the margin, no more
+
+
 def test_crack_runs_are_each_crack_s_points_in_scan_order():
     from pointcrack3d.measure import crack_runs
 
