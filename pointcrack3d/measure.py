@@ -340,14 +340,17 @@ class Around:
         return self.n
 
     def within(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Projections (m, 2) of the candidates whose projections lie in [``lo``, ``hi``]
-        (give or take :data:`MARGIN`), in scan order, and which of them are the surface's."""
+        """Projections (m, 2) of the candidates whose projections lie in [``lo``, ``hi``],
+        in scan order, and which of them are the surface's."""
         env, (centroid, normal, in_plane) = self.env, self.frame
         keep = self.near[_in_plane_box(env.lip_xyz, env.lip_id, self.near, self.cid, centroid,
                                        np.ascontiguousarray(in_plane), lo - self.MARGIN,
                                        hi + self.MARGIN)]  # fmt: skip
         rel = env.lip_xyz[keep] - centroid
-        return (rel - np.outer(rel @ normal, normal)) @ in_plane, env.lip_id[keep] == 0
+        xy = (rel - np.outer(rel @ normal, normal)) @ in_plane
+        x, y = xy[:, 0], xy[:, 1]
+        inside = (x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1])
+        return xy[inside], env.lip_id[keep[inside]] == 0
 
 
 @numba.njit(cache=True, nogil=True)

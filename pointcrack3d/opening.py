@@ -32,15 +32,16 @@ UNSEEN_RUN = 4
 
 class _Grid:
     """Points (n, 2) binned in square cells of side at least ``side`` (at most
-    :data:`GRID_SPAN` along a side), sorted by cell, for the station kernels."""
+    :data:`GRID_SPAN` along a side), sorted by cell (``order``; ``where``: each point's
+    position in it), for the station kernels."""
 
     def __init__(self, pts: np.ndarray, side: float) -> None:
         pts = np.ascontiguousarray(pts, dtype=np.float64)
-        self.lo = pts.min(axis=0)
-        side = max(side, float(np.max(pts.max(axis=0) - self.lo)) / GRID_SPAN, 1e-9)
         index = np.int32 if len(pts) < 2**31 else np.int64
         # a counting sort by cell, rows of cells along x: a stable argsort's order in O(n)
-        self.order, self.pts, self.start, nx, ny = _by_cell(pts, self.lo, side, index(0))
+        self.order, self.where, self.pts, self.start, self.lo, side, nx, ny = _by_cell(
+            pts, float(side), GRID_SPAN, index(0)
+        )
         self.shape = np.array([nx, ny])
         self.side = side
         self._stamp, self.visits = None, 0
@@ -56,11 +57,20 @@ class _Grid:
 
 
 @numba.njit(cache=True, nogil=True)
-def _by_cell(pts, lo, side, like):  # pragma: no cover - compiled
-    """:class:`_Grid`'s arrays: the order of ``pts`` by cell (cell (i, j) of side ``side``
-    from ``lo`` at key i * ny + j; equal keys in their order), the points in that order, the
-    first position of each key (of ``like``'s type) and one past the last, nx and ny."""
+def _by_cell(pts, side, span, like):  # pragma: no cover - compiled
+    """:class:`_Grid`'s arrays: the order of ``pts`` by cell and each point's position in it
+    (cell (i, j) from the lowest corner lo at key i * ny + j, equal keys in their order), the
+    points in that order, the first position of each key (of ``like``'s type) and one past
+    the last, lo, the cells' side (at least ``side``, at most ``span`` cells along a side),
+    nx and ny."""
     n = pts.shape[0]
+    lo = pts[0].copy()
+    top = pts[0].copy()
+    for p in range(n):
+        for a in range(2):
+            lo[a] = min(lo[a], pts[p, a])
+            top[a] = max(top[a], pts[p, a])
+    side = max(side, max(top[0] - lo[0], top[1] - lo[1]) / span, 1e-9)
     key = np.empty(n, dtype=np.int64)
     nx = ny = 0
     for p in range(n):
@@ -76,13 +86,14 @@ def _by_cell(pts, lo, side, like):  # pragma: no cover - compiled
         start[c + 1] += start[c]
     fill = start[:-1].copy()
     order = np.empty(n, dtype=np.int64)
+    where = np.empty(n, dtype=np.int64)
     out = np.empty((n, 2))
     for p in range(n):
         at = fill[key[p]]
         fill[key[p]] += 1
-        order[at] = p
+        order[at], where[p] = p, at
         out[at, 0], out[at, 1] = pts[p, 0], pts[p, 1]
-    return order, out, start, nx, ny
+    return order, where, out, start, lo, side, nx, ny
 
 
 @numba.njit(cache=True, nogil=True)
@@ -272,17 +283,14 @@ def _lips(q: np.ndarray, around: Around, shift: np.ndarray, delta: float) -> _Li
     reach = around.reach
     lo, hi = q.min(axis=0) - reach - delta, q.max(axis=0) + reach + delta
     xy, surface = around.within(lo, hi)
-    box = np.all((xy >= lo) & (xy <= hi), axis=1)
-    is_lip = np.concatenate([np.zeros(len(q), dtype=bool), surface[box]])
-    both = np.vstack([q, xy[box]])
+    is_lip = np.concatenate([np.zeros(len(q), dtype=bool), surface])
+    both = np.vstack([q, xy])
     both -= shift
     grid = _Grid(both, 0.75 * delta)
     # The surface's own spacing (from up to 2000 of its points): a look must not slip between
     # surface points sparser than delta.
-    where = np.empty(both.shape[0], dtype=np.int64)
-    where[grid.order] = np.arange(both.shape[0])
     probe = np.flatnonzero(is_lip)[:: max(1, int(is_lip.sum()) // 2000)]
-    gap = float(np.median(_nearest_other(*grid.cells(), where[probe]))) if probe.size else 0.0
+    gap = float(np.median(_nearest_other(*grid.cells(), grid.where[probe]))) if probe.size else 0.0
     spacing = max(delta, gap)
     if spacing > delta:
         grid = _Grid(both, 0.75 * spacing)

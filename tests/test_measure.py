@@ -494,6 +494,7 @@ def test_grid_orders_points_as_a_stable_argsort_of_their_cells():
         key = ij[:, 0] * ny + ij[:, 1]
         order = np.argsort(key, kind="stable")
         np.testing.assert_array_equal(grid.order, order, str(trial))
+        np.testing.assert_array_equal(grid.order[grid.where], np.arange(n))
         np.testing.assert_array_equal(grid.pts, pts[order], str(trial))
         np.testing.assert_array_equal(grid.shape, [ij[:, 0].max() + 1, ny])
         size = int(np.prod(grid.shape))
@@ -526,10 +527,8 @@ def test_lip_candidates_in_a_box_are_those_whose_projections_lie_in_it():
         rel = env.lip_xyz[near] - centroid
         all_xy = (rel - np.outer(rel @ normal, normal)) @ in_plane
         box = np.all((all_xy >= lo) & (all_xy <= hi), axis=1)
-        in_xy = np.all((xy >= lo) & (xy <= hi), axis=1)
-        np.testing.assert_array_equal(xy[in_xy], all_xy[box], str(trial))
-        np.testing.assert_array_equal(surface[in_xy], env.lip_id[near][box] == 0)
-        assert np.all(np.abs(xy - np.clip(xy, lo, hi)) <= 2e-6)  # the margin, no more
+        np.testing.assert_array_equal(xy, all_xy[box], str(trial))
+        np.testing.assert_array_equal(surface, env.lip_id[near][box] == 0)
 
 
 def test_crack_runs_are_each_crack_s_points_in_scan_order():
