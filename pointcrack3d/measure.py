@@ -328,8 +328,9 @@ class Around:
     it but the crack's own (``len``: how many), projected onto its plane on demand within a
     box of the plane (:meth:`within`), and how far past its edge a station looks (``reach``)."""
 
-    #: Metres by which the box of :meth:`within` is widened before the exact projections
-    #: (far above their rounding), so that the box is applied to the same numbers.
+    #: Metres by which the box of :meth:`within` is widened for the compiled pass that picks
+    #: the points to project (far above its rounding), so that none the exact projections
+    #: put in the box is left out.
     MARGIN = 1e-6
 
     def __init__(self, env: _Surroundings, cid: int, near: np.ndarray, frame: tuple, reach):
