@@ -7,7 +7,9 @@ The cloud is a synthetic rough rock face: a wavy sheet sampled on a jittered ~8 
 - ``iter_tiles`` consumed to the end (cubes d = 0.5 m, n = 2048, Algorithm 1) at s = d and
   s = d / 2;
 - the reference, Open3D's ``voxel_down_sample`` on the same cloud, with a voxel of
-  ``d / ceil(sqrt(n))`` (about Algorithm 1's final cell on a surface), conversion excluded.
+  ``d / ceil(sqrt(n))`` (about Algorithm 1's final cell on a surface), conversion excluded;
+- the cloud's corners by :func:`pointcrack3d.bounds.bounds` against numpy's ``min(axis=0)``
+  and ``max(axis=0)``.
 
 Peak memory is measured with ``tracemalloc`` in one extra run per row (numpy allocations made
 by the stage, above the cloud itself; numba's and Open3D's native buffers are not traced), and
@@ -29,6 +31,7 @@ import tracemalloc
 import numba
 import numpy as np
 
+from pointcrack3d.bounds import bounds
 from pointcrack3d.config import TileConfig
 from pointcrack3d.tiling import iter_tiles
 
@@ -130,6 +133,13 @@ def main() -> None:
     )
     print("'vs open3d' = open3d seconds / method seconds (throughput ratio, higher is faster)")
     print("'out' = tiles yielded, or points kept by open3d")
+    # The cloud's corners, which tiling and the stages after it take first: against numpy's
+    # reductions along the first axis, in the same process.
+    bounds(xyz[:10])
+    numpy_s = timed(lambda: (xyz.min(axis=0), xyz.max(axis=0)), args.repeats)[0]
+    bounds_s = timed(lambda: bounds(xyz), args.repeats)[0]
+    print(f"corners: numpy min + max {numpy_s:.3f} s, bounds {bounds_s:.3f} s "
+          f"({numpy_s / bounds_s:.2f}x)")  # fmt: skip
 
 
 if __name__ == "__main__":

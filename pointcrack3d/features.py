@@ -43,6 +43,7 @@ from typing import Any
 import numba
 import numpy as np
 
+from pointcrack3d.bounds import bounds
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.errors import BadInputError, ConfigError
 from pointcrack3d.sampling import mix64
@@ -260,7 +261,7 @@ def thin_to_spacing(
     if len(xyz) == 0:
         return np.zeros(0, np.int64)
     # Cube indices per axis, compared as rows: no combined key to overflow on a wide survey.
-    origin = xyz.min(axis=0) if origin is None else np.asarray(origin, np.float64)
+    origin = bounds(xyz)[0] if origin is None else np.asarray(origin, np.float64)
     cell = np.floor((xyz - origin) / spacing).astype(np.int64)
     with np.errstate(over="ignore"):
         bits = (xyz + 0.0).view(np.uint64)  # + 0.0: -0.0 hashes as 0.0
@@ -279,7 +280,7 @@ def _from_origin(xyz: np.ndarray, origin: np.ndarray | None) -> np.ndarray:
     xyz = np.asarray(xyz, dtype=np.float64)
     if not len(xyz):
         return xyz
-    return np.ascontiguousarray(xyz - (xyz.min(axis=0) if origin is None else origin))
+    return np.ascontiguousarray(xyz - (bounds(xyz)[0] if origin is None else origin))
 
 
 class LocalShape:

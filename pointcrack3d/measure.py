@@ -62,6 +62,7 @@ import numpy as np
 from scipy.ndimage import maximum_filter1d
 from scipy.spatial import cKDTree
 
+from pointcrack3d.bounds import bounds
 from pointcrack3d.errors import BadInputError, OutputExistsError
 from pointcrack3d.io.atomic import atomic_path, write_csv
 from pointcrack3d.linkage import _check_xyz
@@ -188,9 +189,10 @@ class _Cells:
         self.side, self.pad = side, pad
         # ``low``: the lowest corner of the whole set when ``pts`` is a part of it, so that a
         # part's cells are the whole set's
-        self.origin = (pts.min(axis=0) if low is None else low) - (pad + 1) * side
+        lowest, highest = bounds(pts)
+        self.origin = (lowest if low is None else low) - (pad + 1) * side
         # floor((x - origin) / side) rises with x, so the highest cell is the highest point's
-        top = np.floor((pts.max(axis=0) - self.origin) / side).astype(np.int64)
+        top = np.floor((highest - self.origin) / side).astype(np.int64)
         self.span = top + pad + 2
         keys = _cell_keys(pts, self.origin, float(side), self.span)
         n_cells = math.prod(int(v) for v in self.span)

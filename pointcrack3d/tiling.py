@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pointcrack3d.bounds import bounds
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.config import TileConfig
 from pointcrack3d.errors import BadInputError, ConfigError
@@ -152,24 +153,24 @@ def iter_tiles(
     n = int(config.n_points)
     min_members = max(int(config.min_points), 1) if for_training else 1
     reach = max(int(math.ceil(d / s - 1e-9)), 1)  # most cubes per point per axis
-    lo_xyz = xyz.min(axis=0)
+    lo_xyz, hi_xyz = bounds(xyz)
     anchor = np.floor(lo_xyz / s) * s if anchor is None else np.asarray(anchor, np.float64)
     box = None if cubes is None else tuple(np.asarray(c, np.int64).reshape(3) for c in cubes)
-    a = int(np.argmax(xyz.max(axis=0) - lo_xyz)) if axis is None else int(axis)
+    a = int(np.argmax(hi_xyz - lo_xyz)) if axis is None else int(axis)
     b, c = [k for k in range(3) if k != a]
 
     j = np.floor((xyz[:, a] - anchor[a]) / s).astype(np.int64)
     j0 = int(j.min())
     j -= j0
     order = _stable_order(j)
-    bounds = np.concatenate([[0], np.cumsum(np.bincount(j))])
-    n_slabs = len(bounds) - 1
+    edges = np.concatenate([[0], np.cumsum(np.bincount(j))])  # of each slab's run in order
+    n_slabs = len(edges) - 1
     del j
     for ka in range(1 - reach, n_slabs):
         if box is not None and not box[0][a] <= ka + j0 < box[1][a]:
             continue
-        first = bounds[max(ka, 0)]
-        last = bounds[min(ka + reach, n_slabs)]
+        first = edges[max(ka, 0)]
+        last = edges[min(ka + reach, n_slabs)]
         if last <= first:
             continue
         cand = order[first:last]
