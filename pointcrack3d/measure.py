@@ -197,11 +197,11 @@ class _Cells:
         keys = _cell_keys(pts, self.origin, float(side), self.span)
         n_cells = math.prod(int(v) for v in self.span)
         if n_cells <= min(DENSE_CELLS, COUNTING_CELLS_PER_POINT * len(pts)):
-            # a counting sort: the stable argsort's order in O(N)
-            self.order = _counting_order(keys, n_cells)
+            # a counting sort: the stable argsort's order (and the keys in it) in O(N)
+            self.order, self.keys = _counting_order(keys, n_cells)
         else:
             self.order = np.argsort(keys, kind="stable")
-        self.keys = keys[self.order]
+            self.keys = keys[self.order]
 
     def _key(self, ijk: np.ndarray) -> np.ndarray:
         return (ijk[..., 0] * self.span[1] + ijk[..., 1]) * self.span[2] + ijk[..., 2]
@@ -237,17 +237,21 @@ def _cell_keys(pts, origin, side, span):  # pragma: no cover - compiled
 @numba.njit(cache=True, nogil=True)
 def _counting_order(keys, n_keys):  # pragma: no cover - compiled
     """The positions of ``keys`` (each in [0, ``n_keys``)) in ascending order, equal keys in
-    their order: ``np.argsort(keys, kind="stable")``."""
+    their order (``np.argsort(keys, kind="stable")``), and the keys in that order (written
+    run by run, not gathered)."""
     start = np.zeros(n_keys + 1, dtype=np.int64)
     for k in keys:
         start[k + 1] += 1
     for k in range(n_keys):
         start[k + 1] += start[k]
+    ordered = np.empty(keys.size, dtype=keys.dtype)
+    for k in range(n_keys):
+        ordered[start[k] : start[k + 1]] = k
     order = np.empty(keys.size, dtype=np.int64)
     for i in range(keys.size):
         order[start[keys[i]]] = i
         start[keys[i]] += 1
-    return order
+    return order, ordered
 
 
 class _Surroundings:
