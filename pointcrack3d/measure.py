@@ -292,9 +292,9 @@ class _Surroundings:
             self.lip_xyz = np.vstack([surface_xyz, crack_xyz])
             pad = int(math.ceil(self.lip_reach * math.sqrt(2.0) / LIP_CELL))
             self.cells = _Cells(self.lip_xyz, LIP_CELL, pad, low)
-            self.lip_id = np.concatenate(
-                [np.zeros(len(surface_xyz), np.int64), crack_ids.astype(np.int64)]
-            )
+            # zeros, then the crack ids: the surface's part is never written (no concatenation)
+            self.lip_id = np.zeros(len(surface_xyz) + len(crack_ids), np.int64)
+            self.lip_id[len(surface_xyz) :] = crack_ids
 
     def set_planes(self, plane_xyz: np.ndarray) -> None:
         """The tree for the planes, of :func:`plane_points`."""
