@@ -29,8 +29,8 @@ def bounds(xyz: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 @numba.njit(cache=True, nogil=True)
 def _bounds(xyz):  # pragma: no cover - compiled
-    lo = xyz[0].copy()
-    hi = xyz[0].copy()
+    lo = np.empty(xyz.shape[1])
+    hi = np.empty(xyz.shape[1])
     for a in range(xyz.shape[1]):  # a column at a time: one running pair in registers
         low = high = xyz[0, a]
         for i in range(1, xyz.shape[0]):

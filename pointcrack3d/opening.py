@@ -13,6 +13,7 @@ import numba
 import numpy as np
 from scipy.ndimage import minimum_filter1d
 
+from pointcrack3d.bounds import bounds
 from pointcrack3d.skeleton import _arc, _smooth, skeleton_2d
 
 if TYPE_CHECKING:
@@ -37,10 +38,12 @@ class _Grid:
 
     def __init__(self, pts: np.ndarray, side: float) -> None:
         pts = np.ascontiguousarray(pts, dtype=np.float64)
+        self.lo, top = bounds(pts)
+        side = max(side, float(np.max(top - self.lo)) / GRID_SPAN, 1e-9)
         index = np.int32 if len(pts) < 2**31 else np.int64
         # a counting sort by cell, rows of cells along x: a stable argsort's order in O(n)
-        self.order, self.where, self.pts, self.start, self.lo, side, nx, ny = _by_cell(
-            pts, float(side), GRID_SPAN, index(0)
+        self.order, self.where, self.pts, self.start, nx, ny = _by_cell(
+            pts, self.lo, side, index(0)
         )
         self.shape = np.array([nx, ny])
         self.side = side
@@ -57,20 +60,12 @@ class _Grid:
 
 
 @numba.njit(cache=True, nogil=True)
-def _by_cell(pts, side, span, like):  # pragma: no cover - compiled
+def _by_cell(pts, lo, side, like):  # pragma: no cover - compiled
     """:class:`_Grid`'s arrays: the order of ``pts`` by cell and each point's position in it
-    (cell (i, j) from the lowest corner lo at key i * ny + j, equal keys in their order), the
-    points in that order, the first position of each key (of ``like``'s type) and one past
-    the last, lo, the cells' side (at least ``side``, at most ``span`` cells along a side),
-    nx and ny."""
+    (cell (i, j) of side ``side`` from the lowest corner ``lo`` at key i * ny + j, equal keys
+    in their order), the points in that order, the first position of each key (of ``like``'s
+    type) and one past the last, nx and ny."""
     n = pts.shape[0]
-    lo = pts[0].copy()
-    top = pts[0].copy()
-    for p in range(n):
-        for a in range(2):
-            lo[a] = min(lo[a], pts[p, a])
-            top[a] = max(top[a], pts[p, a])
-    side = max(side, max(top[0] - lo[0], top[1] - lo[1]) / span, 1e-9)
     key = np.empty(n, dtype=np.int64)
     nx = ny = 0
     for p in range(n):
@@ -93,7 +88,7 @@ def _by_cell(pts, side, span, like):  # pragma: no cover - compiled
         fill[key[p]] += 1
         order[at], where[p] = p, at
         out[at, 0], out[at, 1] = pts[p, 0], pts[p, 1]
-    return order, where, out, start, lo, side, nx, ny
+    return order, where, out, start, nx, ny
 
 
 @numba.njit(cache=True, nogil=True)

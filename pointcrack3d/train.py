@@ -385,6 +385,7 @@ def load_init(path: str | Path, config: Config) -> tuple[ModelBundle, Config]:
 
 
 def _save_checkpoint(path: Path, model, optim, sched, epoch: int, best_f1: float) -> None:
+    """Save the weights and the optimiser's and scheduler's state, atomically."""
     from pointcrack3d.io.atomic import atomic_path
 
     state = {

@@ -297,6 +297,10 @@ def test_resume_reaches_the_same_weights(scan, tmp_path):
     c = load_model(tmp_path / "full" / "last.safetensors").model.state_dict()
     for key in a:
         assert torch.equal(b[key], c[key]), key
+    # The checkpoint holds the weights the file does.
+    state = torch.load(tmp_path / "part" / "last.ckpt", weights_only=True)
+    for key, value in b.items():
+        assert torch.equal(state["model"][key], value), key
 
 
 def test_runs_killed_before_a_checkpoint_or_while_writing_one(scan, tmp_path, capsys):
