@@ -146,7 +146,7 @@ def _grow_cells(
         if u < m:  # the seeds, in order
             i = u
             u += 1
-            if label[i] < 0:
+            if slot[i] != -2:  # not a seed (it may hold a label, not yet its own)
                 continue
         elif size > 0:
             i = heap[0]
