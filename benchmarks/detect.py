@@ -11,7 +11,7 @@ Reference, in the same run: reading and writing the same cloud with no detection
 floor), so the table shows how many times the I/O floor detection costs. With ``--reference
 REV`` the detection of a git revision of this repository (checked out in a temporary
 worktree, with its own shipped model) runs as well, right after, and the table shows the
-speed-up over it.
+speed-up over it and whether the two runs wrote the same outputs.
 """
 
 from __future__ import annotations
@@ -95,6 +95,31 @@ def run_revision(rev: str, scan: Path, out: Path) -> dict:
             subprocess.run([*git, "worktree", "remove", "--force", tree], check=True)
 
 
+def _dxf_entities(path: Path) -> list:
+    """Each model-space entity of a DXF file: type, layer and points (the header's dates and
+    GUIDs differ from file to file)."""
+    import ezdxf
+
+    return [(e.dxftype(), e.dxf.layer, [tuple(v) for v in e.points()])
+            for e in ezdxf.readfile(path).modelspace()]  # fmt: skip
+
+
+def differing_outputs(a: Path, b: Path) -> list[str]:
+    """Names of the detection outputs (``scan.cracks.*``) that differ between folders ``a``
+    and ``b`` (byte for byte; DXF by its entities), or are missing from either."""
+    import filecmp
+
+    def same(name: str) -> bool:
+        if not ((a / name).is_file() and (b / name).is_file()):
+            return False
+        if name.endswith(".dxf"):
+            return _dxf_entities(a / name) == _dxf_entities(b / name)
+        return filecmp.cmp(a / name, b / name, shallow=False)
+
+    names = sorted({p.name for d in (a, b) for p in d.glob("scan.cracks.*")})
+    return [name for name in names if not same(name)]
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="benchmark", help="synthetic preset (benchmark, train)")
@@ -127,6 +152,10 @@ def main() -> None:
     if old is not None:
         print(f", {total(old) / total(det):.2f}x faster than {args.reference}", end="")
     print(f"; cracks found: {det['cracks']}" + ("" if old is None else f" ({old['cracks']})"))
+    if old is not None:
+        differ = differing_outputs(out, out / "reference")
+        print("outputs identical to the reference's (DXF: its entities)" if not differ
+              else "outputs differ from the reference's: " + ", ".join(differ))  # fmt: skip
     if n:
         print(f"{n / total(det) / 1000:.0f} k points/s end to end")
 
