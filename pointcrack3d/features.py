@@ -144,19 +144,63 @@ def _unknown(flat, values):  # pragma: no cover - compiled
     return out[:m]
 
 
+@numba.njit(cache=True, inline="always")
+def _reach(dist, q, c, whole):  # pragma: no cover - compiled
+    """How far from the query's neighbour ``c`` every pool point off the query's list lies,
+    at least: the farthest listed one's distance R less the neighbour's d, with a margin of
+    the distances' size, far above their rounding (a few ulps of R); inf where the list is
+    the whole pool."""
+    if whole:
+        return np.inf
+    return dist[q, dist.shape[1] - 1] * (1.0 - 1e-12) - dist[q, c] * (1.0 + 1e-12)
+
+
+@numba.njit(cache=True, nogil=True)
+def _owners(idx, dist, k_nb, known, whole, slot, own):  # pragma: no cover - compiled
+    """``own[q, c]``: pool point ``idx[q, c]`` (c < ``k_nb``), whose ``known`` spacing is
+    NaN, has its spacing looked for on query q's list, the list on which it has the widest
+    :func:`_reach` (the first of equals): if any list holds all its nearest points, that one
+    does. ``slot``: -1 per pool point (scratch, left as it was)."""
+    m = idx.shape[0]
+    touched = np.empty(m * k_nb, dtype=np.int64)
+    n = 0
+    for q in range(m):
+        for c in range(k_nb):
+            own[q, c] = False
+            p = idx[q, c]
+            if not np.isnan(known[p]):
+                continue
+            reach = _reach(dist, q, c, whole)
+            if reach <= 0.0:
+                continue
+            at = slot[p]
+            if at < 0:
+                slot[p] = q * k_nb + c
+                touched[n] = p
+                n += 1
+            elif reach > _reach(dist, at // k_nb, at % k_nb, whole):
+                slot[p] = q * k_nb + c
+    for t in range(n):
+        at = slot[touched[t]]
+        own[at // k_nb, at % k_nb] = True
+        slot[touched[t]] = -1
+
+
 @numba.njit(cache=True, parallel=True)
-def _spacing_in_sets(pool, idx, dist, k_nb, k_own, known, whole, out):  # pragma: no cover
+def _spacing_in_sets(pool, idx, dist, k_nb, k_own, known, whole, slot, out):  # pragma: no cover
     """``out[q, c]``: the distance from pool point ``idx[q, c]`` (c < ``k_nb``) to its
     ``k_own``-th nearest pool point (itself first), where the query's neighbours ``idx[q]``
     (at ``dist[q]``, nearest first) are sure to hold all of them, else NaN (and NaN where
-    ``known`` is not NaN: nothing to do). Every pool point off the list lies at least the
-    farthest one's distance R from the query, so at least R - d from a neighbour at d: a
-    neighbour whose k_own-th nearest on the list is nearer than that has it for its own
-    (``whole``: the list is the whole pool, always so). The distances are computed as the
-    k-d tree computes them, so they are the same numbers."""
+    ``known`` is not NaN: nothing to do, and where another query's list is the one looked at,
+    :func:`_owners`; ``slot``: its scratch). Every pool point off the list lies at least
+    :func:`_reach` from a neighbour: a neighbour whose k_own-th nearest on the list is nearer
+    than that has it for its own (``whole``: the list is the whole pool, always so). The
+    distances are computed as the k-d tree computes them, so they are the same numbers, on
+    whichever list."""
     m, k = idx.shape
+    own = np.empty((m, k_nb), dtype=np.bool_)
+    _owners(idx, dist, k_nb, known, whole, slot, own)
     for q in numba.prange(m):
-        far = dist[q, k - 1]
         pts = np.empty((k, 3))
         for e in range(k):
             pts[e] = pool[idx[q, e]]
@@ -164,12 +208,9 @@ def _spacing_in_sets(pool, idx, dist, k_nb, k_own, known, whole, out):  # pragma
         best = np.empty(k_own)
         for c in range(k_nb):
             out[q, c] = np.nan
-            if not np.isnan(known[idx[q, c]]):
+            if not own[q, c]:
                 continue
-            # A margin of the distances' size, far above their rounding (a few ulps of far)
-            reach = np.inf if whole else far * (1.0 - 1e-12) - dist[q, c] * (1.0 + 1e-12)
-            if reach <= 0.0:
-                continue
+            reach = _reach(dist, q, c, whole)
             limit = reach * reach
             for e in range(k):
                 dx = pts[e, 0] - pts[c, 0]
@@ -321,6 +362,7 @@ class LocalShape:
         self.n_pool = len(local)
         self._tree = KDTree(self._local) if self.n_pool >= 2 else None
         self._log_spacing = np.full(self.n_pool, np.nan)
+        self._slot = np.full(self.n_pool, -1, dtype=np.int64)  # scratch of _owners
 
     def _spacing(self, idx: np.ndarray) -> np.ndarray:
         """log of the distance to the 8th neighbour of pool points ``idx`` (any shape)."""
@@ -362,7 +404,7 @@ class LocalShape:
             own = _log_distance(dist[:, k_own - 1])
             near = np.empty((len(sel), k_nb))
             _spacing_in_sets(self._local, idx, dist, k_nb, k_own, self._log_spacing,
-                             k_max == n, near)  # fmt: skip
+                             k_max == n, self._slot, near)  # fmt: skip
             found = ~np.isnan(near)
             self._log_spacing[idx[:, :k_nb][found]] = _log_distance(near[found])
             rel = own - np.median(self._spacing(idx[:, :k_nb]), axis=1)

@@ -245,11 +245,11 @@ def test_spacing_from_the_neighbour_lists_equals_the_tree_s(case, monkeypatch) -
 
     found = []
 
-    def counted(pool, idx, dist, k_nb, k_own, known, whole, out):
-        kernel(pool, idx, dist, k_nb, k_own, known, whole, out)
+    def counted(pool, idx, dist, k_nb, k_own, known, whole, slot, out):
+        kernel(pool, idx, dist, k_nb, k_own, known, whole, slot, out)
         found.append((np.count_nonzero(~np.isnan(out)), np.count_nonzero(np.isnan(known))))
 
-    def nothing_known(pool, idx, dist, k_nb, k_own, known, whole, out):
+    def nothing_known(pool, idx, dist, k_nb, k_own, known, whole, slot, out):
         out[:] = np.nan
 
     kernel = features._spacing_in_sets
@@ -258,3 +258,32 @@ def test_spacing_from_the_neighbour_lists_equals_the_tree_s(case, monkeypatch) -
     assert found[0][0] >= 0.5 * min(found[0][1], 500 * DENSITY_NEIGHBOURS)  # most from the lists
     monkeypatch.setattr(features, "_spacing_in_sets", nothing_known)
     np.testing.assert_array_equal(got, LocalShape(xyz, spacing).at(index, chunk=500))
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_each_unknown_spacing_is_looked_for_on_one_list_the_widest(seed) -> None:
+    from pointcrack3d.features import _owners
+
+    rng = np.random.default_rng(seed)
+    n_pool, m, k, k_nb = 300, 200, 12, 5
+    idx = np.array([rng.choice(n_pool, k, replace=False) for _ in range(m)])
+    dist = np.sort(rng.random((m, k)), axis=1)
+    dist[: m // 4, -1] = dist[: m // 4, 0]  # lists whose neighbours reach no farther: none own
+    known = np.where(rng.random(n_pool) < 0.3, 1.0, np.nan)
+    slot = np.full(n_pool, -1, dtype=np.int64)
+    own = np.ones((m, k_nb), dtype=bool)
+    _owners(idx, dist, k_nb, known, bool(seed == 3), slot, own)
+    assert (slot == -1).all()  # the scratch is left as it was
+    reach = np.inf if seed == 3 else dist[:, -1:] * (1 - 1e-12) - dist[:, :k_nb] * (1 + 1e-12)
+    reach = np.broadcast_to(reach, (m, k_nb))
+    for p in range(n_pool):
+        places = np.argwhere(idx[:, :k_nb] == p)
+        owned = [tuple(x) for x in places if own[tuple(x)]]
+        open_ = [tuple(x) for x in places if reach[tuple(x)] > 0]
+        if not np.isnan(known[p]) or not open_:
+            assert owned == []
+            continue
+        assert len(owned) == 1
+        widest = max(reach[x] for x in open_)
+        first = min(x for x in open_ if reach[x] == widest)  # the first of equals, row-major
+        assert owned[0] == first
