@@ -160,7 +160,8 @@ def _owners(idx, dist, k_nb, known, whole, slot, own):  # pragma: no cover - com
     """``own[q, c]``: pool point ``idx[q, c]`` (c < ``k_nb``), whose ``known`` spacing is
     NaN, has its spacing looked for on query q's list, the list on which it has the widest
     :func:`_reach` (the first of equals): if any list holds all its nearest points, that one
-    does. ``slot``: -1 per pool point (scratch, left as it was)."""
+    does. ``slot``: -1 per pool point (scratch, left as it was; int32 holds the places
+    q * k_nb + c)."""
     m = idx.shape[0]
     touched = np.empty(m * k_nb, dtype=np.int64)
     n = 0
@@ -362,7 +363,7 @@ class LocalShape:
         self.n_pool = len(local)
         self._tree = KDTree(self._local) if self.n_pool >= 2 else None
         self._log_spacing = np.full(self.n_pool, np.nan)
-        self._slot = np.full(self.n_pool, -1, dtype=np.int64)  # scratch of _owners
+        self._slot = np.full(self.n_pool, -1, dtype=np.int32)  # scratch of _owners
 
     def _spacing(self, idx: np.ndarray) -> np.ndarray:
         """log of the distance to the 8th neighbour of pool points ``idx`` (any shape)."""
@@ -393,6 +394,7 @@ class LocalShape:
         k_nb = min(DENSITY_NEIGHBOURS, n)
         k_own = min(DENSITY_K + 1, n)
         ks = np.array([min(k, n) for k in SCALES], np.int64)
+        chunk = min(chunk, (2**31 - 1) // k_nb)  # _owners' places q * k_nb + c in int32
         for lo in range(0, index.size, chunk):
             sel = index[lo : lo + chunk]
             pts = self._query_xyz[sel]

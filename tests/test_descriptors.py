@@ -270,7 +270,7 @@ def test_each_unknown_spacing_is_looked_for_on_one_list_the_widest(seed) -> None
     dist = np.sort(rng.random((m, k)), axis=1)
     dist[: m // 4, -1] = dist[: m // 4, 0]  # lists whose neighbours reach no farther: none own
     known = np.where(rng.random(n_pool) < 0.3, 1.0, np.nan)
-    slot = np.full(n_pool, -1, dtype=np.int64)
+    slot = np.full(n_pool, -1, dtype=np.int32)
     own = np.ones((m, k_nb), dtype=bool)
     _owners(idx, dist, k_nb, known, bool(seed == 3), slot, own)
     assert (slot == -1).all()  # the scratch is left as it was
