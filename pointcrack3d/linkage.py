@@ -134,6 +134,8 @@ def _grow_cells(
             neighbours[c, k] = nb if nb < n_cells and cell_keys[nb] == target else -1
     # The queue: a binary heap of points keyed by (dist, label) with decrease-key; slot holds a
     # point's place in it, -1 never queued, -2 settled. Seeds (all at 0) are settled first.
+    # left: each cell's points to be reached not settled yet (a cell with none is not looked at).
+    left = reach.copy()
     dist = np.full(m, np.inf)
     heap = np.empty(m, dtype=slot.dtype)
     size = 0
@@ -151,6 +153,7 @@ def _grow_cells(
         elif size > 0:
             i = heap[0]
             slot[i] = -2
+            left[cell_of[i]] -= 1
             size -= 1
             if size > 0:
                 _sift_down(heap, slot, dist, label, heap[size], size)
@@ -160,7 +163,7 @@ def _grow_cells(
         xi, yi, zi = xyz[i, 0], xyz[i, 1], xyz[i, 2]
         for k in range(n_off):
             nb = neighbours[cell_of[i], k]
-            if nb < 0:
+            if nb < 0 or left[nb] == 0:
                 continue
             for j in range(cell_start[nb], cell_start[nb] + reach[nb]):
                 dx = xyz[j, 0] - xi
