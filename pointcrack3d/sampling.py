@@ -5,7 +5,8 @@ n cells are occupied, one representative is kept per cell, and the result is pad
 repeats to exactly n; every input point is mapped to the sample that stands for it (its
 "owner"), which is what back-mapping (merge) needs. :func:`random_sample` is the ablation.
 The numba kernels run many cubes at once (:func:`_voxel_batch`), seeded per cube, so the
-result does not depend on the number of threads.
+result does not depend on the number of threads; each cube's points are taken in (x, y, z)
+order, so it does not depend on the order of the points either.
 """
 
 from __future__ import annotations
@@ -268,6 +269,30 @@ def _voxel_core(pts, size, n, seed, sample_out, owner_out):
     return n
 
 
+@numba.njit(cache=True)
+def _lexicographic(pts: np.ndarray) -> np.ndarray:
+    """The order of ``pts`` (m, 3) by x, then y, then z; equal points in their order."""
+    order = np.argsort(pts[:, 2], kind="mergesort")
+    order = order[np.argsort(pts[order, 1], kind="mergesort")]
+    return order[np.argsort(pts[order, 0], kind="mergesort")]
+
+
+@numba.njit(cache=True)
+def _voxel_sorted(pts, size, n, seed, sample_out, owner_out):
+    """:func:`_voxel_core` on ``pts`` taken in :func:`_lexicographic` order, its indices and
+    owners given back in the order of ``pts``: the samples depend on the points, not on the
+    order they come in (only equal points keep theirs)."""
+    order = _lexicographic(pts)
+    sample = np.empty(sample_out.shape[0], np.int64)
+    owner = np.empty(order.shape[0], np.int64)
+    n_real = _voxel_core(pts[order], size, n, seed, sample, owner)
+    for j in range(sample.shape[0]):
+        sample_out[j] = order[sample[j]]
+    for i in range(order.shape[0]):
+        owner_out[order[i]] = owner[i]
+    return n_real
+
+
 @numba.njit(cache=True, parallel=True)
 def _voxel_batch(q, flat, starts, origins, size, n, seeds, samples, owners, n_real):
     """Algorithm 1 on many tiles at once; tile t's members are ``flat[starts[t]:starts[t+1]]``."""
@@ -278,7 +303,7 @@ def _voxel_batch(q, flat, starts, origins, size, n, seeds, samples, owners, n_re
         for i in range(m):
             for k in range(3):
                 pts[i, k] = q[flat[a + i], k] - origins[t, k]
-        n_real[t] = _voxel_core(pts, size, n, seeds[t], samples[t], owners[a : a + m])
+        n_real[t] = _voxel_sorted(pts, size, n, seeds[t], samples[t], owners[a : a + m])
 
 
 def _generator(rng: RngLike) -> np.random.Generator:
@@ -331,7 +356,7 @@ def voxel_sample(
     sample = np.empty(int(n), np.int64)
     owner = np.empty(pts.shape[0], np.int64)
     seed = int(_generator(rng).integers(0, 2**63 - 1))
-    _voxel_core(pts, side, int(n), seed, sample, owner)
+    _voxel_sorted(pts, side, int(n), seed, sample, owner)
     return sample, owner
 
 

@@ -97,8 +97,9 @@ def test_voxel_sample_exactly_n_points_keeps_all():
 def test_voxel_sample_fewer_than_n_pads_with_repeats():
     points = np.random.default_rng(4).uniform(0, 1, (10, 3))
     sample, owner = voxel_sample(points, 32, 0, size=1.0)
-    np.testing.assert_array_equal(sample[:10], np.arange(10))
-    np.testing.assert_array_equal(owner, np.arange(10))
+    # every point its own sample (in x, y, z order), then repeats
+    np.testing.assert_array_equal(sample[:10], np.lexsort(points.T[::-1]))
+    np.testing.assert_array_equal(sample[owner], np.arange(10))
     assert set(sample[10:].tolist()) <= set(range(10))
 
 
@@ -267,8 +268,8 @@ def test_tile_sizes_exact_fewer_and_identical():
     assert sorted(t.sample.tolist()) == list(range(n)) and t.n_real == n
     t = tiles[2.0]
     assert t.n_real == 5 and t.sample.size == n
-    np.testing.assert_array_equal(t.sample[:5], t.members)
-    np.testing.assert_array_equal(t.owner, np.arange(5))
+    np.testing.assert_array_equal(t.sample[:5], t.members[np.lexsort(few.T[::-1])])
+    np.testing.assert_array_equal(t.sample[t.owner], t.members)
     assert set(t.sample.tolist()) == set(range(n, n + 5))
     t = tiles[4.0]
     assert t.n_real == 1 and set(t.sample.tolist()) == {t.members[0]}
@@ -414,3 +415,21 @@ def test_jitter_bounded_and_scaled():
     assert 0.00095 < out.std() < 0.00105
     clipped = jitter(np.zeros((10_000, 3)), 1, sigma=0.01, clip=0.005)
     assert np.isclose(np.abs(clipped).max(), 0.005)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_voxel_samples_do_not_depend_on_the_order_of_the_points(seed) -> None:
+    gen = np.random.default_rng(seed)
+    points = np.round(gen.uniform(0.0, 1.0, (3000, 3)), 2)  # rounded: equal coordinates too
+    perm = gen.permutation(len(points))
+    sample, owner = voxel_sample(points, 256, 7, size=1.0)
+    sample_p, owner_p = voxel_sample(points[perm], 256, 7, size=1.0)
+    np.testing.assert_array_equal(points[perm][sample_p], points[sample])
+    np.testing.assert_array_equal(points[perm][sample_p[owner_p]], points[sample[owner]][perm])
+    config = TileConfig(size=0.5, n_points=64, stride=0.5, min_points=1)
+    tiles = {tuple(t.origin): points[t.sample] for t in iter_tiles(points, config, rng=3)}
+    moved = points[perm]
+    shuffled = {tuple(t.origin): moved[t.sample] for t in iter_tiles(moved, config, rng=3)}
+    assert tiles.keys() == shuffled.keys()
+    for key, pts in tiles.items():
+        np.testing.assert_array_equal(shuffled[key], pts)
