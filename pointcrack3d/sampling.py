@@ -5,8 +5,8 @@ n cells are occupied, one representative is kept per cell, and the result is pad
 repeats to exactly n; every input point is mapped to the sample that stands for it (its
 "owner"), which is what back-mapping (merge) needs. :func:`random_sample` is the ablation.
 The numba kernels run many cubes at once (:func:`_voxel_batch`), seeded per cube, so the
-result does not depend on the number of threads; each cube's points are taken in (x, y, z)
-order, so it does not depend on the order of the points either.
+result does not depend on the number of threads; each cube's points are taken in an order of
+their coordinates' hash, so it does not depend on the order of the points either.
 """
 
 from __future__ import annotations
@@ -269,20 +269,33 @@ def _voxel_core(pts, size, n, seed, sample_out, owner_out):
     return n
 
 
+@numba.njit(cache=True, inline="always")
+def _mix(z):
+    """splitmix64's finaliser of one uint64 (as :func:`mix64`)."""
+    z = z + _GAMMA
+    z = (z ^ (z >> _S30)) * _MIX1
+    z = (z ^ (z >> _S27)) * _MIX2
+    return z ^ (z >> _S31)
+
+
 @numba.njit(cache=True)
-def _lexicographic(pts: np.ndarray) -> np.ndarray:
-    """The order of ``pts`` (m, 3) by x, then y, then z; equal points in their order."""
-    order = np.argsort(pts[:, 2], kind="mergesort")
-    order = order[np.argsort(pts[order, 1], kind="mergesort")]
-    return order[np.argsort(pts[order, 0], kind="mergesort")]
+def _by_hash(pts: np.ndarray) -> np.ndarray:
+    """An order of ``pts`` (m, 3) that depends on the points alone: by a hash of their
+    coordinates' bits, equal points (and, far rarer than a scan has points, equal hashes) in
+    their order."""
+    bits = (pts + 0.0).view(np.uint64)  # + 0.0: -0.0 hashes as 0.0
+    keys = np.empty(pts.shape[0], np.uint64)
+    for i in range(pts.shape[0]):
+        keys[i] = _mix(_mix(_mix(bits[i, 0]) ^ bits[i, 1]) ^ bits[i, 2])
+    return np.argsort(keys, kind="mergesort")
 
 
 @numba.njit(cache=True)
 def _voxel_sorted(pts, size, n, seed, sample_out, owner_out):
-    """:func:`_voxel_core` on ``pts`` taken in :func:`_lexicographic` order, its indices and
-    owners given back in the order of ``pts``: the samples depend on the points, not on the
-    order they come in (only equal points keep theirs)."""
-    order = _lexicographic(pts)
+    """:func:`_voxel_core` on ``pts`` taken in :func:`_by_hash` order, its indices and owners
+    given back in the order of ``pts``: the samples depend on the points, not on the order
+    they come in (only equal points keep theirs)."""
+    order = _by_hash(pts)
     sample = np.empty(sample_out.shape[0], np.int64)
     owner = np.empty(order.shape[0], np.int64)
     n_real = _voxel_core(pts[order], size, n, seed, sample, owner)

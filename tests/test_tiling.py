@@ -97,8 +97,8 @@ def test_voxel_sample_exactly_n_points_keeps_all():
 def test_voxel_sample_fewer_than_n_pads_with_repeats():
     points = np.random.default_rng(4).uniform(0, 1, (10, 3))
     sample, owner = voxel_sample(points, 32, 0, size=1.0)
-    # every point its own sample (in x, y, z order), then repeats
-    np.testing.assert_array_equal(sample[:10], np.lexsort(points.T[::-1]))
+    # every point its own sample (in an order of their own), then repeats
+    assert sorted(sample[:10].tolist()) == list(range(10))
     np.testing.assert_array_equal(sample[owner], np.arange(10))
     assert set(sample[10:].tolist()) <= set(range(10))
 
@@ -268,7 +268,7 @@ def test_tile_sizes_exact_fewer_and_identical():
     assert sorted(t.sample.tolist()) == list(range(n)) and t.n_real == n
     t = tiles[2.0]
     assert t.n_real == 5 and t.sample.size == n
-    np.testing.assert_array_equal(t.sample[:5], t.members[np.lexsort(few.T[::-1])])
+    assert sorted(t.sample[:5].tolist()) == t.members.tolist()
     np.testing.assert_array_equal(t.sample[t.owner], t.members)
     assert set(t.sample.tolist()) == set(range(n, n + 5))
     t = tiles[4.0]
