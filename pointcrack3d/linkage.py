@@ -332,7 +332,10 @@ def grow_clusters(xyz: np.ndarray, labels: np.ndarray, radius: float) -> np.ndar
     Every unlabelled point (-1) that a chain of points with steps of at most ``radius``
     (inclusive) links to a seed takes the label of the seed nearest to it along such chains
     (shortest path length; equal lengths go to the smaller label); points no chain reaches stay
-    -1. Seeds keep their labels, and chains may pass through seeds of any label.
+    -1. Seeds keep their labels, and chains may pass through seeds of any label. Lengths are
+    sums of floats along the chain (Dijkstra's): where two chains' lengths differ by a last-bit
+    rounding only (points on a lattice, as integer-scaled LAS coordinates are), either seed
+    may win.
 
     Args:
         xyz: Coordinates, (M, 3).
