@@ -37,22 +37,30 @@ _S32 = np.uint64(32)
 _INV53 = 1.0 / 9007199254740992.0
 
 
-def mix64(bits: np.ndarray) -> np.ndarray:
-    """splitmix64's finaliser of uint64 ``bits`` (wrapping arithmetic), vectorised."""
-    with np.errstate(over="ignore"):
-        z = bits + _GAMMA
-        z = (z ^ (z >> _S30)) * _MIX1
-        z = (z ^ (z >> _S27)) * _MIX2
-        return z ^ (z >> _S31)
+@numba.njit(cache=True, inline="always")
+def _mix(z):
+    """splitmix64's finaliser of one uint64 (wrapping arithmetic)."""
+    z = z + _GAMMA
+    z = (z ^ (z >> _S30)) * _MIX1
+    z = (z ^ (z >> _S27)) * _MIX2
+    return z ^ (z >> _S31)
+
+
+@numba.njit(cache=True)
+def row_hashes(bits: np.ndarray, seed: np.uint64) -> np.ndarray:  # pragma: no cover - compiled
+    """(m,) uint64 hash of each row of (m, 3) uint64 ``bits`` (coordinates' or indices' bit
+    patterns), chained through :func:`_mix` from ``seed``."""
+    out = np.empty(bits.shape[0], np.uint64)
+    for i in range(bits.shape[0]):
+        out[i] = _mix(_mix(_mix(seed ^ bits[i, 0]) ^ bits[i, 1]) ^ bits[i, 2])
+    return out
 
 
 @numba.njit(cache=True)
 def _next_u64(state: np.ndarray) -> np.uint64:
+    z = _mix(state[0])
     state[0] = state[0] + _GAMMA
-    z = state[0]
-    z = (z ^ (z >> _S30)) * _MIX1
-    z = (z ^ (z >> _S27)) * _MIX2
-    return z ^ (z >> _S31)
+    return z
 
 
 @numba.njit(cache=True)
@@ -269,25 +277,13 @@ def _voxel_core(pts, size, n, seed, sample_out, owner_out):
     return n
 
 
-@numba.njit(cache=True, inline="always")
-def _mix(z):
-    """splitmix64's finaliser of one uint64 (as :func:`mix64`)."""
-    z = z + _GAMMA
-    z = (z ^ (z >> _S30)) * _MIX1
-    z = (z ^ (z >> _S27)) * _MIX2
-    return z ^ (z >> _S31)
-
-
 @numba.njit(cache=True)
 def _by_hash(pts: np.ndarray) -> np.ndarray:
     """An order of ``pts`` (m, 3) that depends on the points alone: by a hash of their
     coordinates' bits, equal points (and, far rarer than a scan has points, equal hashes) in
     their order."""
     bits = (pts + 0.0).view(np.uint64)  # + 0.0: -0.0 hashes as 0.0
-    keys = np.empty(pts.shape[0], np.uint64)
-    for i in range(pts.shape[0]):
-        keys[i] = _mix(_mix(_mix(bits[i, 0]) ^ bits[i, 1]) ^ bits[i, 2])
-    return np.argsort(keys, kind="mergesort")
+    return np.argsort(row_hashes(bits, np.uint64(0)), kind="mergesort")
 
 
 @numba.njit(cache=True)

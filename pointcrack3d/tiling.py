@@ -32,8 +32,8 @@ from pointcrack3d.sampling import (  # noqa: F401 (voxel_sample, random_sample: 
     RngLike,
     _generator,
     _voxel_batch,
-    mix64,
     random_sample,
+    row_hashes,
     voxel_sample,
 )
 
@@ -187,9 +187,8 @@ def iter_tiles(
 
 def cube_seed_values(seed: int, cube: np.ndarray) -> np.ndarray:
     """(T,) int64 seeds of cubes (T, 3) on the grid: a hash of ``seed`` and the index."""
-    with np.errstate(over="ignore"):
-        bits = cube.astype(np.int64).view(np.uint64)
-        h = mix64(mix64(mix64(np.uint64(seed) ^ bits[:, 0]) ^ bits[:, 1]) ^ bits[:, 2])
+    bits = np.ascontiguousarray(cube, dtype=np.int64).view(np.uint64)
+    h = row_hashes(bits, np.uint64(seed))
     return (h >> np.uint64(1)).astype(np.int64)
 
 
