@@ -46,7 +46,7 @@ import numpy as np
 from pointcrack3d.bounds import bounds
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.errors import BadInputError, ConfigError
-from pointcrack3d.sampling import row_hashes
+from pointcrack3d.sampling import coordinate_hashes
 
 __all__ = [
     "CONTRAST_FEATURES",
@@ -305,7 +305,7 @@ def thin_to_spacing(
     # Cube indices per axis, compared as rows: no combined key to overflow on a wide survey.
     origin = bounds(xyz)[0] if origin is None else np.asarray(origin, np.float64)
     cell = np.floor((xyz - origin) / spacing).astype(np.int64)
-    h = row_hashes((xyz + 0.0).view(np.uint64), np.uint64(0))  # + 0.0: -0.0 hashes as 0.0
+    h = coordinate_hashes(xyz)
     order = np.lexsort((np.arange(len(xyz)), h, cell[:, 2], cell[:, 1], cell[:, 0]))
     first = np.ones(order.size, bool)
     first[1:] = False

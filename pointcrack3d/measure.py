@@ -45,6 +45,10 @@ The crack points are taken to be the points inside the crack's opening. For each
    vertical one).
 
 ``mean_prob`` is the mean crack probability of the crack's points (NaN without ``probs``).
+
+The crack and surface points are taken in the order of a hash of their coordinates, and the
+planes' subset of a large surface is chosen by that hash: the rows depend on the points, not
+on the order they come in.
 """
 
 from __future__ import annotations
@@ -67,6 +71,7 @@ from pointcrack3d.errors import BadInputError, OutputExistsError
 from pointcrack3d.io.atomic import atomic_path, write_csv
 from pointcrack3d.linkage import _check_xyz
 from pointcrack3d.opening import trace_2d
+from pointcrack3d.sampling import coordinate_hashes
 from pointcrack3d.skeleton import pca_axes, simplify
 
 __all__ = ["CrackMeasure", "measure_cracks", "write_crack_table"]
@@ -75,11 +80,13 @@ __all__ = ["CrackMeasure", "measure_cracks", "write_crack_table"]
 SURFACE_RADIUS = 0.15
 
 
-#: At most this many surface points (a seeded random subset) are used for the planes.
+#: About this many surface points at most (a pseudo-random subset: those whose coordinates'
+#: hash lies below a bound) are used for the planes.
 MAX_SURFACE = 200_000
 
 
-#: Crack points (evenly spaced in input order) whose surface neighbourhoods make the plane.
+#: Crack points (evenly spaced in the order of their coordinates' hash) whose surface
+#: neighbourhoods make the plane.
 PLANE_PROBES = 64
 
 
@@ -270,8 +277,11 @@ class _Surroundings:
         """The surroundings of every crack of a whole scan."""
         env = cls(lip_reach)
         cracked = np.flatnonzero(crack_ids != 0)
+        keys = coordinate_hashes(surface_xyz)
+        order = np.argsort(keys, kind="stable")  # the order of the points does not matter
+        surface_xyz, keys = surface_xyz[order], keys[order]
         env.set_lips(surface_xyz, xyz[cracked], crack_ids[cracked])
-        env.set_planes(plane_points(surface_xyz, len(surface_xyz)))
+        env.set_planes(plane_points(surface_xyz, keys))
         return env
 
     def set_lips(
@@ -297,7 +307,7 @@ class _Surroundings:
             self.lip_id[len(surface_xyz) :] = crack_ids
 
     def set_planes(self, plane_xyz: np.ndarray) -> None:
-        """The tree for the planes, of :func:`plane_points`."""
+        """The tree for the planes, of :func:`plane_points` (in the order of their hash)."""
         self.tree = None
         if plane_xyz.shape[0] >= 3:
             self.origin = plane_xyz.mean(axis=0)
@@ -396,18 +406,20 @@ class _Lift:
         return self.centroid + trace @ self.in_plane.T + np.outer(up, self.normal)
 
 
-def plane_choice(n_surface: int) -> np.ndarray | None:
-    """Positions (sorted) of the surface points the planes use when there are more than
-    :data:`MAX_SURFACE` (a seeded choice); None: all of them."""
+def plane_bound(n_surface: int) -> np.uint64 | None:
+    """The hash (:func:`coordinate_hashes`) below which one of ``n_surface`` surface points is
+    used for the planes, when there are more than :data:`MAX_SURFACE`: about that many are
+    (each point with chance MAX_SURFACE / n_surface, the same points whatever their order);
+    None: all of them."""
     if n_surface <= MAX_SURFACE:  # a plane needs hundreds of points, not millions
         return None
-    return np.sort(np.random.default_rng(0).choice(n_surface, MAX_SURFACE, replace=False))
+    return np.uint64((MAX_SURFACE << 64) // n_surface)
 
 
-def plane_points(surface_xyz: np.ndarray, n_surface: int) -> np.ndarray:
-    """The surface points the planes use, of :func:`plane_choice`."""
-    keep = plane_choice(n_surface)
-    return surface_xyz if keep is None else surface_xyz[keep]
+def plane_points(surface_xyz: np.ndarray, keys: np.ndarray) -> np.ndarray:
+    """The surface points the planes use, of :func:`plane_bound`; ``keys``: their hashes."""
+    bound = plane_bound(len(surface_xyz))
+    return surface_xyz if bound is None else surface_xyz[keys < bound]
 
 
 def _measure_one(
@@ -488,6 +500,12 @@ def measure_cracks(
             raise BadInputError(None, f"probs must have shape ({n},), got {probs.shape}")
     if not (math.isfinite(lip_reach) and lip_reach >= 0):
         raise BadInputError(None, f"lip_reach must be >= 0 metres, got {lip_reach!r}")
+    # The crack points in the order of their coordinates' hash (and the surface, in
+    # _Surroundings.of): the rows do not depend on the order the points come in.
+    cracked = np.flatnonzero(crack_ids != 0)
+    cracked = cracked[np.argsort(coordinate_hashes(xyz[cracked]), kind="stable")]
+    xyz, crack_ids = xyz[cracked], crack_ids[cracked]
+    probs = None if probs is None else probs[cracked]
     env = None
     if surface_xyz is not None:
         surface_xyz = _check_xyz(surface_xyz, "surface_xyz")
@@ -502,7 +520,8 @@ def measure_cracks(
 
 
 def crack_runs(crack_ids: np.ndarray) -> list[tuple[int, np.ndarray]]:
-    """(id, indices of its points) of each crack id but 0, in increasing id order."""
+    """(id, indices of its points, in their order) of each crack id but 0, in increasing id
+    order."""
     cracked = np.flatnonzero(crack_ids != 0)  # most points are no crack's: not sorted
     if not cracked.size:
         return []

@@ -56,6 +56,14 @@ def row_hashes(bits: np.ndarray, seed: np.uint64) -> np.ndarray:  # pragma: no c
     return out
 
 
+def coordinate_hashes(xyz: np.ndarray, seed: int = 0) -> np.ndarray:
+    """(m,) uint64 :func:`row_hashes` of the points' (m, 3) coordinates (float64 bits; -0.0
+    hashes as 0.0): a pseudo-random key per point that depends on where it lies, not on the
+    order the points come in."""
+    bits = (np.ascontiguousarray(xyz, dtype=np.float64) + 0.0).view(np.uint64)
+    return row_hashes(bits.reshape(-1, 3), np.uint64(seed))
+
+
 @numba.njit(cache=True)
 def _next_u64(state: np.ndarray) -> np.uint64:
     z = _mix(state[0])

@@ -566,7 +566,7 @@ def detect_file(
 
 class _SurfaceStore:
     """The surface points near the cracks, in files of a folder by cells of :attr:`CELL`
-    metres, each with its place in scan order (its ordinal)."""
+    metres, each with the hash of its coordinates (its key, by which they are ordered)."""
 
     CELL = 1.0
     KEEP = 4  # cells held in memory at once
@@ -582,15 +582,17 @@ class _SurfaceStore:
         return self.folder / f"surface_{key[0]}_{key[1]}_{key[2]}.{what}"
 
     def add(self, xyz: np.ndarray) -> None:
-        """Append surface points, in scan order."""
+        """Add surface points."""
+        from pointcrack3d.sampling import coordinate_hashes
+
         if not len(xyz):
             return
-        ordinal = self.count + np.arange(len(xyz), dtype=np.int64)
+        hashes = coordinate_hashes(xyz)
         self.count += len(xyz)
         self.low = np.minimum(self.low, xyz.min(axis=0))
         for key, part in _by_key(np.floor(xyz / self.CELL).astype(np.int64)):
             self.cells.add(key)
-            append_raw(self._path(key, "ord"), ordinal[part])
+            append_raw(self._path(key, "key"), hashes[part])
             append_raw(self._path(key, "xyz"), xyz[part])
 
     def _load(self, key: tuple) -> tuple[np.ndarray, np.ndarray]:
@@ -599,38 +601,38 @@ class _SurfaceStore:
                 if len(self._cache) >= self.KEEP:
                     self._cache.pop(next(iter(self._cache)))
                 self._cache[key] = (
-                    np.fromfile(self._path(key, "ord"), dtype=np.int64),
+                    np.fromfile(self._path(key, "key"), dtype=np.uint64),
                     np.fromfile(self._path(key, "xyz"), dtype=np.float64).reshape(-1, 3),
                 )
             return self._cache[key]
 
     def box(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        """The points within ``[lo, hi]``, in scan order."""
+        """The points within ``[lo, hi]``, in the order of their keys."""
         k0 = np.floor(lo / self.CELL).astype(np.int64)
         k1 = np.floor(hi / self.CELL).astype(np.int64)
-        ords, pts = [], []
+        hashes, pts = [], []
         for key in self.cells:
             if all(k0[a] <= key[a] <= k1[a] for a in range(3)):
                 o, p = self._load(key)
                 inside = ((p >= lo) & (p <= hi)).all(axis=1)
-                ords.append(o[inside])
+                hashes.append(o[inside])
                 pts.append(p[inside])
-        if not ords:
+        if not hashes:
             return np.zeros((0, 3))
-        order = np.argsort(np.concatenate(ords), kind="stable")
+        order = np.argsort(np.concatenate(hashes), kind="stable")
         return np.concatenate(pts)[order]
 
-    def take(self, ordinals: np.ndarray | None) -> np.ndarray:
-        """The points at ``ordinals`` (sorted; None: all), in scan order."""
-        ords, pts = [], []
+    def take(self, bound: np.uint64 | None) -> np.ndarray:
+        """The points whose keys lie below ``bound`` (None: all), in the order of their keys."""
+        hashes, pts = [], []
         for key in sorted(self.cells):
-            o = np.fromfile(self._path(key, "ord"), dtype=np.int64)
-            keep = np.ones(o.size, bool) if ordinals is None else np.isin(o, ordinals)
-            ords.append(o[keep])
+            o = np.fromfile(self._path(key, "key"), dtype=np.uint64)
+            keep = np.ones(o.size, bool) if bound is None else o < bound
+            hashes.append(o[keep])
             pts.append(np.fromfile(self._path(key, "xyz"), dtype=np.float64).reshape(-1, 3)[keep])
-        if not ords:
+        if not hashes:
             return np.zeros((0, 3))
-        order = np.argsort(np.concatenate(ords), kind="stable")
+        order = np.argsort(np.concatenate(hashes), kind="stable")
         return np.concatenate(pts)[order]
 
 
@@ -641,7 +643,7 @@ def measure_by_region(
     store: _SurfaceStore,
     threads: int | None = None,
 ) -> list:
-    """:func:`~pointcrack3d.measure.measure_cracks` of the crack points (in scan order) with the
+    """:func:`~pointcrack3d.measure.measure_cracks` of the crack points with the
     surface of ``store``, each crack with only the surface and crack points around it: the
     same rows, in memory that holds one crack's surroundings per thread (``threads``: None =
     one per core), not the whole surface."""
@@ -653,16 +655,19 @@ def measure_by_region(
         _Surroundings,
         crack_runs,
         map_cracks,
-        plane_choice,
+        plane_bound,
     )
+    from pointcrack3d.sampling import coordinate_hashes
 
-    cracked = crack_ids > 0
+    cracked = np.flatnonzero(crack_ids > 0)
+    # in the order of their coordinates' hash, as measure_cracks takes them
+    cracked = cracked[np.argsort(coordinate_hashes(cand_xyz[cracked]), kind="stable")]
     cx, cid = cand_xyz[cracked], crack_ids[cracked]
     cp = np.asarray(cand_prob[cracked], dtype=np.float64)
     if not cx.shape[0]:
         return []
     env = _Surroundings(LIP_REACH)
-    env.set_planes(store.take(plane_choice(store.count)))
+    env.set_planes(store.take(plane_bound(store.count)))
     low = np.minimum(store.low, cx.min(axis=0))
     margin = (math.ceil(LIP_REACH * math.sqrt(2.0) / LIP_CELL) + 1) * LIP_CELL
     by_cell = dict(_by_key(np.floor(cx / store.CELL).astype(np.int64)))

@@ -531,6 +531,30 @@ def test_lip_candidates_in_a_box_are_those_whose_projections_lie_in_it():
         np.testing.assert_array_equal(surface, env.lip_id[near][box] == 0)
 
 
+def test_rows_do_not_depend_on_the_order_of_the_points(monkeypatch):
+    import pointcrack3d.measure as measure
+
+    monkeypatch.setattr(measure, "MAX_SURFACE", 1000)  # the planes take a subset of 3000
+    rng = np.random.default_rng(7)
+    parts = [on_plane(strip_2d(rng.uniform(0.2, 0.6), rng.uniform(0.01, 0.05), 30.0, seed=k),
+                      *VERTICAL) + [0, 1.5 * k, 0] for k in range(4)]  # fmt: skip
+    surface = rng.uniform(-0.5, 6.0, (3000, 3)) * [0.0, 1.0, 1.0]
+    surface[:, 0] = rng.normal(0.0, 0.01, 3000)  # a rough wall: the planes' subset matters
+    xyz = np.vstack([*parts, surface])
+    ids = np.concatenate([np.full(len(p), k + 1) for k, p in enumerate(parts)] + [np.zeros(3000)])
+    probs = rng.uniform(0.5, 1.0, len(xyz))
+    want = measure_cracks(xyz, ids, probs, surface_xyz=surface)
+    for seed in range(3):
+        shuffle, again = np.random.default_rng(seed).permutation(len(xyz)), rng.permutation(3000)
+        rows = measure_cracks(
+            xyz[shuffle], ids[shuffle], probs[shuffle], surface_xyz=surface[again]
+        )
+        assert rows == want
+        for a, b in zip(rows, want, strict=True):
+            for ta, tb in zip(a.traces, b.traces, strict=True):
+                np.testing.assert_array_equal(ta, tb)
+
+
 def test_crack_runs_are_each_crack_s_points_in_scan_order():
     from pointcrack3d.measure import crack_runs
 

@@ -135,6 +135,23 @@ def test_cracks_measured_in_threads_or_one_by_one_are_the_same(tmp_path, shipped
     assert serial.cracks == threaded.cracks
 
 
+def test_the_crack_table_does_not_depend_on_the_order_of_the_points(tmp_path, shipped,
+                                                                     monkeypatch):  # fmt: skip
+    from pointcrack3d import measure
+    from pointcrack3d.synth import make_scene
+
+    monkeypatch.setattr(measure, "MAX_SURFACE", 500)  # the planes take a subset of the surface
+    cloud = make_scene("tiny", seed=5).cloud
+    perm = np.random.default_rng(0).permutation(len(cloud.xyz))
+    a, got_a = _blocks(write_cloud(cloud, tmp_path / "a.ply"), shipped, tmp_path / "a", 0.5)
+    b, got_b = _blocks(write_cloud(cloud.subset(perm), tmp_path / "b.ply"), shipped,
+                       tmp_path / "b", 0.5)  # fmt: skip
+    assert len(a.cracks) >= 2
+    np.testing.assert_array_equal(got_b.fields["crack_prob"], got_a.fields["crack_prob"][perm])
+    np.testing.assert_array_equal(got_b.fields["crack_id"], got_a.fields["crack_id"][perm])
+    assert b.cracks == a.cracks
+
+
 def test_blocks_keep_points_with_nan_coordinates(tmp_path):
     bundle, cloud = _dark_bundle(), _plane_with_line()
     cloud.xyz[::97] = np.nan
