@@ -99,6 +99,10 @@ LIP_REACH = 0.2
 SURFACE_REACH = 0.3
 
 
+#: Side in metres of the cells by which the crack points are put in order (:func:`point_order`).
+ORDER_CELL = 0.05
+
+
 #: Crack points whose median height off the plane gives a trace vertex's.
 LIFT_NEIGHBOURS = 8
 #: Trace vertices are kept where the trace departs by more than this share of the crack points'
@@ -277,11 +281,8 @@ class _Surroundings:
         """The surroundings of every crack of a whole scan."""
         env = cls(lip_reach)
         cracked = np.flatnonzero(crack_ids != 0)
-        keys = coordinate_hashes(surface_xyz)
-        order = np.argsort(keys, kind="stable")  # the order of the points does not matter
-        surface_xyz, keys = surface_xyz[order], keys[order]
         env.set_lips(surface_xyz, xyz[cracked], crack_ids[cracked])
-        env.set_planes(plane_points(surface_xyz, keys))
+        env.set_planes(plane_points(surface_xyz, coordinate_hashes(surface_xyz)))
         return env
 
     def set_lips(
@@ -307,7 +308,7 @@ class _Surroundings:
             self.lip_id[len(surface_xyz) :] = crack_ids
 
     def set_planes(self, plane_xyz: np.ndarray) -> None:
-        """The tree for the planes, of :func:`plane_points` (in the order of their hash)."""
+        """The tree for the planes, of :func:`plane_points` (in the order of their hashes)."""
         self.tree = None
         if plane_xyz.shape[0] >= 3:
             self.origin = plane_xyz.mean(axis=0)
@@ -356,9 +357,9 @@ class Around:
     def __len__(self) -> int:
         return self.n
 
-    def within(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def within(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Projections (m, 2) of the candidates whose projections lie in [``lo``, ``hi``],
-        in scan order, and which of them are the surface's."""
+        which of them are the surface's, and their hashes (:func:`coordinate_hashes`)."""
         env, (centroid, normal, in_plane) = self.env, self.frame
         keep = self.near[_in_plane_box(env.lip_xyz, env.lip_id, self.near, self.cid, centroid,
                                        np.ascontiguousarray(in_plane), lo - self.MARGIN,
@@ -367,7 +368,8 @@ class Around:
         xy = (rel - np.outer(rel @ normal, normal)) @ in_plane
         x, y = xy[:, 0], xy[:, 1]
         inside = (x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1])
-        return xy[inside], env.lip_id[keep[inside]] == 0
+        keep = keep[inside]
+        return xy[inside], env.lip_id[keep] == 0, coordinate_hashes(env.lip_xyz, keep)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -406,6 +408,18 @@ class _Lift:
         return self.centroid + trace @ self.in_plane.T + np.outer(up, self.normal)
 
 
+def point_order(xyz: np.ndarray) -> np.ndarray:
+    """An order of the points ``xyz`` (n, 3) that depends on the points alone, not on the
+    order they come in: by cells of :data:`ORDER_CELL` metres (x, then y, then z; nearby
+    points stay near each other, which the trees and grids of the measurement want) and
+    within a cell by the points' hashes (:func:`coordinate_hashes`; equal points in their
+    order)."""
+    if not len(xyz):
+        return np.zeros(0, np.int64)
+    cell = np.floor((xyz - bounds(xyz)[0]) / ORDER_CELL).astype(np.int64)
+    return np.lexsort((coordinate_hashes(xyz), cell[:, 2], cell[:, 1], cell[:, 0]))
+
+
 def plane_bound(n_surface: int) -> np.uint64 | None:
     """The hash (:func:`coordinate_hashes`) below which one of ``n_surface`` surface points is
     used for the planes, when there are more than :data:`MAX_SURFACE`: about that many are
@@ -417,9 +431,13 @@ def plane_bound(n_surface: int) -> np.uint64 | None:
 
 
 def plane_points(surface_xyz: np.ndarray, keys: np.ndarray) -> np.ndarray:
-    """The surface points the planes use, of :func:`plane_bound`; ``keys``: their hashes."""
+    """The surface points the planes use, of :func:`plane_bound` (``keys``: the points'
+    hashes), in the order of their hashes."""
     bound = plane_bound(len(surface_xyz))
-    return surface_xyz if bound is None else surface_xyz[keys < bound]
+    if bound is None:
+        return surface_xyz[np.argsort(keys, kind="stable")]
+    keep = np.flatnonzero(keys < bound)
+    return surface_xyz[keep[np.argsort(keys[keep], kind="stable")]]
 
 
 def _measure_one(
@@ -503,7 +521,7 @@ def measure_cracks(
     # The crack points in the order of their coordinates' hash (and the surface, in
     # _Surroundings.of): the rows do not depend on the order the points come in.
     cracked = np.flatnonzero(crack_ids != 0)
-    cracked = cracked[np.argsort(coordinate_hashes(xyz[cracked]), kind="stable")]
+    cracked = cracked[point_order(xyz[cracked])]
     xyz, crack_ids = xyz[cracked], crack_ids[cracked]
     probs = None if probs is None else probs[cracked]
     env = None

@@ -26,6 +26,10 @@ __all__ = ["Traces", "trace_2d"]
 GRID_SPAN = 1024
 
 
+#: Surface points around a crack (about) whose nearest neighbours give its spacing.
+SPACING_PROBES = 2000
+
+
 #: An unseen stretch counts at a station only where the UNSEEN_RUN stations on either side
 #: (about a point spacing apart) see one as well.
 UNSEEN_RUN = 4
@@ -277,14 +281,18 @@ def _lips(q: np.ndarray, around: Around, shift: np.ndarray, delta: float) -> _Li
     around it that a look can reach (in the crack's box widened by the reach)."""
     reach = around.reach
     lo, hi = q.min(axis=0) - reach - delta, q.max(axis=0) + reach + delta
-    xy, surface = around.within(lo, hi)
+    xy, surface, keys = around.within(lo, hi)
     is_lip = np.concatenate([np.zeros(len(q), dtype=bool), surface])
     both = np.vstack([q, xy])
     both -= shift
     grid = _Grid(both, 0.75 * delta)
-    # The surface's own spacing (from up to 2000 of its points): a look must not slip between
-    # surface points sparser than delta.
-    probe = np.flatnonzero(is_lip)[:: max(1, int(is_lip.sum()) // 2000)]
+    # The surface's own spacing (from about SPACING_PROBES of its points, those whose hashes
+    # are lowest, whatever the points' order): a look must not slip between surface points
+    # sparser than delta.
+    lips = np.flatnonzero(surface)
+    if lips.size > SPACING_PROBES:
+        lips = lips[keys[lips] < np.uint64((SPACING_PROBES << 64) // lips.size)]
+    probe = len(q) + lips
     gap = float(np.median(_nearest_other(*grid.cells(), grid.where[probe]))) if probe.size else 0.0
     spacing = max(delta, gap)
     if spacing > delta:

@@ -35,6 +35,7 @@ _S30 = np.uint64(30)
 _S31 = np.uint64(31)
 _S32 = np.uint64(32)
 _INV53 = 1.0 / 9007199254740992.0
+_NEG_ZERO = np.uint64(1 << 63)  # the bits of -0.0
 
 
 @numba.njit(cache=True, inline="always")
@@ -56,12 +57,40 @@ def row_hashes(bits: np.ndarray, seed: np.uint64) -> np.ndarray:  # pragma: no c
     return out
 
 
-def coordinate_hashes(xyz: np.ndarray, seed: int = 0) -> np.ndarray:
+@numba.njit(cache=True, nogil=True, inline="always")
+def _point_hash(bits, r, seed):  # pragma: no cover - compiled
+    """:func:`row_hashes` of row ``r`` of (n, 3) float64 coordinates' ``bits``, -0.0 as 0.0."""
+    h = seed
+    for d in range(3):
+        b = bits[r, d]
+        h = _mix(h ^ (np.uint64(0) if b == _NEG_ZERO else b))
+    return h
+
+
+@numba.njit(cache=True, nogil=True)
+def _hashes_at(bits, rows, seed):  # pragma: no cover - compiled
+    out = np.empty(rows.shape[0], np.uint64)
+    for k in range(rows.shape[0]):
+        out[k] = _point_hash(bits, rows[k], seed)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _hashes_all(bits, seed):  # pragma: no cover - compiled
+    out = np.empty(bits.shape[0], np.uint64)
+    for r in range(bits.shape[0]):
+        out[r] = _point_hash(bits, r, seed)
+    return out
+
+
+def coordinate_hashes(xyz: np.ndarray, rows: np.ndarray | None = None, seed: int = 0) -> np.ndarray:
     """(m,) uint64 :func:`row_hashes` of the points' (m, 3) coordinates (float64 bits; -0.0
-    hashes as 0.0): a pseudo-random key per point that depends on where it lies, not on the
-    order the points come in."""
-    bits = (np.ascontiguousarray(xyz, dtype=np.float64) + 0.0).view(np.uint64)
-    return row_hashes(bits.reshape(-1, 3), np.uint64(seed))
+    hashes as 0.0), or of their rows ``rows`` only: a pseudo-random key per point that depends
+    on where it lies, not on the order the points come in."""
+    bits = np.ascontiguousarray(xyz, dtype=np.float64).reshape(-1, 3).view(np.uint64)
+    if rows is None:
+        return _hashes_all(bits, np.uint64(seed))
+    return _hashes_at(bits, np.asarray(rows, dtype=np.int64), np.uint64(seed))
 
 
 @numba.njit(cache=True)

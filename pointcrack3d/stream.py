@@ -575,7 +575,7 @@ class _SurfaceStore:
         self.folder, self.count = folder, 0
         self.low = np.full(3, np.inf)
         self.cells: set[tuple] = set()
-        self._cache: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+        self._cache: dict[tuple, np.ndarray] = {}
         self._lock = threading.Lock()  # cracks are measured in threads
 
     def _path(self, key: tuple, what: str) -> Path:
@@ -595,32 +595,24 @@ class _SurfaceStore:
             append_raw(self._path(key, "key"), hashes[part])
             append_raw(self._path(key, "xyz"), xyz[part])
 
-    def _load(self, key: tuple) -> tuple[np.ndarray, np.ndarray]:
+    def _load(self, key: tuple) -> np.ndarray:
         with self._lock:
             if key not in self._cache:
                 if len(self._cache) >= self.KEEP:
                     self._cache.pop(next(iter(self._cache)))
-                self._cache[key] = (
-                    np.fromfile(self._path(key, "key"), dtype=np.uint64),
-                    np.fromfile(self._path(key, "xyz"), dtype=np.float64).reshape(-1, 3),
-                )
+                self._cache[key] = np.fromfile(self._path(key, "xyz"), np.float64).reshape(-1, 3)
             return self._cache[key]
 
     def box(self, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
-        """The points within ``[lo, hi]``, in the order of their keys."""
+        """The points within ``[lo, hi]``, in no set order (the lips do not depend on it)."""
         k0 = np.floor(lo / self.CELL).astype(np.int64)
         k1 = np.floor(hi / self.CELL).astype(np.int64)
-        hashes, pts = [], []
-        for key in self.cells:
+        pts = []
+        for key in sorted(self.cells):
             if all(k0[a] <= key[a] <= k1[a] for a in range(3)):
-                o, p = self._load(key)
-                inside = ((p >= lo) & (p <= hi)).all(axis=1)
-                hashes.append(o[inside])
-                pts.append(p[inside])
-        if not hashes:
-            return np.zeros((0, 3))
-        order = np.argsort(np.concatenate(hashes), kind="stable")
-        return np.concatenate(pts)[order]
+                p = self._load(key)
+                pts.append(p[((p >= lo) & (p <= hi)).all(axis=1)])
+        return np.concatenate(pts) if pts else np.zeros((0, 3))
 
     def take(self, bound: np.uint64 | None) -> np.ndarray:
         """The points whose keys lie below ``bound`` (None: all), in the order of their keys."""
@@ -656,12 +648,11 @@ def measure_by_region(
         crack_runs,
         map_cracks,
         plane_bound,
+        point_order,
     )
-    from pointcrack3d.sampling import coordinate_hashes
 
     cracked = np.flatnonzero(crack_ids > 0)
-    # in the order of their coordinates' hash, as measure_cracks takes them
-    cracked = cracked[np.argsort(coordinate_hashes(cand_xyz[cracked]), kind="stable")]
+    cracked = cracked[point_order(cand_xyz[cracked])]  # as measure_cracks takes them
     cx, cid = cand_xyz[cracked], crack_ids[cracked]
     cp = np.asarray(cand_prob[cracked], dtype=np.float64)
     if not cx.shape[0]:

@@ -520,7 +520,7 @@ def test_lip_candidates_in_a_box_are_those_whose_projections_lie_in_it():
         q = (pts - centroid) @ in_plane
         around = env.around(cid, pts, q, (centroid, normal, in_plane))
         lo, hi = q.min(axis=0) - 0.05 * trial, q.max(axis=0) - 0.01 * trial
-        xy, surface = around.within(lo, hi)
+        xy, surface, _ = around.within(lo, hi)
         # every candidate but the crack's own, projected as the lips are, then boxed
         near = around.near[env.lip_id[around.near] != cid]
         assert len(around) == near.size
