@@ -46,9 +46,10 @@ The crack points are taken to be the points inside the crack's opening. For each
 
 ``mean_prob`` is the mean crack probability of the crack's points (NaN without ``probs``).
 
-The crack and surface points are taken in the order of a hash of their coordinates, and the
-planes' subset of a large surface is chosen by that hash: the rows depend on the points, not
-on the order they come in.
+The crack points are taken in an order of their own (:func:`point_order`), the surface points
+that the planes and the surface's spacing use are chosen by a hash of their coordinates, and
+the lips are minima over the surface points: the rows depend on the points, not on the order
+they come in.
 """
 
 from __future__ import annotations
