@@ -81,13 +81,13 @@ __all__ = ["CrackMeasure", "measure_cracks", "write_crack_table"]
 SURFACE_RADIUS = 0.15
 
 
-#: About this many surface points at most (a pseudo-random subset: those whose coordinates'
-#: hash lies below a bound) are used for the planes.
+#: About this many surface points (a pseudo-random subset: those whose coordinates' hash lies
+#: below a bound) are used for the planes when there are more.
 MAX_SURFACE = 200_000
 
 
-#: Crack points (evenly spaced in the order of their coordinates' hash) whose surface
-#: neighbourhoods make the plane.
+#: Crack points (evenly spaced in :func:`point_order`) whose surface neighbourhoods make the
+#: plane.
 PLANE_PROBES = 64
 
 
@@ -267,7 +267,7 @@ def _counting_order(keys, n_keys):  # pragma: no cover - compiled
 
 
 class _Surroundings:
-    """The surface points around the cracks: a tree of (up to :data:`MAX_SURFACE` of) them for
+    """The surface points around the cracks: a tree of (about :data:`MAX_SURFACE` of) them for
     the planes, and cells of the surface and crack points for the lips (module docstring)."""
 
     def __init__(self, lip_reach: float) -> None:
@@ -294,7 +294,9 @@ class _Surroundings:
         low: np.ndarray | None = None,
         any_surface: bool | None = None,
     ) -> None:
-        """The cells for the lips: of ``surface_xyz`` and the crack points (in scan order);
+        """The cells for the lips: of ``surface_xyz`` (in any order: the lips are the nearest
+        points, ties going to the crack's own points, which come first in a look-up, then the
+        surface's, then the other cracks') and the crack points (in :func:`point_order`);
         ``low`` and ``any_surface`` of the whole scan when these are the part around a crack."""
         self.cells = None
         any_surface = surface_xyz.shape[0] > 0 if any_surface is None else any_surface
@@ -473,7 +475,7 @@ def _measure_one(
         width_max_m=float(traces.widths.max()),
         trend_deg=float(trend),
         plunge_deg=float(plunge),
-        mean_prob=float(probs.mean()) if probs is not None else math.nan,
+        mean_prob=math.fsum(probs) / len(probs) if probs is not None else math.nan,
         traces=tuple(
             lift(simplify(t, TRACE_TOLERANCE * spacing)) for t in (traces.main, *traces.branches)
         ),
@@ -519,7 +521,7 @@ def measure_cracks(
             raise BadInputError(None, f"probs must have shape ({n},), got {probs.shape}")
     if not (math.isfinite(lip_reach) and lip_reach >= 0):
         raise BadInputError(None, f"lip_reach must be >= 0 metres, got {lip_reach!r}")
-    # The crack points in the order of their coordinates' hash (and the surface, in
+    # The crack points in point_order (the surface's planes' sample in hash order, in
     # _Surroundings.of): the rows do not depend on the order the points come in.
     cracked = np.flatnonzero(crack_ids != 0)
     cracked = cracked[point_order(xyz[cracked])]

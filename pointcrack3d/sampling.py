@@ -87,7 +87,10 @@ def coordinate_hashes(xyz: np.ndarray, rows: np.ndarray | None = None, seed: int
     """(m,) uint64 :func:`row_hashes` of the points' (m, 3) coordinates (float64 bits; -0.0
     hashes as 0.0), or of their rows ``rows`` only: a pseudo-random key per point that depends
     on where it lies, not on the order the points come in."""
-    bits = np.ascontiguousarray(xyz, dtype=np.float64).reshape(-1, 3).view(np.uint64)
+    xyz = np.ascontiguousarray(xyz, dtype=np.float64)
+    if xyz.ndim != 2 or xyz.shape[1] != 3:
+        raise ValueError(f"coordinates must have shape (m, 3), got {xyz.shape}")
+    bits = xyz.view(np.uint64)
     if rows is None:
         return _hashes_all(bits, np.uint64(seed))
     return _hashes_at(bits, np.asarray(rows, dtype=np.int64), np.uint64(seed))

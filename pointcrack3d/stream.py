@@ -566,7 +566,7 @@ def detect_file(
 
 class _SurfaceStore:
     """The surface points near the cracks, in files of a folder by cells of :attr:`CELL`
-    metres, each with the hash of its coordinates (its key, by which they are ordered)."""
+    metres, each with the hash of its coordinates (its key: the planes' sample is by key)."""
 
     CELL = 1.0
     KEEP = 4  # cells held in memory at once
@@ -608,7 +608,7 @@ class _SurfaceStore:
         k0 = np.floor(lo / self.CELL).astype(np.int64)
         k1 = np.floor(hi / self.CELL).astype(np.int64)
         pts = []
-        for key in sorted(self.cells):
+        for key in self.cells:
             if all(k0[a] <= key[a] <= k1[a] for a in range(3)):
                 p = self._load(key)
                 pts.append(p[((p >= lo) & (p <= hi)).all(axis=1)])
