@@ -555,13 +555,18 @@ def crack_runs(crack_ids: np.ndarray) -> list[tuple[int, np.ndarray]]:
 def map_cracks(fn, jobs: list, threads: int | None, largest_first: bool) -> list:
     """``fn`` of each of the :func:`crack_runs` ``jobs``, in their order, run in ``threads``
     threads (None: one per core) taking the cracks by size, largest or smallest first."""
+    from threadpoolctl import threadpool_limits
+
     threads = _cores() if threads is None else threads
-    if threads <= 1 or len(jobs) <= 1:
-        return [fn(job) for job in jobs]
-    sign = -1 if largest_first else 1
-    by_size = sorted(range(len(jobs)), key=lambda k: sign * jobs[k][1].size)
-    with ThreadPoolExecutor(threads) as pool:
-        done = dict(zip(by_size, pool.map(fn, [jobs[k] for k in by_size]), strict=True))
+    # numpy's BLAS in one thread: a crack's matrix products are small, and its idle threads
+    # spun beside the cracks' (3.4 of 10.9 s of CPU, the benchmark scene's cracks one by one)
+    with threadpool_limits(limits=1, user_api="blas"):
+        if threads <= 1 or len(jobs) <= 1:
+            return [fn(job) for job in jobs]
+        sign = -1 if largest_first else 1
+        by_size = sorted(range(len(jobs)), key=lambda k: sign * jobs[k][1].size)
+        with ThreadPoolExecutor(threads) as pool:
+            done = dict(zip(by_size, pool.map(fn, [jobs[k] for k in by_size]), strict=True))
     return [done[k] for k in range(len(jobs))]
 
 

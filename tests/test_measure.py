@@ -566,3 +566,22 @@ def test_crack_runs_are_each_crack_s_points_in_scan_order():
         assert [c for c, _ in runs] == want
         for c, idx in runs:
             np.testing.assert_array_equal(idx, np.flatnonzero(ids == c))
+
+
+def test_cracks_are_measured_with_blas_in_one_thread_and_it_is_restored():
+    import scipy.linalg  # noqa: F401  (scipy's BLAS as well as numpy's)
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from pointcrack3d.measure import map_cracks
+
+    def blas_threads():
+        return [lib["num_threads"] for lib in threadpool_info() if lib["user_api"] == "blas"]
+
+    jobs = [(1, np.arange(3)), (2, np.arange(5))]
+    with threadpool_limits(limits=2, user_api="blas"):
+        before = blas_threads()
+        assert before and set(before) == {2}
+        for threads in (1, 2):
+            seen = map_cracks(lambda job: blas_threads(), jobs, threads, largest_first=True)
+            assert seen == [[1] * len(before)] * 2
+        assert blas_threads() == before
