@@ -281,33 +281,35 @@ def _lower(
     multi-source Dijkstra, visiting only the nodes that come nearer; ties keep the old.
 
     The queue is a binary heap of nodes keyed by ``dist`` with decrease-key (``slot``: a
-    node's place in it, -1 never queued, -2 settled)."""
+    node's place in it, -1 never queued, -2 settled); each entry carries its key (``key``),
+    so that sifting compares keys in the heap, not in ``dist`` at its nodes."""
     heap = np.empty(dist.shape[0], dtype=np.int64)
+    key = np.empty(dist.shape[0], dtype=np.float64)
     slot = np.full(dist.shape[0], -1, dtype=np.int64)
     size = 0
     for s in sources:
         if dist[s] > 0.0:  # all keys 0: any order is a heap
             dist[s], pred[s] = 0.0, -1
-            heap[size], slot[s] = s, size
+            heap[size], key[size], slot[s] = s, 0.0, size
             size += 1
     while size > 0:
-        u = heap[0]
+        u, du = heap[0], key[0]
         slot[u] = -2
         size -= 1
         if size > 0:  # the last node sifts down from the top
-            x, i = heap[size], 0
+            x, kx, i = heap[size], key[size], 0
             while 2 * i + 1 < size:
                 c = 2 * i + 1
-                if c + 1 < size and dist[heap[c + 1]] < dist[heap[c]]:
+                if c + 1 < size and key[c + 1] < key[c]:
                     c += 1
-                if dist[heap[c]] >= dist[x]:
+                if key[c] >= kx:
                     break
-                heap[i] = heap[c]
+                heap[i], key[i] = heap[c], key[c]
                 slot[heap[i]] = i
                 i = c
-            heap[i], slot[x] = x, i
+            heap[i], key[i], slot[x] = x, kx, i
         for k in range(indptr[u], indptr[u + 1]):
-            v, nd = indices[k], dist[u] + weights[k]
+            v, nd = indices[k], du + weights[k]
             if nd >= dist[v] or slot[v] == -2:
                 continue
             dist[v], pred[v] = nd, u
@@ -315,11 +317,11 @@ def _lower(
             if i == -1:
                 i = size
                 size += 1
-            while i > 0 and dist[heap[(i - 1) // 2]] > nd:  # sift up
-                heap[i] = heap[(i - 1) // 2]
+            while i > 0 and key[(i - 1) // 2] > nd:  # sift up
+                heap[i], key[i] = heap[(i - 1) // 2], key[(i - 1) // 2]
                 slot[heap[i]] = i
                 i = (i - 1) // 2
-            heap[i], slot[v] = v, i
+            heap[i], key[i], slot[v] = v, nd, i
 
 
 class _Sweep:
