@@ -72,7 +72,7 @@ from pointcrack3d.errors import BadInputError, OutputExistsError
 from pointcrack3d.io.atomic import atomic_path, write_csv
 from pointcrack3d.linkage import _check_xyz
 from pointcrack3d.opening import trace_2d
-from pointcrack3d.sampling import coordinate_hashes
+from pointcrack3d.sampling import coordinate_hashes, hash_bound
 from pointcrack3d.skeleton import pca_axes, simplify
 
 __all__ = ["CrackMeasure", "measure_cracks", "write_crack_table"]
@@ -279,10 +279,10 @@ class _Surroundings:
     def of(
         cls, xyz: np.ndarray, crack_ids: np.ndarray, surface_xyz: np.ndarray, lip_reach: float
     ) -> _Surroundings:
-        """The surroundings of every crack of a whole scan."""
+        """The surroundings of every crack of a whole scan, of its crack points ``xyz`` (their
+        ``crack_ids`` none 0) and its surface."""
         env = cls(lip_reach)
-        cracked = np.flatnonzero(crack_ids != 0)
-        env.set_lips(surface_xyz, xyz[cracked], crack_ids[cracked])
+        env.set_lips(surface_xyz, xyz, crack_ids)
         env.set_planes(plane_points(surface_xyz, coordinate_hashes(surface_xyz)))
         return env
 
@@ -362,7 +362,7 @@ class Around:
 
     def within(self, lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Projections (m, 2) of the candidates whose projections lie in [``lo``, ``hi``],
-        which of them are the surface's, and their hashes (:func:`coordinate_hashes`)."""
+        which of them are the surface's, and their rows (for :meth:`hashes`)."""
         env, (centroid, normal, in_plane) = self.env, self.frame
         keep = self.near[_in_plane_box(env.lip_xyz, env.lip_id, self.near, self.cid, centroid,
                                        np.ascontiguousarray(in_plane), lo - self.MARGIN,
@@ -372,7 +372,11 @@ class Around:
         x, y = xy[:, 0], xy[:, 1]
         inside = (x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1])
         keep = keep[inside]
-        return xy[inside], env.lip_id[keep] == 0, coordinate_hashes(env.lip_xyz, keep)
+        return xy[inside], env.lip_id[keep] == 0, keep
+
+    def hashes(self, rows: np.ndarray) -> np.ndarray:
+        """:func:`coordinate_hashes` of the candidates at ``rows`` (of :meth:`within`)."""
+        return coordinate_hashes(self.env.lip_xyz, rows)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -424,13 +428,10 @@ def point_order(xyz: np.ndarray) -> np.ndarray:
 
 
 def plane_bound(n_surface: int) -> np.uint64 | None:
-    """The hash (:func:`coordinate_hashes`) below which one of ``n_surface`` surface points is
-    used for the planes, when there are more than :data:`MAX_SURFACE`: about that many are
-    (each point with chance MAX_SURFACE / n_surface, the same points whatever their order);
-    None: all of them."""
-    if n_surface <= MAX_SURFACE:  # a plane needs hundreds of points, not millions
-        return None
-    return np.uint64((MAX_SURFACE << 64) // n_surface)
+    """The hash below which one of ``n_surface`` surface points is used for the planes
+    (:func:`hash_bound` of :data:`MAX_SURFACE`: a plane needs hundreds of points, not
+    millions); None: all of them."""
+    return hash_bound(MAX_SURFACE, n_surface)
 
 
 def plane_points(surface_xyz: np.ndarray, keys: np.ndarray) -> np.ndarray:

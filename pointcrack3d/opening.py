@@ -14,6 +14,7 @@ import numpy as np
 from scipy.ndimage import minimum_filter1d
 
 from pointcrack3d.bounds import bounds
+from pointcrack3d.sampling import hash_bound
 from pointcrack3d.skeleton import _arc, _smooth, skeleton_2d
 
 if TYPE_CHECKING:
@@ -281,7 +282,7 @@ def _lips(q: np.ndarray, around: Around, shift: np.ndarray, delta: float) -> _Li
     around it that a look can reach (in the crack's box widened by the reach)."""
     reach = around.reach
     lo, hi = q.min(axis=0) - reach - delta, q.max(axis=0) + reach + delta
-    xy, surface, keys = around.within(lo, hi)
+    xy, surface, rows = around.within(lo, hi)
     is_lip = np.concatenate([np.zeros(len(q), dtype=bool), surface])
     both = np.vstack([q, xy])
     both -= shift
@@ -290,8 +291,9 @@ def _lips(q: np.ndarray, around: Around, shift: np.ndarray, delta: float) -> _Li
     # are lowest, whatever the points' order): a look must not slip between surface points
     # sparser than delta.
     lips = np.flatnonzero(surface)
-    if lips.size > SPACING_PROBES:
-        lips = lips[keys[lips] < np.uint64((SPACING_PROBES << 64) // lips.size)]
+    bound = hash_bound(SPACING_PROBES, lips.size)
+    if bound is not None:
+        lips = lips[around.hashes(rows[lips]) < bound]
     probe = len(q) + lips
     gap = float(np.median(_nearest_other(*grid.cells(), grid.where[probe]))) if probe.size else 0.0
     spacing = max(delta, gap)

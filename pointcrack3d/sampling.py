@@ -96,6 +96,13 @@ def coordinate_hashes(xyz: np.ndarray, rows: np.ndarray | None = None, seed: int
     return _hashes_at(bits, np.asarray(rows, dtype=np.int64), np.uint64(seed))
 
 
+def hash_bound(want: int, n: int) -> np.uint64 | None:
+    """The hash below which each of ``n`` points (hashed by :func:`coordinate_hashes`) is
+    kept so that about ``want`` are, each with chance want / n and the same ones whatever
+    their order; None when ``n`` is at most ``want`` (keep all)."""
+    return None if n <= want else np.uint64((want << 64) // n)
+
+
 @numba.njit(cache=True)
 def _next_u64(state: np.ndarray) -> np.uint64:
     z = _mix(state[0])
