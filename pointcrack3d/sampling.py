@@ -326,11 +326,10 @@ def _voxel_core(pts, size, n, seed, sample_out, owner_out):
 
 @numba.njit(cache=True)
 def _by_hash(pts: np.ndarray) -> np.ndarray:
-    """An order of ``pts`` (m, 3) that depends on the points alone: by a hash of their
-    coordinates' bits, equal points (and, far rarer than a scan has points, equal hashes) in
-    their order."""
-    bits = (pts + 0.0).view(np.uint64)  # + 0.0: -0.0 hashes as 0.0
-    return np.argsort(row_hashes(bits, np.uint64(0)), kind="mergesort")
+    """An order of C-contiguous ``pts`` (m, 3) that depends on the points alone: by their
+    :func:`coordinate_hashes`, equal points (and, far rarer than a scan has points, equal
+    hashes) in their order."""
+    return np.argsort(_hashes_all(pts.view(np.uint64), np.uint64(0)), kind="mergesort")
 
 
 @numba.njit(cache=True)
