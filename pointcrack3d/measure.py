@@ -437,11 +437,14 @@ def plane_bound(n_surface: int) -> np.uint64 | None:
 def plane_points(surface_xyz: np.ndarray, keys: np.ndarray) -> np.ndarray:
     """The surface points the planes use, of :func:`plane_bound` (``keys``: the points'
     hashes), in the order of their hashes."""
-    bound = plane_bound(len(surface_xyz))
-    if bound is None:
-        return surface_xyz[np.argsort(keys, kind="stable")]
-    keep = np.flatnonzero(keys < bound)
-    return surface_xyz[keep[np.argsort(keys[keep], kind="stable")]]
+    return in_key_order(surface_xyz, keys, plane_bound(len(surface_xyz)))
+
+
+def in_key_order(xyz: np.ndarray, keys: np.ndarray, bound: np.uint64 | None = None) -> np.ndarray:
+    """The points whose ``keys`` lie below ``bound`` (None: all), in the order of their keys
+    (equal keys in the points' order)."""
+    keep = np.arange(len(keys)) if bound is None else np.flatnonzero(keys < bound)
+    return xyz[keep[np.argsort(keys[keep], kind="stable")]]
 
 
 def _measure_one(

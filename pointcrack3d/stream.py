@@ -615,7 +615,10 @@ class _SurfaceStore:
         return np.concatenate(pts) if pts else np.zeros((0, 3))
 
     def take(self, bound: np.uint64 | None) -> np.ndarray:
-        """The points whose keys lie below ``bound`` (None: all), in the order of their keys."""
+        """The points whose keys lie below ``bound`` (None: all), in the order of their keys
+        (:func:`~pointcrack3d.measure.in_key_order`, a cell at a time)."""
+        from pointcrack3d.measure import in_key_order
+
         hashes, pts = [], []
         for key in sorted(self.cells):
             o = np.fromfile(self._path(key, "key"), dtype=np.uint64)
@@ -624,8 +627,7 @@ class _SurfaceStore:
             pts.append(np.fromfile(self._path(key, "xyz"), dtype=np.float64).reshape(-1, 3)[keep])
         if not hashes:
             return np.zeros((0, 3))
-        order = np.argsort(np.concatenate(hashes), kind="stable")
-        return np.concatenate(pts)[order]
+        return in_key_order(np.concatenate(pts), np.concatenate(hashes))
 
 
 def measure_by_region(
