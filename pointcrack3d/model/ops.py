@@ -84,9 +84,9 @@ def knn(query: Tensor, points: Tensor, k: int, backend: str = "auto") -> Tensor:
     return torch.from_numpy(out)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, parallel=True)
 def _fps_numba(xyz: np.ndarray, n: int, out: np.ndarray) -> None:  # pragma: no cover - jitted
-    for b in range(xyz.shape[0]):
+    for b in numba.prange(xyz.shape[0]):  # the tiles of a batch on every core
         pts = xyz[b]
         m = pts.shape[0]
         cx = pts[:, 0].mean()
