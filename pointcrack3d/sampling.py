@@ -18,6 +18,8 @@ from pointcrack3d.errors import BadInputError
 
 #: Finest grid Algorithm 1 tries (cells per cube side) before giving up on separating points.
 GRID_CAP = 4096
+#: Most cells of a trial grid counted in a flat array rather than the hash table.
+DENSE_TRIAL = 1 << 22
 
 RngLike = np.random.Generator | int | None
 
@@ -222,21 +224,36 @@ def _voxel_core(pts, size, n, seed, sample_out, owner_out):
         g += 1
     g = max(g, 1)
     # Trial grids only count occupied cells, stopping as soon as the answer is known: n cells
-    # reached (this grid is the one), or too few points left to reach n (grow the grid).
+    # reached (this grid is the one), or too few points left to reach n (grow the grid). A
+    # trial grid of up to DENSE_TRIAL cells marks them in a flat array (in cache), a larger
+    # one in the hash table.
+    seen = np.zeros(0, np.bool_)
     while g < GRID_CAP:
         inv = g / size
-        tkeys[:] = -1
+        dense = g * g * g <= DENSE_TRIAL
+        if dense and seen.size < g * g * g:
+            seen = np.zeros(g * g * g, np.bool_)
+        elif dense:
+            seen[: g * g * g] = False
+        else:
+            tkeys[:] = -1
         occ = 0
         for i in range(m):
             if occ + (m - i) < n:
                 break
             ix, iy, iz, key = _cell(pts, i, inv, g)
-            slot = _find(tkeys, key, mask)
-            if tkeys[slot] == -1:
+            if dense:
+                if seen[key]:
+                    continue
+                seen[key] = True
+            else:
+                slot = _find(tkeys, key, mask)
+                if tkeys[slot] != -1:
+                    continue
                 tkeys[slot] = key
-                occ += 1
-                if occ >= n:
-                    break
+            occ += 1
+            if occ >= n:
+                break
         if occ >= n:
             break
         g += 1

@@ -64,11 +64,14 @@ def test_voxel_sample_grows_grid_and_merges_surplus():
         assert np.unique(sample).size == 9
 
 
+@pytest.mark.parametrize("shape", ["sheet", "line"])
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_voxel_sample_against_reference_grid(seed):
+def test_voxel_sample_against_reference_grid(seed, shape):
     gen = np.random.default_rng(seed)
     points = gen.uniform(0, 0.5, (3000, 3))
     points[:, 2] = 0.25 + 0.01 * np.sin(points[:, 0] * 20)  # a wavy sheet
+    if shape == "line":  # the grid grows past the trial grids counted in a flat array
+        points[:, 1:] = 0.25
     n = 256
     sample, owner = voxel_sample(points, n, seed, size=0.5)
     _check_sample(points, n, sample, owner)
