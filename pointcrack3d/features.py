@@ -83,6 +83,11 @@ DESCRIPTOR_NAMES = tuple(
 _CHUNK = 65536
 
 
+#: Points per leaf of the descriptors' k-d trees: the queries ask for 65 neighbours, so larger
+#: leaves than pykdtree's 16 build faster (10 M points: 0.87 against 1.21 s) and query as fast;
+#: ties are put in index order whatever the tree (:func:`_query`), so the neighbours are the same.
+LEAF_SIZE = 64
+
 #: Neighbours asked for beyond the k needed, so that points tied in distance with the k-th
 #: are all seen and the tie goes to the lower index.
 TIE_EXTRA = 16
@@ -359,7 +364,7 @@ class LocalShape:
             local = np.ascontiguousarray(local[thin_to_spacing(local, spacing, np.zeros(3))])
         self._local = local  # the neighbourhood pool
         self.n_pool = len(local)
-        self._tree = KDTree(self._local) if self.n_pool >= 2 else None
+        self._tree = KDTree(self._local, leafsize=LEAF_SIZE) if self.n_pool >= 2 else None
         self._log_spacing = np.full(self.n_pool, np.nan)
         self._slot = np.full(self.n_pool, -1, dtype=np.int32)  # scratch of _owners
 
@@ -649,7 +654,7 @@ class _Nearest:
         from pykdtree.kdtree import KDTree
 
         self.n, self._xyz = len(local), local
-        self._tree = tree if tree is not None or not self.n else KDTree(local)
+        self._tree = tree if tree is not None or not self.n else KDTree(local, leafsize=LEAF_SIZE)
 
     def query(self, index: np.ndarray, k: int) -> np.ndarray:
         """(len(index), min(k, n)) indices of the nearest points of points ``index``."""
