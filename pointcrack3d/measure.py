@@ -427,6 +427,13 @@ def point_order(xyz: np.ndarray) -> np.ndarray:
     return np.lexsort((coordinate_hashes(xyz), cell[:, 2], cell[:, 1], cell[:, 0]))
 
 
+def crack_points(xyz: np.ndarray, crack_ids: np.ndarray) -> np.ndarray:
+    """Indices of the points of any crack (``crack_ids`` not 0), in :func:`point_order`: the
+    order the cracks are measured in."""
+    cracked = np.flatnonzero(crack_ids != 0)
+    return cracked[point_order(xyz[cracked])]
+
+
 def plane_bound(n_surface: int) -> np.uint64 | None:
     """The hash below which one of ``n_surface`` surface points is used for the planes
     (:func:`hash_bound` of :data:`MAX_SURFACE`: a plane needs hundreds of points, not
@@ -527,8 +534,7 @@ def measure_cracks(
         raise BadInputError(None, f"lip_reach must be >= 0 metres, got {lip_reach!r}")
     # The crack points in point_order (the surface's planes' sample in hash order, in
     # _Surroundings.of): the rows do not depend on the order the points come in.
-    cracked = np.flatnonzero(crack_ids != 0)
-    cracked = cracked[point_order(xyz[cracked])]
+    cracked = crack_points(xyz, crack_ids)
     xyz, crack_ids = xyz[cracked], crack_ids[cracked]
     probs = None if probs is None else probs[cracked]
     env = None

@@ -647,14 +647,13 @@ def measure_by_region(
         SurfaceCells,
         _measure_one,
         _Surroundings,
+        crack_points,
         crack_runs,
         map_cracks,
         plane_bound,
-        point_order,
     )
 
-    cracked = np.flatnonzero(crack_ids > 0)
-    cracked = cracked[point_order(cand_xyz[cracked])]  # as measure_cracks takes them
+    cracked = crack_points(cand_xyz, crack_ids)  # as measure_cracks takes them
     cx, cid = cand_xyz[cracked], crack_ids[cracked]
     cp = np.asarray(cand_prob[cracked], dtype=np.float64)
     if not cx.shape[0]:
