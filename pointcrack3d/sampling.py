@@ -49,24 +49,33 @@ def _mix(z):
     return z ^ (z >> _S31)
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _chain(seed, a, b, c):  # pragma: no cover - compiled
+    """Three uint64 chained through :func:`_mix` from ``seed``."""
+    return _mix(_mix(_mix(seed ^ a) ^ b) ^ c)
+
+
 @numba.njit(cache=True)
 def row_hashes(bits: np.ndarray, seed: np.uint64) -> np.ndarray:  # pragma: no cover - compiled
     """(m,) uint64 hash of each row of (m, 3) uint64 ``bits`` (coordinates' or indices' bit
     patterns), chained through :func:`_mix` from ``seed``."""
     out = np.empty(bits.shape[0], np.uint64)
     for i in range(bits.shape[0]):
-        out[i] = _mix(_mix(_mix(seed ^ bits[i, 0]) ^ bits[i, 1]) ^ bits[i, 2])
+        out[i] = _chain(seed, bits[i, 0], bits[i, 1], bits[i, 2])
     return out
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _unsigned_zero(b):  # pragma: no cover - compiled
+    """The bits of a float64, those of -0.0 as 0.0's."""
+    return np.uint64(0) if b == _NEG_ZERO else b
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
 def _point_hash(bits, r, seed):  # pragma: no cover - compiled
     """:func:`row_hashes` of row ``r`` of (n, 3) float64 coordinates' ``bits``, -0.0 as 0.0."""
-    h = seed
-    for d in range(3):
-        b = bits[r, d]
-        h = _mix(h ^ (np.uint64(0) if b == _NEG_ZERO else b))
-    return h
+    return _chain(seed, _unsigned_zero(bits[r, 0]), _unsigned_zero(bits[r, 1]),
+                  _unsigned_zero(bits[r, 2]))  # fmt: skip
 
 
 @numba.njit(cache=True, nogil=True)
