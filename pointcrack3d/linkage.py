@@ -4,14 +4,23 @@ The radius rule is **inclusive**: two points exactly ``radius`` apart are neighb
 (``dx² + dy² + dz² <= radius²`` in float64). The partition is the connected components of that
 graph, which is single linkage cut at ``radius`` and ``DBSCAN(eps=radius, min_samples=1)``.
 
-The fast path hashes points into a grid of cubic cells a hair larger than ``radius``; all
-neighbours of a point then lie in its own or the 26 surrounding cells. Points are sorted by cell
-key, and a numba kernel scans each cell against itself and its 13 "forward" neighbour cells,
-joining pairs within ``radius`` in a union-find forest. Memory is O(N): a few arrays of N
-integers and one sorted copy of the coordinates, never a list of pairs.
+Single linkage hashes points into a grid of cubic cells whose diagonal is just under
+``radius``, so that a cell's points are all neighbours, and neighbours lie at most two cells
+apart along each axis. Points are sorted by cell key; a numba kernel joins each cell's points
+in a union-find forest, then each cell to its 62 "forward" cells, nearest first, at the first
+pair of points within ``radius`` (a pair of cells already joined is not looked at). Memory is
+O(N): a few arrays of N integers and one sorted copy of the coordinates, never a list of pairs.
+
+Geodesic growth (:func:`grow_clusters`) runs a multi-source Dijkstra search over cells a hair
+larger than ``radius`` (each point's neighbours in its own or the 26 cells around), on the
+graph's components that hold seeds of more than one label, in groups of components at once.
 """
 
 from __future__ import annotations
+
+import itertools
+import os
+from concurrent.futures import ThreadPoolExecutor
 
 import numba
 import numpy as np
@@ -23,6 +32,9 @@ __all__ = ["euclidean_clusters", "grow_clusters"]
 # Cells slightly larger than the radius, so rounding in (x - min) / cell never puts two points
 # that are within the radius more than one cell apart.
 _CELL_SLACK = 1.0 + 1e-9
+# Single linkage's cells are this much smaller than the radius (times _CELL_SLACK): their
+# diagonal stays under the radius, so the points of a cell are neighbours without a look.
+_FINE = np.sqrt(3.0) * (1.0 + 1e-6)
 
 
 @numba.njit(cache=True, inline="always")
@@ -37,8 +49,8 @@ def _find(parent: np.ndarray, i: int) -> int:
     return root
 
 
-@numba.njit(cache=True)
-def _union_cells(
+@numba.njit(cache=True, nogil=True)
+def _join_cells(
     xyz: np.ndarray,
     cell_keys: np.ndarray,
     cell_start: np.ndarray,
@@ -46,40 +58,39 @@ def _union_cells(
     r2: float,
     parent: np.ndarray,
 ) -> None:
-    """Join every pair of points within ``sqrt(r2)``; points sorted by cell, (M, 3)."""
+    """Join the points of each cell, and two cells when a pair of their points lies within
+    ``sqrt(r2)``; points sorted by cell, (M, 3), in cells whose diagonal is under the radius
+    (so a cell's points are all neighbours), ``offsets``: the forward cells that can hold a
+    neighbour, nearest first. A pair of cells already joined is not looked at, and the look
+    ends at the first pair within the radius."""
     n_cells = cell_keys.shape[0]
     for c in range(n_cells):
-        a0 = cell_start[c]
-        a1 = cell_start[c + 1]
-        # Pairs inside the cell.
-        for i in range(a0, a1):
-            xi = xyz[i, 0]
-            yi = xyz[i, 1]
-            zi = xyz[i, 2]
-            for j in range(i + 1, a1):
-                dx = xyz[j, 0] - xi
-                dy = xyz[j, 1] - yi
-                dz = xyz[j, 2] - zi
-                if dx * dx + dy * dy + dz * dz <= r2:
-                    _union(parent, i, j)
-        # Pairs with the 13 forward neighbour cells.
+        for i in range(cell_start[c] + 1, cell_start[c + 1]):
+            parent[i] = cell_start[c]
+    for c in range(n_cells):
+        a0, a1 = cell_start[c], cell_start[c + 1]
         for k in range(offsets.shape[0]):
             target = cell_keys[c] + offsets[k]
             nb = np.searchsorted(cell_keys, target)
             if nb >= n_cells or cell_keys[nb] != target:
                 continue
-            b0 = cell_start[nb]
-            b1 = cell_start[nb + 1]
+            b0, b1 = cell_start[nb], cell_start[nb + 1]
+            if _find(parent, a0) == _find(parent, b0):
+                continue
+            linked = False
             for i in range(a0, a1):
-                xi = xyz[i, 0]
-                yi = xyz[i, 1]
-                zi = xyz[i, 2]
+                xi, yi, zi = xyz[i, 0], xyz[i, 1], xyz[i, 2]
                 for j in range(b0, b1):
                     dx = xyz[j, 0] - xi
                     dy = xyz[j, 1] - yi
                     dz = xyz[j, 2] - zi
                     if dx * dx + dy * dy + dz * dz <= r2:
-                        _union(parent, i, j)
+                        linked = True
+                        break
+                if linked:
+                    break
+            if linked:
+                _union(parent, a0, b0)
 
 
 @numba.njit(cache=True, inline="always")
@@ -99,7 +110,7 @@ def _roots(parent: np.ndarray) -> None:
         parent[i] = _find(parent, i)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)
 def _grow_cells(
     xyz: np.ndarray,
     cell_keys: np.ndarray,
@@ -261,15 +272,19 @@ def _grid(xyz: np.ndarray, radius: float, within: np.ndarray | None = None):
     return order, sorted_xyz, cell_keys, cell_start, dims
 
 
-def _offsets(dims: np.ndarray, forward_only: bool) -> np.ndarray:
-    """Key offsets of the 13 forward neighbour cells, or of all 27 cells (itself included)."""
-    steps = [
-        (dx, dy, dz)
-        for dx in (-1, 0, 1)
-        for dy in (-1, 0, 1)
-        for dz in (-1, 0, 1)
-        if not forward_only or (dx, dy, dz) > (0, 0, 0)
-    ]
+def _offsets(dims: np.ndarray) -> np.ndarray:
+    """Key offsets of the 27 cells around a cell (itself included)."""
+    steps = itertools.product((-1, 0, 1), repeat=3)
+    return np.array([(dx * dims[1] + dy) * dims[2] + dz for dx, dy, dz in steps], dtype=np.int64)
+
+
+def _fine_offsets(dims: np.ndarray) -> np.ndarray:
+    """Key offsets of the 62 forward cells of a grid of cells :data:`_FINE` times smaller
+    than the radius that can hold a neighbour (two cells along each axis), nearest first."""
+    steps = sorted(
+        (d for d in itertools.product(range(-2, 3), repeat=3) if d > (0, 0, 0)),
+        key=lambda d: (sum(a * a for a in d), d),
+    )
     return np.array([(dx * dims[1] + dy) * dims[2] + dz for dx, dy, dz in steps], dtype=np.int64)
 
 
@@ -303,16 +318,17 @@ def euclidean_clusters(xyz: np.ndarray, radius: float) -> np.ndarray:
     Returns:
         Labels 0..K-1, (M,) int64.
     """
-    xyz = _check_xyz(xyz)
-    radius = _check_radius(radius)
+    return _components(_check_xyz(xyz), _check_radius(radius))
+
+
+def _components(xyz: np.ndarray, radius: float) -> np.ndarray:
+    """:func:`euclidean_clusters` of checked coordinates and radius."""
     m = xyz.shape[0]
     if m == 0:
         return np.zeros(0, dtype=np.int64)
-
-    order, sorted_xyz, cell_keys, cell_start, dims = _grid(xyz, radius)
-    offsets = _offsets(dims, forward_only=True)
+    order, sorted_xyz, cell_keys, cell_start, dims = _grid(xyz, radius / _FINE)
     parent = np.arange(m, dtype=np.int64)
-    _union_cells(sorted_xyz, cell_keys, cell_start, offsets, radius * radius, parent)
+    _join_cells(sorted_xyz, cell_keys, cell_start, _fine_offsets(dims), radius * radius, parent)
     _roots(parent)
     del sorted_xyz
 
@@ -326,7 +342,9 @@ def euclidean_clusters(xyz: np.ndarray, radius: float) -> np.ndarray:
     return rank[inverse.ravel()]
 
 
-def grow_clusters(xyz: np.ndarray, labels: np.ndarray, radius: float) -> np.ndarray:
+def grow_clusters(
+    xyz: np.ndarray, labels: np.ndarray, radius: float, threads: int | None = None
+) -> np.ndarray:
     """Grow labelled seed points into unlabelled ones along chains of short steps, exactly.
 
     Every unlabelled point (-1) that a chain of points with steps of at most ``radius``
@@ -341,6 +359,8 @@ def grow_clusters(xyz: np.ndarray, labels: np.ndarray, radius: float) -> np.ndar
         xyz: Coordinates, (M, 3).
         labels: Seed label per point, (M,) integers: >= 0 seed, -1 to be assigned.
         radius: Longest step in metres, > 0.
+        threads: Groups of the graph's components grown at once; None = one per core. The
+            labels do not depend on it.
 
     Returns:
         Labels, (M,) int64: the seeds' own, the grown ones, and -1 where none reached.
@@ -353,6 +373,48 @@ def grow_clusters(xyz: np.ndarray, labels: np.ndarray, radius: float) -> np.ndar
         raise BadInputError(None, "labels must be >= 0 for seeds and -1 for points to assign")
     if xyz.shape[0] == 0 or not (labels >= 0).any() or (labels >= 0).all():
         return labels
+    # The graph's components with seeds of one label take it whole (every point of one is
+    # reached); those with seeds of several are grown, in groups of about equal size, at once.
+    comp = _components(xyz, radius)
+    seeded = labels >= 0
+    low = np.full(int(comp.max()) + 1, np.iinfo(np.int64).max)
+    high = np.full(low.size, -1)
+    np.minimum.at(low, comp[seeded], labels[seeded])
+    np.maximum.at(high, comp[seeded], labels[seeded])
+    out = np.where(high[comp] >= 0, low[comp], -1)
+    out[seeded] = labels[seeded]
+    groups = _groups(comp, np.flatnonzero(low < high), _cores() if threads is None else threads)
+
+    def grow(at: np.ndarray) -> np.ndarray:
+        return _grow(xyz[at], labels[at], radius)
+
+    if len(groups) == 1:
+        out[groups[0]] = grow(groups[0])
+    elif groups:
+        with ThreadPoolExecutor(len(groups)) as pool:
+            for at, grown in zip(groups, pool.map(grow, groups), strict=True):
+                out[at] = grown
+    return out
+
+
+def _groups(comp: np.ndarray, chosen: np.ndarray, n: int) -> list[np.ndarray]:
+    """The points of the ``chosen`` components (``comp``: each point's) in up to ``n`` groups
+    of about equal size: each component, largest first, to the group with fewest points."""
+    if not chosen.size:
+        return []
+    sizes = np.bincount(comp)
+    group = np.full(sizes.size, -1)
+    load = np.zeros(max(1, n), dtype=np.int64)
+    for c in chosen[np.argsort(-sizes[chosen], kind="stable")]:
+        g = int(np.argmin(load))
+        group[c] = g
+        load[g] += sizes[c]
+    of_point = group[comp]
+    return [np.flatnonzero(of_point == g) for g in range(load.size) if load[g]]
+
+
+def _grow(xyz: np.ndarray, labels: np.ndarray, radius: float) -> np.ndarray:
+    """:func:`grow_clusters` of checked arguments by one multi-source Dijkstra search."""
     # Within each cell the points to be reached come first: only they are looked at as
     # neighbours (seeds are never reached).
     order, sorted_xyz, cell_keys, cell_start, dims = _grid(xyz, radius, labels >= 0)
@@ -364,7 +426,7 @@ def grow_clusters(xyz: np.ndarray, labels: np.ndarray, radius: float) -> np.ndar
         sorted_xyz,
         cell_keys,
         cell_start,
-        _offsets(dims, forward_only=False),
+        _offsets(dims),
         radius**2,
         sorted_labels,
         reach,
@@ -373,6 +435,14 @@ def grow_clusters(xyz: np.ndarray, labels: np.ndarray, radius: float) -> np.ndar
     out = np.empty_like(labels)
     out[order] = sorted_labels
     return out
+
+
+def _cores() -> int:
+    """The cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on every platform
+        return os.cpu_count() or 1
 
 
 def _lex_first(pts: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:

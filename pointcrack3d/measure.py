@@ -56,7 +56,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, fields
@@ -70,7 +69,7 @@ from scipy.spatial import cKDTree
 from pointcrack3d.bounds import bounds
 from pointcrack3d.errors import BadInputError, OutputExistsError
 from pointcrack3d.io.atomic import atomic_path, write_csv
-from pointcrack3d.linkage import _check_xyz
+from pointcrack3d.linkage import _check_xyz, _cores
 from pointcrack3d.opening import trace_2d
 from pointcrack3d.sampling import coordinate_hashes, hash_bound
 from pointcrack3d.skeleton import pca_axes, simplify
@@ -578,14 +577,6 @@ def map_cracks(fn, jobs: list, threads: int | None, largest_first: bool) -> list
         with ThreadPoolExecutor(threads) as pool:
             done = dict(zip(by_size, pool.map(fn, [jobs[k] for k in by_size]), strict=True))
     return [done[k] for k in range(len(jobs))]
-
-
-def _cores() -> int:
-    """The cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # not on every platform
-        return os.cpu_count() or 1
 
 
 def table_record(row: CrackMeasure) -> dict:

@@ -222,6 +222,37 @@ def test_grow_clusters_matches_shortest_path_reference(seed):
     np.testing.assert_array_equal(grow_clusters(xyz[perm], labels[perm], radius), out[perm])
 
 
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_grow_clusters_in_groups_of_components_matches_the_reference(threads):
+    # Blobs far apart: some with seeds of several labels (grown, in groups), one with seeds of
+    # one label (taken whole), one with none (left -1).
+    rng = np.random.default_rng(11)
+    blobs = [rng.uniform(0, 1, (int(rng.integers(20, 200)), 3)) + [5.0 * k, 0, 0] for k in range(7)]
+    xyz = np.vstack(blobs)
+    labels = np.full(len(xyz), -1)
+    start = np.cumsum([0] + [len(b) for b in blobs])
+    for k in range(6):
+        at = rng.choice(np.arange(start[k], start[k + 1]), 4, replace=False)
+        labels[at] = [k, k, k + 1, k + 2] if k < 5 else [9, 9, 9, 9]
+    out = grow_clusters(xyz, labels, 0.3, threads=threads)
+    np.testing.assert_array_equal(out, grow_reference(xyz, labels, 0.3))
+    assert (out[start[6] :] == -1).all() and (out[start[5] : start[6]] == 9).all()
+
+
+def test_euclidean_clusters_on_a_lattice_at_the_radius():
+    # Lattice points exactly the radius apart link (inclusive; the coordinates are exact in
+    # binary); on the checkerboard half of the lattice no two are that close.
+    step = 0.25
+    ijk = np.stack(np.meshgrid(*[np.arange(6)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    xyz = ijk * step + [1024.0, 2048.0, 64.0]
+    assert euclidean_clusters(xyz, step).tolist() == [0] * len(xyz)
+    even = ijk.sum(axis=1) % 2 == 0
+    assert euclidean_clusters(xyz[even], step).tolist() == list(range(even.sum()))
+    assert euclidean_clusters(xyz[even], step * np.sqrt(2)).tolist() == [0] * even.sum()
+    some = even | (ijk[:, 0] == 0)
+    assert same_partition(euclidean_clusters(xyz[some], step), brute_force(xyz[some], step))
+
+
 def test_grow_clusters_trivial_and_bad_input():
     assert grow_clusters(np.zeros((0, 3)), np.zeros(0, int), 0.1).tolist() == []
     assert grow_clusters(np.zeros((2, 3)), np.array([-1, -1]), 0.1).tolist() == [-1, -1]
