@@ -83,6 +83,10 @@ def test_a_part_of_the_cloud_gives_the_whole_s_contrast_despite_ties() -> None:
     )  # fmt: skip
     np.testing.assert_array_equal(block.take(inside), whole.take(part[inside]))
     np.testing.assert_array_equal(whole.take(part[inside], chunk=7), whole.take(part[inside]))
+    # points asked for again (a tile padded by repeats) get the same rows
+    again = np.r_[part[inside], part[inside][::-3]]
+    np.testing.assert_array_equal(whole.take(again, chunk=7), whole.take(part[inside])[
+        np.r_[np.arange(inside.size), np.arange(inside.size)[::-3]]])  # fmt: skip
 
 
 def test_names_channels_and_a_missing_channel() -> None:
