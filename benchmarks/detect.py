@@ -34,12 +34,6 @@ from pointcrack3d.io import read_cloud, write_cloud
 from pointcrack3d.model.file import default_model_path, load_model
 from pointcrack3d.detect import detect_cloud, detection_outputs, write_detection
 mode, scan, out, model = sys.argv[1:5]
-try:  # as the command line does; a revision from before it runs without
-    from pointcrack3d.allocator import reuse_freed_memory
-except ImportError:
-    pass
-else:
-    reuse_freed_memory()
 t0 = time.perf_counter(); cloud = read_cloud(scan); t_read = time.perf_counter() - t0
 if mode == "io":
     t0 = time.perf_counter(); write_cloud(cloud, out + "/io.ply", overwrite=True)

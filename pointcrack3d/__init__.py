@@ -4,7 +4,6 @@ The public verbs, one per pipeline stage::
 
     import pointcrack3d as pc
 
-    pc.reuse_freed_memory()                         # as the command line does: faster
     cloud = pc.read_cloud("scan.laz")
     model = pc.load_model()                         # the shipped default model
     result = pc.detect_cloud(cloud, model)          # probs, crack_ids, one measure per crack
@@ -52,7 +51,6 @@ _VERBS = {
     "crack_metrics": "pointcrack3d.metrics",
     "evaluate_clouds": "pointcrack3d.evaluate",
     "evaluate_detection": "pointcrack3d.evaluate",
-    "reuse_freed_memory": "pointcrack3d.allocator",
 }
 
 __all__ = [

@@ -9,16 +9,21 @@ time of a 37 s run. With the threshold at :data:`MMAP_THRESHOLD` and the heap's 
 (:data:`TRIM_THRESHOLD`), freed blocks are reused: 0.16 M faults, the same peak memory
 (``docs/performance.md``).
 
-:func:`reuse_freed_memory` does it for the whole process, once. The command line does it for
-every command; a program that calls the verbs can call it first. The memory a process has
-held is then kept until it exits, so its resident size stays at its peak.
+:func:`reuse_freed_memory` does it while a whole-scan detection, a training or a calibration
+runs, and hands the kept memory back after. Detection block by block under a memory limit runs
+without it: blocks freed in the middle of a heap that keeps them leave holes that the next
+block's arrays do not fit, and the peak grew past the limit (1.09 GiB under ``--memory-limit
+1GB``, 0.90 GiB without).
 """
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import functools
+import threading
+from collections.abc import Iterator
 
 __all__ = ["reuse_freed_memory"]
 
@@ -26,26 +31,58 @@ __all__ = ["reuse_freed_memory"]
 MMAP_THRESHOLD = 1 << 30
 #: Free memory at the heap's top kept up to this many bytes (glibc's limit, an int).
 TRIM_THRESHOLD = (1 << 31) - 1
+#: What the two are set back to afterwards: glibc's starting values (fixed from then on; the
+#: rise of the mmap threshold is glibc's own and cannot be set).
+DEFAULT_THRESHOLD = 128 * 1024
 
 # mallopt's parameter numbers (malloc.h)
 _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
 
+_lock = threading.Lock()
+_depth = 0
+
 
 @functools.cache
-def reuse_freed_memory() -> bool:
-    """Tune the C allocator to keep freed memory for reuse (module docstring). Returns True
-    where it was tuned (glibc), False where there is no such allocator (nothing changes).
-    Results do not depend on it; only time and page faults do."""
-    name = ctypes.util.find_library("c")
+def _glibc():
+    """The C library where it is glibc, else None."""
     try:
-        libc = ctypes.CDLL(name)
-        mallopt, version = libc.mallopt, libc.gnu_get_libc_version
+        libc = ctypes.CDLL(ctypes.util.find_library("c"))
+        libc.gnu_get_libc_version  # noqa: B018 - glibc's alone
+        libc.mallopt.argtypes, libc.mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+        libc.malloc_trim.argtypes, libc.malloc_trim.restype = [ctypes.c_size_t], ctypes.c_int
     except (OSError, AttributeError, TypeError):  # not glibc (macOS, Windows, musl)
-        return False
-    del version
-    mallopt.argtypes, mallopt.restype = [ctypes.c_int, ctypes.c_int], ctypes.c_int
+        return None
+    return libc
+
+
+def _set(libc, mmap_threshold: int, trim_threshold: int) -> bool:
     # Both or neither: a trim threshold alone fixes the mmap threshold at its 128 KiB start.
-    return bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(
-        mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD)
+    return bool(libc.mallopt(_M_MMAP_THRESHOLD, mmap_threshold)) and bool(
+        libc.mallopt(_M_TRIM_THRESHOLD, trim_threshold)
     )
+
+
+@contextlib.contextmanager
+def reuse_freed_memory() -> Iterator[bool]:
+    """Keep freed memory for reuse within the block (module docstring); yields True where
+    the allocator was tuned (glibc), False where there is none such (nothing changes).
+    Blocks may nest and run in several threads: the tuning holds until the last one ends,
+    which hands the free memory back (``malloc_trim``) and sets :data:`DEFAULT_THRESHOLD`.
+    Results do not depend on it; only time and page faults do."""
+    global _depth
+    libc = _glibc()
+    if libc is None:
+        yield False
+        return
+    with _lock:
+        tuned = _set(libc, MMAP_THRESHOLD, TRIM_THRESHOLD) if _depth == 0 else True
+        _depth += 1
+    try:
+        yield tuned
+    finally:
+        with _lock:
+            _depth -= 1
+            if _depth == 0:
+                _set(libc, DEFAULT_THRESHOLD, DEFAULT_THRESHOLD)
+                libc.malloc_trim(0)

@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from pointcrack3d.allocator import reuse_freed_memory
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.config import Config, DetectionParams
 from pointcrack3d.dataset import with_instances
@@ -330,6 +331,7 @@ def calibrate_detection(
     return params, record
 
 
+@reuse_freed_memory()
 def calibrate_model(
     bundle: ModelBundle, clouds: Sequence[PointCloud], config: Config
 ) -> ModelBundle:

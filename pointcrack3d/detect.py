@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from pointcrack3d.allocator import reuse_freed_memory
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.config import DetectConfig, DetectionParams
 from pointcrack3d.errors import BadInputError, ConfigError, PointCrackError
@@ -272,6 +273,7 @@ def detect_cloud(
     return replace(found, probs=probs, crack_ids=crack_ids)
 
 
+@reuse_freed_memory()
 def _detect_finite(
     cloud: PointCloud, bundle: ModelBundle, config: DetectConfig, progress: bool
 ) -> Detection:

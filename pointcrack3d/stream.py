@@ -258,10 +258,8 @@ def run_block(
     feature range counts and its timings (runs on a Dask worker as well)."""
     import torch
 
-    from pointcrack3d.allocator import reuse_freed_memory
     from pointcrack3d.detect import predict_cloud, resolve_device
 
-    reuse_freed_memory()  # a Dask worker's process as the command's (once per process)
     if threads:
         torch.set_num_threads(threads)
     timings: dict[str, float] = {}

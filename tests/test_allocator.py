@@ -1,4 +1,5 @@
-"""The allocator tuning: freed large blocks are reused, not faulted in again."""
+"""The allocator tuning: freed large blocks are kept for reuse within the block, handed back
+after."""
 
 import os
 import platform
@@ -6,9 +7,10 @@ import platform
 import numpy as np
 import pytest
 
+from pointcrack3d import allocator
 from pointcrack3d.allocator import reuse_freed_memory
 
-GLIBC = platform.libc_ver()[0] == "glibc"
+LINUX_GLIBC = platform.libc_ver()[0] == "glibc" and os.path.exists("/proc/self/statm")
 
 
 def _resident_mib() -> int:
@@ -16,28 +18,32 @@ def _resident_mib() -> int:
         return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") >> 20
 
 
-@pytest.mark.skipif(not GLIBC or not os.path.exists("/proc/self/statm"), reason="glibc, Linux")
-def test_a_freed_large_array_stays_with_the_process_for_the_next() -> None:
-    assert reuse_freed_memory() is True
-    assert reuse_freed_memory() is True  # once per process, then the kept answer
-    a = np.ones(256 << 20, np.uint8)
+def _held_after_free(size_mib: int) -> tuple[int, int]:
+    """Resident MiB with an array of ``size_mib`` made and touched, and after it is freed."""
+    a = np.ones(size_mib << 20, np.uint8)
     held = _resident_mib()
     del a
-    assert _resident_mib() >= held - 16  # untuned: the block is unmapped, 256 MiB handed back
-    b = np.ones(200 << 20, np.uint8)  # the next large array takes the kept memory
-    assert _resident_mib() <= held + 16
-    del b
+    return held, _resident_mib()
+
+
+@pytest.mark.skipif(not LINUX_GLIBC, reason="the tuning is glibc's; resident size from /proc")
+def test_freed_memory_is_kept_inside_nested_blocks_and_handed_back_after() -> None:
+    with reuse_freed_memory() as tuned:
+        assert tuned is True
+        with reuse_freed_memory() as again:
+            assert again is True
+        held, after = _held_after_free(256)  # the inner block's end leaves it tuned
+        assert after >= held - 16  # untuned, the block is unmapped: 256 MiB handed back
+        b = np.ones(200 << 20, np.uint8)  # the next large array takes the kept memory
+        assert _resident_mib() <= held + 16
+        del b
+    assert _resident_mib() <= held - 150  # handed back at the end
+    held, after = _held_after_free(256)
+    assert after <= held - 200  # and no longer kept
 
 
 def test_without_glibc_nothing_changes(monkeypatch) -> None:
-    import ctypes
-
-    def no_libc(name):
-        raise OSError(f"{name}: no such library")
-
-    reuse_freed_memory.cache_clear()
-    monkeypatch.setattr(ctypes, "CDLL", no_libc)
-    try:
-        assert reuse_freed_memory() is False
-    finally:
-        reuse_freed_memory.cache_clear()
+    monkeypatch.setattr(allocator, "_glibc", lambda: None)
+    with reuse_freed_memory() as tuned:
+        assert tuned is False
+    assert allocator._depth == 0

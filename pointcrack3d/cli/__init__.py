@@ -46,9 +46,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     def one_line(message, category, filename, lineno, file=None, line=None) -> None:
         print(f"pointcrack3d {args.command}: warning: {message}", file=sys.stderr)
 
-    from pointcrack3d.allocator import reuse_freed_memory
-
-    reuse_freed_memory()  # large temporaries reused, not faulted in again (its docstring)
     shown = warnings.showwarning
     warnings.showwarning = one_line
     try:
