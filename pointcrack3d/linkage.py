@@ -446,11 +446,33 @@ def _cores() -> int:
 
 
 def _lex_first(pts: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
-    """Per cluster 0..n-1, the lexicographic (x, y, z) rank of its smallest point."""
-    lex = np.lexsort((pts[:, 2], pts[:, 1], pts[:, 0]))
-    first_pos = np.full(n, lex.size, dtype=np.int64)
-    np.minimum.at(first_pos, labels[lex], np.arange(lex.size))
-    return first_pos
+    """Per cluster 0..n-1, the rank of its lexicographically smallest (x, y, z) point (equal
+    points: the first) among the clusters' smallest points; n for a cluster with no point."""
+    first = _smallest_points(pts, labels, n)
+    rank = np.full(n, n, dtype=np.int64)
+    some = np.flatnonzero(first >= 0)
+    at = first[some]
+    rank[some[np.lexsort((at, pts[at, 2], pts[at, 1], pts[at, 0]))]] = np.arange(some.size)
+    return rank
+
+
+@numba.njit(cache=True, nogil=True)
+def _smallest_points(pts: np.ndarray, labels: np.ndarray, n: int) -> np.ndarray:
+    """Per label 0..n-1, the index of its lexicographically smallest (x, y, z) point, the first
+    of equal ones; -1 for a label with none."""
+    first = np.full(n, -1, dtype=np.int64)
+    for i in range(pts.shape[0]):
+        c = labels[i]
+        b = first[c]
+        if b < 0:
+            first[c] = i
+            continue
+        for a in range(3):
+            if pts[i, a] != pts[b, a]:
+                if pts[i, a] < pts[b, a]:
+                    first[c] = i
+                break
+    return first
 
 
 def _grow_ranked(

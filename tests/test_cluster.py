@@ -399,3 +399,20 @@ def test_split_traces_off_and_bad_angles():
     with pytest.raises(BadInputError, match="split_angle"):
         split_traces(xyz, np.ones(len(xyz)), 0.0)
     assert not split_traces(xyz, np.zeros(len(xyz))).any()
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_clusters_rank_by_their_smallest_point_as_a_full_lexsort_does(seed):
+    from pointcrack3d.linkage import _lex_first
+
+    rng = np.random.default_rng(seed)
+    m, n = int(rng.integers(1, 600)), int(rng.integers(1, 30))
+    xyz = np.round(rng.random((m, 3)) * 3, seed % 2)  # many equal coordinates and points
+    labels = rng.integers(0, n, m)
+    lex = np.lexsort((xyz[:, 2], xyz[:, 1], xyz[:, 0]))  # slow and obvious: every point
+    first = np.full(n, m)
+    np.minimum.at(first, labels[lex], np.arange(m))
+    rank = _lex_first(xyz, labels, n)
+    some = first < m
+    np.testing.assert_array_equal(np.argsort(rank[some]), np.argsort(first[some]))
+    assert (rank[~some] == n).all() and sorted(rank[some]) == list(range(some.sum()))
