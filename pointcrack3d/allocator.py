@@ -9,8 +9,10 @@ time of a 37 s run. With the threshold at :data:`MMAP_THRESHOLD` and the heap's 
 (:data:`TRIM_THRESHOLD`), freed blocks are reused: 0.16 M faults, the same peak memory
 (``docs/performance.md``).
 
-:func:`reuse_freed_memory` does it while a whole-scan detection, a training or a calibration
-runs, and hands the kept memory back after. Detection block by block under a memory limit runs
+:func:`reuse_freed_memory` does it while a whole-scan detection or a calibration runs, and
+hands the kept memory back after. Training on four real scans was not clearly faster with it
+(203.8 against 187.8 s, one pair, the same weights; 0.26 against 7.1 M page faults), so it
+trains without. Detection block by block under a memory limit runs
 without it: blocks freed in the middle of a heap that keeps them leave holes that the next
 block's arrays do not fit, and the peak grew past the limit (1.09 GiB under ``--memory-limit
 1GB``, 0.90 GiB without).

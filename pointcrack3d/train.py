@@ -22,7 +22,6 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pointcrack3d.allocator import reuse_freed_memory
 from pointcrack3d.cloud import PointCloud
 from pointcrack3d.config import Config, DetectionParams, config_to_dict, save_config
 from pointcrack3d.dataset import TileSet, prepare_data
@@ -222,7 +221,6 @@ def _truncate_log(path: Path, epoch: int) -> None:
         write_csv(path, kept[0] if kept else LOG_COLUMNS, kept[1:], overwrite=True)
 
 
-@reuse_freed_memory()
 def train_model(
     clouds: Sequence[PointCloud],
     config: Config,
