@@ -8,8 +8,11 @@ Single linkage hashes points into a grid of cubic cells whose diagonal is just u
 ``radius``, so that a cell's points are all neighbours, and neighbours lie at most two cells
 apart along each axis. Points are sorted by cell key; a numba kernel joins each cell's points
 in a union-find forest, then each cell to its 62 "forward" cells, nearest first, at the first
-pair of points within ``radius`` (a pair of cells already joined is not looked at). Memory is
-O(N): a few arrays of N integers and one sorted copy of the coordinates, never a list of pairs.
+pair of points within ``radius`` (a pair of cells already joined is not looked at). A cloud
+that spans more than 2**26 such cells along an axis, where the floor of a cell index could err
+by more than the cells' slack, is put in cells a hair larger than ``radius``, each pair of
+points in a cell looked at. Memory is O(N): a few arrays of N integers and one sorted copy of
+the coordinates, never a list of pairs.
 
 Geodesic growth (:func:`grow_clusters`) runs a multi-source Dijkstra search over cells a hair
 larger than ``radius`` (each point's neighbours in its own or the 26 cells around), on the
@@ -35,6 +38,9 @@ _CELL_SLACK = 1.0 + 1e-9
 # Single linkage's cells are this much smaller than the radius (times _CELL_SLACK): their
 # diagonal stays under the radius, so the points of a cell are neighbours without a look.
 _FINE = np.sqrt(3.0) * (1.0 + 1e-6)
+# ... while the cloud spans fewer such cells along each axis than this (the floor of a cell
+# index below 2**26 errs by far less than the 1e-6 of slack); beyond, cells of the radius.
+_FINE_CELLS = 2.0**26
 
 
 @numba.njit(cache=True, inline="always")
@@ -49,6 +55,14 @@ def _find(parent: np.ndarray, i: int) -> int:
     return root
 
 
+@numba.njit(cache=True, inline="always")
+def _within(xyz: np.ndarray, i: int, j: int, r2: float) -> bool:
+    dx = xyz[j, 0] - xyz[i, 0]
+    dy = xyz[j, 1] - xyz[i, 1]
+    dz = xyz[j, 2] - xyz[i, 2]
+    return dx * dx + dy * dy + dz * dz <= r2
+
+
 @numba.njit(cache=True, nogil=True)
 def _join_cells(
     xyz: np.ndarray,
@@ -57,16 +71,23 @@ def _join_cells(
     offsets: np.ndarray,
     r2: float,
     parent: np.ndarray,
+    whole: bool,
 ) -> None:
-    """Join the points of each cell, and two cells when a pair of their points lies within
-    ``sqrt(r2)``; points sorted by cell, (M, 3), in cells whose diagonal is under the radius
-    (so a cell's points are all neighbours), ``offsets``: the forward cells that can hold a
-    neighbour, nearest first. A pair of cells already joined is not looked at, and the look
-    ends at the first pair within the radius."""
+    """Join the pairs of points within ``sqrt(r2)``; points sorted by cell, (M, 3),
+    ``offsets``: the forward cells that can hold a neighbour, nearest first. ``whole``: the
+    cells' diagonal is under the radius, so a cell's points are joined without a look, two
+    cells at their first pair within the radius, and a pair of cells already joined is not
+    looked at; else every pair in a cell and in two cells is looked at."""
     n_cells = cell_keys.shape[0]
     for c in range(n_cells):
-        for i in range(cell_start[c] + 1, cell_start[c + 1]):
-            parent[i] = cell_start[c]
+        a0, a1 = cell_start[c], cell_start[c + 1]
+        for i in range(a0 + 1, a1):
+            if whole:
+                parent[i] = a0
+                continue
+            for j in range(a0, i):
+                if _within(xyz, i, j, r2):
+                    _union(parent, j, i)
     for c in range(n_cells):
         a0, a1 = cell_start[c], cell_start[c + 1]
         for k in range(offsets.shape[0]):
@@ -75,16 +96,15 @@ def _join_cells(
             if nb >= n_cells or cell_keys[nb] != target:
                 continue
             b0, b1 = cell_start[nb], cell_start[nb + 1]
-            if _find(parent, a0) == _find(parent, b0):
+            if whole and _find(parent, a0) == _find(parent, b0):
                 continue
             linked = False
             for i in range(a0, a1):
-                xi, yi, zi = xyz[i, 0], xyz[i, 1], xyz[i, 2]
                 for j in range(b0, b1):
-                    dx = xyz[j, 0] - xi
-                    dy = xyz[j, 1] - yi
-                    dz = xyz[j, 2] - zi
-                    if dx * dx + dy * dy + dz * dz <= r2:
+                    if _within(xyz, i, j, r2):
+                        if not whole:
+                            _union(parent, i, j)
+                            continue
                         linked = True
                         break
                 if linked:
@@ -278,11 +298,11 @@ def _offsets(dims: np.ndarray) -> np.ndarray:
     return np.array([(dx * dims[1] + dy) * dims[2] + dz for dx, dy, dz in steps], dtype=np.int64)
 
 
-def _fine_offsets(dims: np.ndarray) -> np.ndarray:
-    """Key offsets of the 62 forward cells of a grid of cells :data:`_FINE` times smaller
-    than the radius that can hold a neighbour (two cells along each axis), nearest first."""
+def _forward_offsets(dims: np.ndarray, reach: int) -> np.ndarray:
+    """Key offsets of the cells up to ``reach`` cells away along each axis that come after a
+    cell (62 for reach 2, 13 for reach 1), nearest first."""
     steps = sorted(
-        (d for d in itertools.product(range(-2, 3), repeat=3) if d > (0, 0, 0)),
+        (d for d in itertools.product(range(-reach, reach + 1), repeat=3) if d > (0, 0, 0)),
         key=lambda d: (sum(a * a for a in d), d),
     )
     return np.array([(dx * dims[1] + dy) * dims[2] + dz for dx, dy, dz in steps], dtype=np.int64)
@@ -326,9 +346,15 @@ def _components(xyz: np.ndarray, radius: float) -> np.ndarray:
     m = xyz.shape[0]
     if m == 0:
         return np.zeros(0, dtype=np.int64)
-    order, sorted_xyz, cell_keys, cell_start, dims = _grid(xyz, radius / _FINE)
+    # Cells under the radius's diagonal while their indices are small enough for the floor of
+    # (x - min) / cell to be exact to far below the slack; else cells a hair larger than the
+    # radius, each pair in a cell looked at.
+    span = np.ptp(xyz, axis=0) / (radius / _FINE) + 4.0  # cells along each axis, padded
+    fine = float(span.max()) < _FINE_CELLS and float(np.prod(span)) < 2.0**61
+    order, sorted_xyz, cell_keys, cell_start, dims = _grid(xyz, radius / _FINE if fine else radius)
     parent = np.arange(m, dtype=np.int64)
-    _join_cells(sorted_xyz, cell_keys, cell_start, _fine_offsets(dims), radius * radius, parent)
+    offsets = _forward_offsets(dims, 2 if fine else 1)
+    _join_cells(sorted_xyz, cell_keys, cell_start, offsets, radius * radius, parent, fine)
     _roots(parent)
     del sorted_xyz
 

@@ -253,6 +253,19 @@ def test_euclidean_clusters_on_a_lattice_at_the_radius():
     assert same_partition(euclidean_clusters(xyz[some], step), brute_force(xyz[some], step))
 
 
+def test_single_linkage_and_growth_where_fine_cells_would_not_be_exact():
+    # A nanometre radius over ten kilometres: fine cells' indices near 2**53, where two points
+    # farther apart than the radius could share one; and a grid the fine cells would make too
+    # large. Both fall back to cells of the radius, each pair looked at.
+    x = 10927985.459886253
+    xyz = np.array([[0.0, 0, 0], [x, 0, 0], [np.nextafter(x, np.inf), 0, 0]])
+    assert euclidean_clusters(xyz, 1.012550211473198e-09).tolist() == [0, 1, 2]
+    assert grow_clusters(xyz, np.array([-1, 0, -1]), 1.0125e-09).tolist() == [-1, 0, -1]
+    wide = np.array([[0.0, 0, 0], [1000, 1000, 100], [1000, 1000, 100.0002]])
+    assert euclidean_clusters(wide, 3e-4).tolist() == [0, 1, 1]
+    assert grow_clusters(wide, np.array([0, -1, 1]), 3e-4).tolist() == [0, 1, 1]
+
+
 def test_grow_clusters_trivial_and_bad_input():
     assert grow_clusters(np.zeros((0, 3)), np.zeros(0, int), 0.1).tolist() == []
     assert grow_clusters(np.zeros((2, 3)), np.array([-1, -1]), 0.1).tolist() == [-1, -1]
@@ -416,3 +429,16 @@ def test_clusters_rank_by_their_smallest_point_as_a_full_lexsort_does(seed):
     some = first < m
     np.testing.assert_array_equal(np.argsort(rank[some]), np.argsort(first[some]))
     assert (rank[~some] == n).all() and sorted(rank[some]) == list(range(some.sum()))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_cells_of_the_radius_give_the_same_partition(seed, monkeypatch):
+    from pointcrack3d import linkage
+
+    rng = np.random.default_rng(seed)
+    xyz = rng.uniform(0, 1, (int(rng.integers(50, 400)), 3)) * rng.uniform(0.2, 2, 3)
+    radius = float(rng.uniform(0.03, 0.3))
+    fine = euclidean_clusters(xyz, radius)
+    monkeypatch.setattr(linkage, "_FINE_CELLS", 0.0)  # every cloud in cells of the radius
+    np.testing.assert_array_equal(euclidean_clusters(xyz, radius), fine)
+    assert same_partition(fine, brute_force(xyz, radius))
