@@ -3,6 +3,7 @@ after."""
 
 import os
 import platform
+import resource
 
 import numpy as np
 import pytest
@@ -40,6 +41,21 @@ def test_freed_memory_is_kept_inside_nested_blocks_and_handed_back_after() -> No
     assert _resident_mib() <= held - 150  # handed back at the end
     held, after = _held_after_free(256)
     assert after <= held - 200  # and no longer kept
+    # but blocks of a few MiB are reused as glibc's own risen thresholds would
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+    for _ in range(50):
+        np.ones(4 << 20, np.uint8)
+    assert resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before < 50 * 1024 // 4
+
+
+def test_the_user_s_own_malloc_settings_are_left_alone(monkeypatch) -> None:
+    monkeypatch.setenv("MALLOC_MMAP_THRESHOLD_", "65536")
+    with reuse_freed_memory() as tuned:
+        assert tuned is False
+    monkeypatch.delenv("MALLOC_MMAP_THRESHOLD_")
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.trim_threshold=1")
+    with reuse_freed_memory() as tuned:
+        assert tuned is False
 
 
 def test_without_glibc_nothing_changes(monkeypatch) -> None:
