@@ -55,6 +55,18 @@ def _batches(iterable: Iterator, size: int) -> Iterator[list]:
         yield batch
 
 
+def _take_once(source, index: np.ndarray) -> np.ndarray:
+    """``source.take(index)`` with each point worked out once: a tile of fewer points than the
+    network takes repeats some (a point's features do not depend on the others')."""
+    distinct, first, inverse = np.unique(index, return_index=True, return_inverse=True)
+    if distinct.size == index.size:
+        return source.take(index)
+    order = np.argsort(first)  # the distinct points in the order they first come
+    row = np.empty(distinct.size, np.int64)
+    row[order] = np.arange(distinct.size)
+    return source.take(index[first[order]])[row[inverse.reshape(-1)]]
+
+
 def predict_cloud(
     cloud: PointCloud,
     bundle: ModelBundle,
@@ -140,7 +152,7 @@ def predict_cloud(
             feats = None
             if source is not None:
                 # One call for the batch: the neighbour searches run on more points at once
-                raw = source.take(np.concatenate([t.sample for t in batch]))
+                raw = _take_once(source, np.concatenate([t.sample for t in batch]))
                 raw = raw.reshape(len(batch), -1, raw.shape[1])
                 check.add(raw)
                 feats = normalizer.transform(raw)

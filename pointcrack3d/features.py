@@ -596,14 +596,6 @@ class CloudFeatures:
     def take(self, index: np.ndarray, chunk: int = _CHUNK) -> np.ndarray:
         """(len(index), n_columns) float32 features of the points ``index``."""
         index = np.asarray(index, dtype=np.int64).reshape(-1)
-        # A point asked for more than once (a tile of fewer points than the network takes
-        # repeats some) is worked out once: a point's features do not depend on the others'.
-        distinct, first, inverse = np.unique(index, return_index=True, return_inverse=True)
-        if distinct.size < index.size:
-            order = np.argsort(first)  # the distinct points in the order they first come
-            row = np.empty(distinct.size, np.int64)
-            row[order] = np.arange(distinct.size)
-            return self.take(index[first[order]], chunk)[row[inverse.reshape(-1)]]
         out = np.empty((index.size, self.n_columns), np.float32)
         for lo in range(0, max(index.size, 1), chunk):
             self._take(index[lo : lo + chunk], out[lo : lo + chunk])
