@@ -294,8 +294,7 @@ def _grid(xyz: np.ndarray, radius: float, within: np.ndarray | None = None):
 
 def _offsets(dims: np.ndarray) -> np.ndarray:
     """Key offsets of the 27 cells around a cell (itself included)."""
-    steps = itertools.product((-1, 0, 1), repeat=3)
-    return np.array([(dx * dims[1] + dy) * dims[2] + dz for dx, dy, dz in steps], dtype=np.int64)
+    return _keys_of(itertools.product((-1, 0, 1), repeat=3), dims)
 
 
 def _forward_offsets(dims: np.ndarray, reach: int) -> np.ndarray:
@@ -305,6 +304,11 @@ def _forward_offsets(dims: np.ndarray, reach: int) -> np.ndarray:
         (d for d in itertools.product(range(-reach, reach + 1), repeat=3) if d > (0, 0, 0)),
         key=lambda d: (sum(a * a for a in d), d),
     )
+    return _keys_of(steps, dims)
+
+
+def _keys_of(steps, dims: np.ndarray) -> np.ndarray:
+    """The key offsets of cell steps (dx, dy, dz) on a grid of ``dims`` cells, in their order."""
     return np.array([(dx * dims[1] + dy) * dims[2] + dz for dx, dy, dz in steps], dtype=np.int64)
 
 
