@@ -458,3 +458,16 @@ def test_train_killed_at_any_moment_resumes_or_starts_over(scan, tmp_path):
         epochs = [r["epoch"] for r in csv.DictReader(open(run / "log.csv"))]
         assert epochs == ["1", "2", "3"], (delay, epochs)
         assert load_model(run / "model.safetensors").meta["epoch"] in (1, 2, 3)
+
+
+@pytest.mark.gpu
+def test_detection_on_cuda_gives_the_cpus_probabilities():
+    from pointcrack3d.config import DetectConfig
+    from pointcrack3d.detect import detect_cloud
+    from pointcrack3d.synth import make_scene
+
+    cloud = make_scene("tiny", seed=3).cloud
+    cpu = detect_cloud(cloud, load_model(), DetectConfig(device="cpu"))
+    gpu = detect_cloud(cloud, load_model(), DetectConfig(device="cuda"))  # 64 tiles a batch
+    np.testing.assert_allclose(gpu.probs, cpu.probs, atol=1e-4)
+    assert [c.id for c in gpu.cracks] == sorted(set(gpu.crack_ids[gpu.crack_ids > 0].tolist()))
