@@ -14,7 +14,7 @@ from pointcrack3d.detect import detect_cloud, detection_outputs, resolved_config
 from pointcrack3d.errors import ConfigError
 from pointcrack3d.io import read_cloud, write_cloud
 from pointcrack3d.model.file import ModelBundle, default_model_path, load_model
-from pointcrack3d.stream import BlockGrid, detect_file, parse_size
+from pointcrack3d.stream import BlockGrid, _row_counts, detect_file, parse_size
 
 
 class DarkIsCrack(torch.nn.Module):
@@ -228,6 +228,19 @@ def test_parse_size_refuses(text):
 
 
 @settings(max_examples=40, deadline=None)
+@given(
+    rows=st.lists(st.tuples(*[st.integers(-(2**40), 2**40)] * 3), min_size=1, max_size=40),
+    scale=st.sampled_from([1, 2**12, 2**30]),
+)
+def test_row_counts_are_numpys_unique_rows(rows, scale):
+    # small spans take one integer per row; 2**30 times the spans overflow it and fall back
+    keys = np.array(rows, np.int64) // (2**40 // scale)
+    got_rows, got_counts = _row_counts(keys)
+    want_rows, want_counts = np.unique(keys, axis=0, return_counts=True)
+    assert got_rows.dtype == np.int64
+    assert np.array_equal(got_rows, want_rows) and np.array_equal(got_counts, want_counts)
+
+
 @given(
     cubes=st.lists(st.tuples(*[st.integers(-20, 20)] * 3), min_size=1, max_size=30, unique=True),
     side=st.integers(1, 5),
