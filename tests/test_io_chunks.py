@@ -96,3 +96,24 @@ def test_a_short_write_is_refused_and_leaves_nothing(tmp_path):
     with pytest.raises(BadInputError, match="20 points written of 50"):
         writer.close()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_laz_compressed_on_every_core_has_the_bytes_of_one(tmp_path, monkeypatch):
+    import laspy
+
+    import pointcrack3d.io.las as las
+
+    cloud = _cloud(3, 120_000, False)  # more than two of LAZ's chunks of 50,000 points
+    assert las.laz_backend() == laspy.LazBackend.LazrsParallel
+
+    def written(name: str) -> tuple[bytes, bytes]:
+        whole = write_cloud(cloud, tmp_path / f"{name}.laz")
+        writer = ChunkWriter(tmp_path / f"{name}-parts.laz", len(cloud), LasSummary.of(cloud))
+        for lo in range(0, len(cloud), 33_333):
+            writer.write(cloud.subset(slice(lo, lo + 33_333)))
+        return whole.read_bytes(), writer.close().read_bytes()
+
+    parallel = written("parallel")
+    asked = []
+    monkeypatch.setattr(las, "laz_backend", lambda: asked.append(1) or laspy.LazBackend.Lazrs)
+    assert written("serial") == parallel and len(asked) == 2

@@ -251,13 +251,13 @@ class ChunkWriter:
     def _write_las(self, chunk: PointCloud) -> None:
         import laspy
 
-        from pointcrack3d.io.las import LasPlan
+        from pointcrack3d.io.las import LasPlan, laz_backend
 
         refuse_nonfinite_las(self.path, int((~np.isfinite(chunk.xyz).all(axis=1)).sum()))
         if self._las is None:
             self._plan = LasPlan(chunk, self.path, self.summary)
             compressed = self.format == "laz"
-            backend = laspy.LazBackend.Lazrs if compressed else None
+            backend = laz_backend() if compressed else None
             self._las = laspy.open(self._tmp, mode="w", header=self._plan.header,
                                    do_compress=compressed, laz_backend=backend)  # fmt: skip
         self._las.write_points(self._plan.points(chunk))
