@@ -175,19 +175,28 @@ def survey(reader, stride: float) -> ScanSurvey:
     return out
 
 
-def _row_counts(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The distinct rows of (n, 3) int64 ``keys`` in lexicographic order and the count of each,
-    as ``np.unique(keys, axis=0, return_counts=True)`` gives them, but by one integer per row
-    where the rows' spans allow (about 14 times faster on a chunk of a million points)."""
+def _row_keys(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """One int64 per row of (n, 3) int64 ``keys``, ordered as the rows are lexicographically,
+    with the rows' minimum and span; None where the spans' product does not fit. numpy's
+    unique and sorts over rows are many times slower than over these."""
     lo = keys.min(axis=0)
     span = keys.max(axis=0) - lo + 1
     if float(span[0]) * float(span[1]) * float(span[2]) >= 2.0**62:
-        return np.unique(keys, axis=0, return_counts=True)
+        return None
     flat = keys - lo
-    packed, counts = np.unique((flat[:, 0] * span[1] + flat[:, 1]) * span[2] + flat[:, 2],
-                               return_counts=True)  # fmt: skip
-    rows = np.column_stack([packed // (span[1] * span[2]), packed // span[2] % span[1],
-                            packed % span[2]])  # fmt: skip
+    return (flat[:, 0] * span[1] + flat[:, 1]) * span[2] + flat[:, 2], lo, span
+
+
+def _row_counts(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct rows of (n, 3) int64 ``keys`` in lexicographic order and the count of each,
+    as ``np.unique(keys, axis=0, return_counts=True)`` gives them (about 14 times as fast on a
+    chunk of a million points)."""
+    packed = _row_keys(keys)
+    if packed is None:
+        return np.unique(keys, axis=0, return_counts=True)
+    flat, lo, span = packed
+    key, counts = np.unique(flat, return_counts=True)
+    rows = np.column_stack([key // (span[1] * span[2]), key // span[2] % span[1], key % span[2]])
     return rows + lo, counts
 
 
@@ -205,9 +214,16 @@ class StreamResult:
 
 
 def _by_key(keys: np.ndarray):
-    """(key, rows) for each distinct row of (N, 3) int ``keys``, rows in increasing order."""
-    order = np.lexsort(keys.T[::-1])
-    cuts = np.flatnonzero((np.diff(keys[order], axis=0) != 0).any(axis=1)) + 1
+    """(key, rows) for each distinct row of (N, 3) int ``keys`` in lexicographic order, rows in
+    increasing order."""
+    packed = _row_keys(keys) if len(keys) else None
+    if packed is None:
+        order = np.lexsort(keys.T[::-1])
+        cuts = np.flatnonzero((np.diff(keys[order], axis=0) != 0).any(axis=1)) + 1
+    else:
+        order = np.argsort(packed[0], kind="stable")
+        flat = packed[0][order]
+        cuts = np.flatnonzero(flat[1:] != flat[:-1]) + 1
     for rows in np.split(order, cuts):
         if rows.size:
             yield tuple(int(v) for v in keys[rows[0]]), rows

@@ -14,7 +14,7 @@ from pointcrack3d.detect import detect_cloud, detection_outputs, resolved_config
 from pointcrack3d.errors import ConfigError
 from pointcrack3d.io import read_cloud, write_cloud
 from pointcrack3d.model.file import ModelBundle, default_model_path, load_model
-from pointcrack3d.stream import BlockGrid, _row_counts, detect_file, parse_size
+from pointcrack3d.stream import BlockGrid, _by_key, _row_counts, detect_file, parse_size
 
 
 class DarkIsCrack(torch.nn.Module):
@@ -232,13 +232,18 @@ def test_parse_size_refuses(text):
     rows=st.lists(st.tuples(*[st.integers(-(2**40), 2**40)] * 3), min_size=1, max_size=40),
     scale=st.sampled_from([1, 2**12, 2**30]),
 )
-def test_row_counts_are_numpys_unique_rows(rows, scale):
+def test_rows_by_key_are_numpys_unique_rows(rows, scale):
     # small spans take one integer per row; 2**30 times the spans overflow it and fall back
     keys = np.array(rows, np.int64) // (2**40 // scale)
     got_rows, got_counts = _row_counts(keys)
     want_rows, want_counts = np.unique(keys, axis=0, return_counts=True)
     assert got_rows.dtype == np.int64
     assert np.array_equal(got_rows, want_rows) and np.array_equal(got_counts, want_counts)
+    # each distinct row once, in that order, with the rows holding it in increasing order
+    parts = list(_by_key(keys))
+    assert [key for key, _ in parts] == [tuple(map(int, r)) for r in want_rows]
+    for key, rows in parts:
+        assert np.array_equal(rows, np.flatnonzero((keys == key).all(axis=1)))
 
 
 @given(
