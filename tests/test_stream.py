@@ -227,7 +227,7 @@ def test_parse_size_refuses(text):
         parse_size(text)
 
 
-@settings(max_examples=40, deadline=None)
+@settings(deadline=None)
 @given(
     rows=st.lists(st.tuples(*[st.integers(-(2**40), 2**40)] * 3), min_size=1, max_size=40),
     scale=st.sampled_from([1, 2**12, 2**30]),
@@ -246,6 +246,7 @@ def test_rows_by_key_are_numpys_unique_rows(rows, scale):
         assert np.array_equal(rows, np.flatnonzero((keys == key).all(axis=1)))
 
 
+@settings(max_examples=40, deadline=None)
 @given(
     cubes=st.lists(st.tuples(*[st.integers(-20, 20)] * 3), min_size=1, max_size=30, unique=True),
     side=st.integers(1, 5),
