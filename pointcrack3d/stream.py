@@ -247,18 +247,14 @@ class _Buckets:
     def _path(self, block: tuple, column: str) -> Path:
         return self.folder / f"{block[0]}_{block[1]}_{block[2]}.{column}"
 
-    def add(self, block_keys: np.ndarray, index: np.ndarray, cloud: PointCloud,
-            rows: np.ndarray) -> None:  # fmt: skip
-        """Points ``rows`` of ``cloud`` (scan indices ``index``) to the blocks ``block_keys``
-        (one per row); only the columns kept are gathered."""
+    def add(self, block_keys: np.ndarray, index: np.ndarray, cloud: PointCloud) -> None:
         for block, part in _by_key(block_keys):
             self.blocks[block] = self.blocks.get(block, 0) + part.size
-            at = rows[part]
-            columns = {"index": index[part], "xyz": cloud.xyz[at]}
+            columns = {"index": index[part], "xyz": cloud.xyz[part]}
             if self.rgb:
-                columns["rgb"] = cloud.rgb[at]
+                columns["rgb"] = cloud.rgb[part]
             if self.intensity:
-                columns["intensity"] = cloud.intensity[at]
+                columns["intensity"] = cloud.intensity[part]
             for name, values in columns.items():
                 append_raw(self._path(block, name), values)
 
@@ -468,7 +464,7 @@ def detect_file(
             piece = max(1, chunk_points // copies)
             for lo in range(0, len(part), piece):
                 point, block = grid.regions(grid.cubes(part.xyz[lo : lo + piece]))
-                buckets.add(block, index[lo + point], part, lo + point)
+                buckets.add(block, index[lo + point], part.subset(lo + point))
             done += len(chunk)
             finite_done += len(part)
         stats = {k: robust_stats(np.concatenate(v), sample=0) for k, v in samples.items() if v}
