@@ -175,29 +175,26 @@ def survey(reader, stride: float) -> ScanSurvey:
     return out
 
 
-def _row_keys(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    """One int64 per row of (n, 3) int64 ``keys``, ordered as the rows are lexicographically,
-    with the rows' minimum and span; None where the spans' product does not fit. numpy's
-    unique and sorts over rows are many times slower than over these."""
+def _row_ids(keys: np.ndarray) -> np.ndarray:
+    """One int64 per row of (n, 3) int64 ``keys``, equal for equal rows and ordered as the rows
+    are lexicographically: the rows packed into one integer where their spans allow (numpy's
+    unique and sorts over rows are many times slower than over these), else their ranks."""
+    if not len(keys):
+        return np.zeros(0, np.int64)
     lo = keys.min(axis=0)
     span = keys.max(axis=0) - lo + 1
     if float(span[0]) * float(span[1]) * float(span[2]) >= 2.0**62:
-        return None
+        return np.unique(keys, axis=0, return_inverse=True)[1].reshape(-1)
     flat = keys - lo
-    return (flat[:, 0] * span[1] + flat[:, 1]) * span[2] + flat[:, 2], lo, span
+    return (flat[:, 0] * span[1] + flat[:, 1]) * span[2] + flat[:, 2]
 
 
 def _row_counts(keys: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The distinct rows of (n, 3) int64 ``keys`` in lexicographic order and the count of each,
     as ``np.unique(keys, axis=0, return_counts=True)`` gives them (about 14 times as fast on a
     chunk of a million points)."""
-    packed = _row_keys(keys)
-    if packed is None:
-        return np.unique(keys, axis=0, return_counts=True)
-    flat, lo, span = packed
-    key, counts = np.unique(flat, return_counts=True)
-    rows = np.column_stack([key // (span[1] * span[2]), key // span[2] % span[1], key % span[2]])
-    return rows + lo, counts
+    _, first, counts = np.unique(_row_ids(keys), return_index=True, return_counts=True)
+    return keys[first], counts
 
 
 @dataclass
@@ -216,14 +213,10 @@ class StreamResult:
 def _by_key(keys: np.ndarray):
     """(key, rows) for each distinct row of (N, 3) int ``keys`` in lexicographic order, rows in
     increasing order."""
-    packed = _row_keys(keys) if len(keys) else None
-    if packed is None:
-        order = np.lexsort(keys.T[::-1])
-        cuts = np.flatnonzero((np.diff(keys[order], axis=0) != 0).any(axis=1)) + 1
-    else:
-        order = np.argsort(packed[0], kind="stable")
-        flat = packed[0][order]
-        cuts = np.flatnonzero(flat[1:] != flat[:-1]) + 1
+    ids = _row_ids(keys)
+    order = np.argsort(ids, kind="stable")
+    ids = ids[order]
+    cuts = np.flatnonzero(ids[1:] != ids[:-1]) + 1
     for rows in np.split(order, cuts):
         if rows.size:
             yield tuple(int(v) for v in keys[rows[0]]), rows
